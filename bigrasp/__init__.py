@@ -1,0 +1,1 @@
+"""bigrasp: the `bigrasp-pipeline` command (Rust, via pyo3) over the JAX/MJX kernels."""

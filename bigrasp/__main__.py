@@ -1,0 +1,3 @@
+from bigrasp.cli import main
+
+main()

@@ -1,0 +1,1 @@
+"""JAX kernels of bigrasp: vmapped MJX tasks and jitted learners."""

@@ -1,0 +1,269 @@
+"""PPO (clipped objective, GAE, value clipping, KL early stop) as one jitted iteration.
+
+`make_ppo(env, cfg)` returns pure functions:
+  init(key) -> PpoState
+  train_iteration(state) -> (state, metrics)   # rollout + update, one XLA program
+  evaluate(params, key) -> per-env arrays        # deterministic policy, fresh envs
+Hyperparameter defaults follow FACTS section 5; the Rust config owns them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from jax_kernels.agents.networks import Critic, GaussianActor
+
+LOG_2PI = jnp.log(2.0 * jnp.pi)
+
+
+@dataclass(frozen=True)
+class PpoConfig:
+    num_envs: int = 1024
+    rollout_steps: int = 50
+    gamma: float = 0.8
+    gae_lambda: float = 0.9
+    clip_coef: float = 0.2
+    clip_value_loss: bool = True
+    learning_rate: float = 3e-4
+    adam_eps: float = 1e-5
+    update_epochs: int = 4
+    num_minibatches: int = 32
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    target_kl: float = 0.1
+    normalize_advantages: bool = True
+    hidden_sizes: tuple = (256, 256, 256)
+    init_log_std: float = -0.5
+    reward_scale: float = 1.0
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+
+@struct.dataclass
+class PpoState:
+    actor_params: Any
+    critic_params: Any
+    opt_state: Any
+    env_state: Any
+    key: jax.Array
+    iteration: jax.Array
+
+
+class Transition(NamedTuple):
+    obs: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    terminated: jax.Array
+    final_obs: jax.Array
+    # Episode statistics, meaningful where done.
+    success_once: jax.Array
+    success: jax.Array
+    episode_return: jax.Array
+
+
+def gaussian_log_prob(mean, log_std, x):
+    return jnp.sum(-0.5 * ((x - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * LOG_2PI, axis=-1)
+
+
+def gaussian_entropy(log_std):
+    return jnp.sum(log_std + 0.5 * (1.0 + LOG_2PI), axis=-1)
+
+
+def compute_gae(rewards, values, next_values, dones, terminated, gamma, lam):
+    """GAE over a [T, N] rollout.
+
+    `next_values[t]` is V of the observation reached at step t (before any auto-reset),
+    so a time-limit truncation bootstraps and only `terminated` cuts the value.
+    `dones` cuts the advantage recursion at episode boundaries.
+    """
+    deltas = rewards + gamma * (1.0 - terminated) * next_values - values
+
+    def backward(adv_next, x):
+        delta, done = x
+        adv = delta + gamma * lam * (1.0 - done) * adv_next
+        return adv, adv
+
+    _, advantages = jax.lax.scan(backward, jnp.zeros_like(deltas[0]), (deltas, dones), reverse=True)
+    return advantages, advantages + values
+
+
+def ppo_loss(actor_params, critic_params, actor, critic, batch, cfg: PpoConfig):
+    """Clipped PPO loss; returns (total, aux dict)."""
+    obs, action, old_log_prob, old_value, advantages, returns = batch
+    mean, log_std = actor.apply(actor_params, obs)
+    log_prob = gaussian_log_prob(mean, log_std, action)
+    log_ratio = log_prob - old_log_prob
+    ratio = jnp.exp(log_ratio)
+    if cfg.normalize_advantages:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    pg_loss = jnp.maximum(-advantages * ratio, -advantages * jnp.clip(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)).mean()
+    value = critic.apply(critic_params, obs)
+    if cfg.clip_value_loss:
+        clipped = old_value + jnp.clip(value - old_value, -cfg.clip_coef, cfg.clip_coef)
+        v_loss = 0.5 * jnp.maximum((value - returns) ** 2, (clipped - returns) ** 2).mean()
+    else:
+        v_loss = 0.5 * ((value - returns) ** 2).mean()
+    entropy = gaussian_entropy(log_std).mean()
+    total = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
+    approx_kl = ((ratio - 1.0) - log_ratio).mean()
+    clip_frac = (jnp.abs(ratio - 1.0) > cfg.clip_coef).mean()
+    return total, dict(pg_loss=pg_loss, v_loss=v_loss, entropy=entropy, approx_kl=approx_kl, clip_frac=clip_frac)
+
+
+def make_ppo(env, cfg: PpoConfig):
+    actor = GaussianActor(cfg.hidden_sizes, env.spec.action_size, cfg.init_log_std)
+    critic = Critic(cfg.hidden_sizes)
+    optimiser = optax.chain(
+        optax.clip_by_global_norm(cfg.max_grad_norm),
+        optax.adam(cfg.learning_rate, eps=cfg.adam_eps),
+    )
+    v_reset = jax.vmap(env.reset)
+    v_step = jax.vmap(env.step)
+    if cfg.batch_size % cfg.num_minibatches:
+        raise ValueError(
+            f"num_envs * rollout_steps = {cfg.batch_size} is not divisible by num_minibatches = {cfg.num_minibatches}"
+        )
+
+    def init(key):
+        k_actor, k_critic, k_env, key = jax.random.split(key, 4)
+        dummy = jnp.zeros((1, env.spec.observation_size))
+        actor_params = actor.init(k_actor, dummy)
+        critic_params = critic.init(k_critic, dummy)
+        opt_state = optimiser.init((actor_params, critic_params))
+        env_state = v_reset(jax.random.split(k_env, cfg.num_envs))
+        return PpoState(actor_params, critic_params, opt_state, env_state, key, jnp.zeros((), jnp.int32))
+
+    def rollout(state: PpoState):
+        def one_step(carry, _):
+            env_state, key = carry
+            key, k_act = jax.random.split(key)
+            obs = env_state.obs
+            mean, log_std = actor.apply(state.actor_params, obs)
+            action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape)
+            log_prob = gaussian_log_prob(mean, log_std, action)
+            value = critic.apply(state.critic_params, obs)
+            nxt = v_step(env_state, action)
+            tr = Transition(
+                obs=obs,
+                action=action,
+                log_prob=log_prob,
+                value=value,
+                reward=nxt.reward * cfg.reward_scale,
+                done=nxt.done.astype(jnp.float32),
+                terminated=nxt.terminated.astype(jnp.float32),
+                final_obs=nxt.final_obs,
+                success_once=nxt.success_once,
+                success=nxt.success,
+                episode_return=nxt.episode_return,
+            )
+            return (nxt, key), tr
+
+        (env_state, key), traj = jax.lax.scan(one_step, (state.env_state, state.key), None, length=cfg.rollout_steps)
+        return env_state, key, traj
+
+    def update(state: PpoState, traj: Transition, key):
+        next_values = critic.apply(state.critic_params, traj.final_obs)
+        advantages, returns = compute_gae(
+            traj.reward, traj.value, next_values, traj.done, traj.terminated, cfg.gamma, cfg.gae_lambda
+        )
+        flat = jax.tree.map(
+            lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]),
+            (traj.obs, traj.action, traj.log_prob, traj.value, advantages, returns),
+        )
+
+        def minibatch_step(carry, batch):
+            params, opt_state, stop = carry
+            grad_fn = jax.value_and_grad(
+                lambda p: ppo_loss(p[0], p[1], actor, critic, batch, cfg), has_aux=True
+            )
+            (loss, aux), grads = grad_fn(params)
+            updates, new_opt_state = optimiser.update(grads, opt_state, params)
+            new_params = optax.apply_updates(params, updates)
+            # KL early stop: once a minibatch exceeds target_kl, skip the rest of the update.
+            params, opt_state = jax.tree.map(
+                lambda new, old: jnp.where(stop, old, new), (new_params, new_opt_state), (params, opt_state)
+            )
+            applied = ~stop
+            stop = stop | (aux["approx_kl"] > cfg.target_kl)
+            aux = dict(aux, loss=loss, applied=applied.astype(jnp.float32))
+            return (params, opt_state, stop), aux
+
+        def epoch(carry, k):
+            perm = jax.random.permutation(k, cfg.batch_size)
+            batches = jax.tree.map(
+                lambda x: x[perm].reshape((cfg.num_minibatches, cfg.minibatch_size) + x.shape[1:]), flat
+            )
+            return jax.lax.scan(minibatch_step, carry, batches)
+
+        params = (state.actor_params, state.critic_params)
+        (params, opt_state, _), aux = jax.lax.scan(
+            epoch, (params, state.opt_state, jnp.zeros((), bool)), jax.random.split(key, cfg.update_epochs)
+        )
+        applied = aux.pop("applied")
+        n_applied = jnp.maximum(applied.sum(), 1.0)
+        stats = {k: (v * applied).sum() / n_applied for k, v in aux.items()}
+        stats["minibatches_applied"] = applied.sum()
+        var_returns = returns.var()
+        stats["explained_variance"] = jnp.where(
+            var_returns > 0, 1.0 - (returns - traj.value).var() / var_returns, 0.0
+        )
+        return params, opt_state, stats
+
+    def train_iteration(state: PpoState):
+        env_state, key, traj = rollout(state)
+        key, k_update = jax.random.split(key)
+        (actor_params, critic_params), opt_state, stats = update(state, traj, k_update)
+        done = traj.done
+        n_done = done.sum()
+        safe = jnp.maximum(n_done, 1.0)
+        _, log_std = actor.apply(actor_params, traj.obs[0, :1])
+        metrics = dict(
+            stats,
+            reward_mean=traj.reward.mean(),
+            episodes_done=n_done,
+            episode_return=(traj.episode_return * done).sum() / safe,
+            success_once=(traj.success_once * done).sum() / safe,
+            success_at_end=(traj.success * done).sum() / safe,
+            nonfinite_resets=traj.terminated.sum(),
+            action_std=jnp.exp(log_std).mean(),
+        )
+        new_state = PpoState(actor_params, critic_params, opt_state, env_state, key, state.iteration + 1)
+        return new_state, metrics
+
+    def evaluate(actor_params, key, num_envs: int):
+        """One episode per env with the deterministic (mean) policy."""
+        env_state = v_reset(jax.random.split(key, num_envs))
+
+        def one_step(carry, _):
+            env_state, finished, once, at_end, ret, length = carry
+            mean, _ = actor.apply(actor_params, env_state.obs)
+            nxt = v_step(env_state, mean)
+            first_done = nxt.done & ~finished
+            once = jnp.where(first_done, nxt.success_once, once)
+            at_end = jnp.where(first_done, nxt.success, at_end)
+            ret = jnp.where(first_done, nxt.episode_return, ret)
+            length = jnp.where(first_done, nxt.step_count, length)
+            return (nxt, finished | nxt.done, once, at_end, ret, length), None
+
+        zeros_b = jnp.zeros(num_envs, bool)
+        carry = (env_state, zeros_b, zeros_b, zeros_b, jnp.zeros(num_envs), jnp.zeros(num_envs, jnp.int32))
+        (_, _, once, at_end, ret, length), _ = jax.lax.scan(one_step, carry, None, length=env.episode_length)
+        return dict(success_once=once, success_at_end=at_end, episode_return=ret, episode_length=length)
+
+    return actor, critic, init, train_iteration, evaluate

@@ -1,0 +1,169 @@
+"""The surface the Rust orchestrator calls (through pyo3). Nothing here runs per env step.
+
+Rust passes the resolved pipeline config as JSON, holds a `PpoTrainer` as an
+opaque handle and calls `train_iteration()` once per iteration; every call
+returns a dict of numpy arrays (0-d for scalars, 1-d per env for evaluations).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jax_kernels.agents.ppo import PpoConfig, make_ppo
+from jax_kernels.envs import make_env, task_names
+from jax_kernels.runtime import device_description
+
+CHECKPOINT_FILE = "state.npz"
+
+
+def task_infos() -> list[dict]:
+    """Registry listing for `bigrasp-pipeline tasks` and config validation."""
+    out = []
+    for name in task_names():
+        spec = make_env(name).spec
+        out.append(
+            dict(
+                name=spec.name,
+                description=spec.description,
+                episode_length=spec.episode_length,
+                observation_size=spec.observation_size,
+                action_size=spec.action_size,
+                control_dt=spec.control_dt,
+                physics_dt=spec.physics_dt,
+            )
+        )
+    return out
+
+
+def _ppo_config(cfg: dict) -> PpoConfig:
+    ppo = dict(cfg["ppo"])
+    ppo["hidden_sizes"] = tuple(ppo.pop("hidden_sizes"))
+    return PpoConfig(num_envs=cfg["task"]["num_envs"], **ppo)
+
+
+def _make_task(cfg: dict):
+    task = cfg["task"]
+    kwargs = {}
+    if task.get("episode_length"):
+        kwargs["episode_length"] = task["episode_length"]
+    return make_env(task["name"], **kwargs)
+
+
+def _to_numpy(tree) -> dict[str, np.ndarray]:
+    return {k: np.asarray(v) for k, v in jax.device_get(tree).items()}
+
+
+class PpoTrainer:
+    """PPO on one task: jitted iteration, jitted evaluation, msgpack checkpoints."""
+
+    def __init__(self, config_json: str):
+        cfg = json.loads(config_json)
+        self.cfg = cfg
+        self.env = _make_task(cfg)
+        self.ppo_cfg = _ppo_config(cfg)
+        self.eval_envs = int(cfg["eval"]["num_envs"])
+        _, _, init, train_iteration, evaluate = make_ppo(self.env, self.ppo_cfg)
+        seed = int(cfg["run"]["seed"])
+        self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
+        # The state is donated: each iteration updates env and optimiser buffers in place.
+        self._train_iteration = jax.jit(train_iteration, donate_argnums=0)
+        self._evaluate = jax.jit(evaluate, static_argnums=2)
+        self.state = jax.jit(init)(self._train_key)
+        self.evaluations = 0
+
+    @property
+    def env_steps_per_iteration(self) -> int:
+        return self.ppo_cfg.batch_size
+
+    def train_iteration(self) -> dict[str, np.ndarray]:
+        self.state, metrics = self._train_iteration(self.state)
+        return _to_numpy(metrics)
+
+    def evaluate(self) -> dict[str, np.ndarray]:
+        key = jax.random.fold_in(self._eval_key, self.evaluations)
+        self.evaluations += 1
+        return _to_numpy(self._evaluate(self.state.actor_params, key, self.eval_envs))
+
+    def save_checkpoint(self, directory: str) -> None:
+        """Every leaf of the training state (params, optimiser, env states, keys) as .npz."""
+        os.makedirs(directory, exist_ok=True)
+        leaves = jax.tree.leaves(jax.device_get(self.state))
+        arrays = {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}
+        arrays["evaluations"] = np.asarray(self.evaluations)
+        with open(os.path.join(directory, CHECKPOINT_FILE), "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+
+    def load_checkpoint(self, directory: str) -> None:
+        path = os.path.join(directory, CHECKPOINT_FILE)
+        leaves, treedef = jax.tree.flatten(self.state)
+        with np.load(path) as z:
+            stored = sorted(k for k in z.files if k.startswith("leaf_"))
+            if len(stored) != len(leaves):
+                raise ValueError(f"{path}: holds {len(stored)} arrays, this config's state has {len(leaves)}")
+            new = []
+            for k, ref in zip(stored, leaves):
+                x = z[k]
+                if x.shape != ref.shape or x.dtype != ref.dtype:
+                    raise ValueError(f"{path}: {k} is {x.dtype}{x.shape}, expected {ref.dtype}{ref.shape}")
+                new.append(x)
+            self.evaluations = int(z["evaluations"])
+        self.state = jax.device_put(jax.tree.unflatten(treedef, new))
+
+
+def bench(config_json: str, iterations: int) -> dict:
+    """env-steps/s of (a) physics with random actions and (b) the full PPO iteration."""
+    cfg = json.loads(config_json)
+    env = _make_task(cfg)
+    n = int(cfg["task"]["num_envs"])
+    steps = int(cfg["ppo"]["rollout_steps"])
+    v_step = jax.vmap(env.step)
+
+    def physics(env_state, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (n, env.spec.action_size), minval=-1.0, maxval=1.0)
+            return v_step(s, a), None
+
+        s, _ = jax.lax.scan(body, env_state, jax.random.split(key, steps))
+        return s
+
+    physics = jax.jit(physics, donate_argnums=0)
+    env_state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
+    t0 = time.perf_counter()
+    env_state = jax.block_until_ready(physics(env_state, jax.random.PRNGKey(1)))
+    physics_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for i in range(iterations):
+        env_state = physics(env_state, jax.random.PRNGKey(2 + i))
+    jax.block_until_ready(env_state)
+    physics_s = time.perf_counter() - t0
+    del env_state
+
+    trainer = PpoTrainer(config_json)
+    t0 = time.perf_counter()
+    trainer.train_iteration()
+    ppo_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(iterations):
+        trainer.state, metrics = trainer._train_iteration(trainer.state)
+    jax.block_until_ready(metrics)
+    ppo_s = time.perf_counter() - t0
+    return dict(
+        task=env.spec.name,
+        num_envs=n,
+        iterations=iterations,
+        steps_per_iteration=n * steps,
+        device=device_description(),
+        physics_env_steps_per_s=iterations * n * steps / physics_s,
+        ppo_env_steps_per_s=iterations * n * steps / ppo_s,
+        physics_compile_s=physics_compile,
+        ppo_compile_s=ppo_compile,
+        jax_version=jax.__version__,
+    )

@@ -1,0 +1,31 @@
+"""Task registry: name -> env constructor."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from jax_kernels.envs.base import EnvState, TaskSpec
+
+_REGISTRY: dict[str, tuple[str, Callable]] = {}
+
+
+def _pick_cube(**kwargs):
+    from jax_kernels.envs.pick_cube import PickCubeEnv
+
+    return PickCubeEnv(**kwargs)
+
+
+_REGISTRY["two_robot_pick_cube"] = ("Left arm pushes a cube across, right arm carries it to a goal.", _pick_cube)
+
+
+def task_names() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def make_env(name: str, **kwargs):
+    if name not in _REGISTRY:
+        raise KeyError(f"unknown task {name!r}; known tasks: {', '.join(task_names())}")
+    return _REGISTRY[name][1](**kwargs)
+
+
+__all__ = ["EnvState", "TaskSpec", "make_env", "task_names"]

@@ -1,0 +1,265 @@
+"""Two Robot Pick Cube (FACTS section 1): hand a cube from the left arm to the right.
+
+The cube spawns on the left side, out of the right arm's reach; the goal lies on
+the right side, out of the left arm's reach. The left arm pushes the cube across
+the midline, the right arm grasps it and brings it to the goal.
+
+Observation (61 floats, index ranges):
+  [0:9]   left arm qpos (7 joints, 2 fingers)    [9:18]  left arm qvel
+  [18:21] left TCP position                       [21:30] right arm qpos
+  [30:39] right arm qvel                          [39:42] right TCP position
+  [42:45] cube position                           [45:49] cube quaternion (w, x, y, z)
+  [49:52] goal position                           [52:55] cube - left TCP
+  [55:58] cube - right TCP                        [58:61] goal - cube
+Action (16): per arm (left, then right) 7 joint deltas and 1 gripper target, all in [-1, 1].
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from jax_kernels.envs.base import EnvState, TaskSpec, is_finite_data, select_tree
+from jax_kernels.envs.two_panda import (
+    ACTION_SIZE,
+    HOME_QPOS,
+    TwoPandaModel,
+    action_to_ctrl,
+    contact_touching,
+    physics_step,
+    quat_from_yaw,
+)
+from mjx_scenes.two_panda import CONTROL_DT, PHYSICS_DT, build_scene_xml, pick_cube_spec
+
+CUBE_HALF = 0.02
+GOAL_THRESHOLD = 0.025
+STATIC_QVEL = 0.2
+MAX_REWARD = 21.0
+OBS_SIZE = 61
+CUBE_X = (-0.05, 0.05)
+CUBE_Y = (-0.2, -0.1)
+GOAL_X = (-0.05, 0.05)
+GOAL_Y = (0.1, 0.2)
+GOAL_Z = (0.02, 0.32)
+START_NOISE = 0.02
+
+
+@struct.dataclass
+class PickCubeTask:
+    goal: jax.Array
+    left_arm_init: jax.Array
+
+
+def reach(d):
+    return 1.0 - jnp.tanh(5.0 * d)
+
+
+def pick_cube_reward(
+    cube_pos,
+    goal,
+    left_tcp,
+    right_tcp,
+    right_pad_z,
+    right_gap,
+    right_grasping,
+    left_arm_q,
+    left_arm_init,
+    left_arm_qvel,
+    right_arm_qvel,
+):
+    """Staged dense reward (FACTS section 1); returns (reward / 21, stage in 1..6, success).
+
+    Stage bands: 1 in [0, 1], 2 in [2, 7], 3 in [8, 11], 4 in [12, 18], 5 in [19, 20], 6 = 21.
+    """
+    stage1 = 0.5 * (
+        reach(jnp.linalg.norm(cube_pos - left_tcp)) + 1.0 - jnp.tanh(5.0 * jnp.maximum(0.05 - cube_pos[1], 0.0))
+    )
+    pushed = cube_pos[1] >= 0.0
+    finger_align = 0.5 * (1.0 - jnp.tanh(10.0 * jnp.abs(right_pad_z[0] - right_pad_z[1]))) + 0.5 * (
+        1.0 - jnp.tanh(10.0 * jnp.abs(right_gap - 0.07))
+    )
+    left_retreat = 1.0 - jnp.tanh(5.0 * jnp.abs(left_tcp[1] + 0.2))
+    grasp = right_grasping.astype(jnp.float32)
+    stage2 = 2.0 + reach(jnp.linalg.norm(cube_pos - right_tcp)) + finger_align + left_retreat + 2.0 * grasp
+    goal_dist = jnp.linalg.norm(goal - cube_pos)
+    left_home = 1.0 - jnp.tanh(jnp.linalg.norm(left_arm_q - left_arm_init))
+    carry = 2.0 * reach(goal_dist) + left_home
+    stage3 = 8.0 + carry
+    stage4 = 12.0 + 2.0 * carry
+    static = 0.5 * (reach(jnp.linalg.norm(left_arm_qvel)) + reach(jnp.linalg.norm(right_arm_qvel)))
+    stage5 = 19.0 + static
+    placed = goal_dist <= GOAL_THRESHOLD
+    success = placed & jnp.all(jnp.abs(right_arm_qvel) <= STATIC_QVEL)
+    near = right_grasping & (goal_dist <= 0.25)
+    reward = jnp.select(
+        [success, placed, near, right_grasping & pushed, pushed],
+        [MAX_REWARD, stage5, stage4, stage3, stage2],
+        stage1,
+    )
+    stage = jnp.select([success, placed, near, right_grasping & pushed, pushed], [6, 5, 4, 3, 2], 1)
+    return reward / MAX_REWARD, stage, success
+
+
+class PickCubeEnv:
+    """Two Robot Pick Cube on MJX; `reset` and `step` are per-env and pure."""
+
+    name = "two_robot_pick_cube"
+
+    def __init__(self, episode_length: int = 100):
+        self.episode_length = episode_length
+        self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF)))
+        self.left, self.right = self.model.arms
+        self.cube_body = self.model.body_id("cube")
+        self.cube_geom = self.model.geom_id("cube_geom")
+        self.cube_qpos = self.model.free_joint_qpos("cube")
+        self.cube_qvel = self.model.free_joint_qvel("cube")
+        self._data_template = mjx.make_data(self.model.mjx_model)
+        self.spec = TaskSpec(
+            name=self.name,
+            description="Left arm pushes a cube across the table, right arm carries it to a goal (handover).",
+            episode_length=episode_length,
+            observation_size=OBS_SIZE,
+            action_size=ACTION_SIZE,
+            control_dt=CONTROL_DT,
+            physics_dt=PHYSICS_DT,
+        )
+
+    # -- reset -----------------------------------------------------------------
+    def _initial_data(self, key: jax.Array):
+        k_arm, k_xy, k_yaw, k_goal = jax.random.split(key, 4)
+        qpos = jnp.asarray(self.model.mj_model.qpos0, dtype=jnp.float32)
+        home = jnp.asarray(HOME_QPOS)
+        noise = START_NOISE * jax.random.normal(k_arm, (2, 7))
+        for k, arm in enumerate(self.model.arms):
+            qpos = qpos.at[arm.qpos].set(home.at[:7].add(noise[k]))
+        lo = jnp.array([CUBE_X[0], CUBE_Y[0]])
+        hi = jnp.array([CUBE_X[1], CUBE_Y[1]])
+        xy = jax.random.uniform(k_xy, (2,), minval=lo, maxval=hi)
+        yaw = jax.random.uniform(k_yaw, (), minval=0.0, maxval=2 * jnp.pi)
+        c = self.cube_qpos
+        qpos = qpos.at[c : c + 3].set(jnp.array([xy[0], xy[1], CUBE_HALF]))
+        qpos = qpos.at[c + 3 : c + 7].set(quat_from_yaw(yaw))
+        goal = jax.random.uniform(
+            k_goal,
+            (3,),
+            minval=jnp.array([GOAL_X[0], GOAL_Y[0], GOAL_Z[0]]),
+            maxval=jnp.array([GOAL_X[1], GOAL_Y[1], GOAL_Z[1]]),
+        )
+        ctrl = jnp.zeros(self.model.mj_model.nu).at[self.left.ctrl].set(qpos[self.left.qpos])
+        ctrl = ctrl.at[self.right.ctrl].set(qpos[self.right.qpos])
+        data = self._data_template.replace(qpos=qpos, ctrl=ctrl)
+        # Kinematics only: the next physics step recomputes everything else.
+        data = mjx.kinematics(self.model.mjx_model, data)
+        task = PickCubeTask(goal=goal, left_arm_init=qpos[self.left.qpos[:7]])
+        return data, task
+
+    def reset(self, key: jax.Array) -> EnvState:
+        key, sub = jax.random.split(key)
+        data, task = self._initial_data(sub)
+        obs = self.observe(data, task)
+        zero = jnp.zeros(())
+        return EnvState(
+            data=data,
+            obs=obs,
+            reward=zero,
+            done=jnp.zeros((), dtype=bool),
+            terminated=jnp.zeros((), dtype=bool),
+            final_obs=obs,
+            step_count=jnp.zeros((), dtype=jnp.int32),
+            success=jnp.zeros((), dtype=bool),
+            success_once=jnp.zeros((), dtype=bool),
+            episode_return=zero,
+            task=task,
+            key=key,
+        )
+
+    # -- observation and reward -------------------------------------------------
+    def observe(self, data: mjx.Data, task: PickCubeTask) -> jax.Array:
+        cube = data.qpos[self.cube_qpos : self.cube_qpos + 3]
+        quat = data.qpos[self.cube_qpos + 3 : self.cube_qpos + 7]
+        ltcp = data.site_xpos[self.left.tcp_site]
+        rtcp = data.site_xpos[self.right.tcp_site]
+        parts = [
+            data.qpos[self.left.qpos],
+            data.qvel[self.left.qvel],
+            ltcp,
+            data.qpos[self.right.qpos],
+            data.qvel[self.right.qvel],
+            rtcp,
+            cube,
+            quat,
+            task.goal,
+            cube - ltcp,
+            cube - rtcp,
+            task.goal - cube,
+        ]
+        return jnp.concatenate(parts).astype(jnp.float32)
+
+    def right_grasping(self, data: mjx.Data) -> jax.Array:
+        pads = self.right.pad_geoms
+        return contact_touching(data, int(pads[0]), self.cube_geom) & contact_touching(
+            data, int(pads[1]), self.cube_geom
+        )
+
+    def reward(self, data: mjx.Data, task: PickCubeTask):
+        pads = self.right.pad_geoms
+        pad_pos = data.geom_xpos[pads]
+        return pick_cube_reward(
+            cube_pos=data.qpos[self.cube_qpos : self.cube_qpos + 3],
+            goal=task.goal,
+            left_tcp=data.site_xpos[self.left.tcp_site],
+            right_tcp=data.site_xpos[self.right.tcp_site],
+            right_pad_z=pad_pos[:, 2],
+            right_gap=jnp.linalg.norm(pad_pos[0] - pad_pos[1]),
+            right_grasping=self.right_grasping(data),
+            left_arm_q=data.qpos[self.left.qpos[:7]],
+            left_arm_init=task.left_arm_init,
+            left_arm_qvel=data.qvel[self.left.qvel[:7]],
+            right_arm_qvel=data.qvel[self.right.qvel[:7]],
+        )
+
+    # -- step --------------------------------------------------------------------
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        ctrl = action_to_ctrl(self.model, state.data.qpos, action)
+        data = physics_step(self.model, state.data, ctrl)
+        finite = is_finite_data(data)
+        # A diverged env keeps its last finite state for this step's outputs, then resets.
+        data = select_tree(finite, data, state.data)
+        obs = self.observe(data, state.task)
+        reward, _, success = self.reward(data, state.task)
+        reward = jnp.where(finite, reward, 0.0)
+        # Counters restart on the step after a done (whose state still shows the old episode).
+        new_episode = state.done
+        step_count = jnp.where(new_episode, 0, state.step_count) + 1
+        success_once = jnp.where(new_episode, False, state.success_once) | success
+        episode_return = jnp.where(new_episode, 0.0, state.episode_return) + reward
+        done = (step_count >= self.episode_length) | ~finite
+        stepped = state.replace(
+            data=data,
+            obs=obs,
+            reward=reward,
+            done=done,
+            terminated=~finite,
+            final_obs=obs,
+            step_count=step_count,
+            success=success,
+            success_once=success_once,
+            episode_return=episode_return,
+        )
+        fresh = self.reset(state.key)
+        # Episode statistics of the finished episode stay readable on the done step.
+        reset_state = fresh.replace(
+            reward=reward,
+            done=done,
+            terminated=~finite,
+            final_obs=obs,
+            success=success,
+            success_once=stepped.success_once,
+            episode_return=stepped.episode_return,
+            step_count=step_count,
+        )
+        out = select_tree(done, reset_state, stepped)
+        return out.replace(key=jnp.where(done, fresh.key, state.key))

@@ -1,0 +1,100 @@
+"""Shared machinery of the two-Panda MJX tasks: control, physics stepping, arm state.
+
+Control is `pd_joint_delta_pos` (FACTS section 1): per arm, 7 actions in [-1, 1]
+scaled to +-0.1 rad deltas from the current joint positions, and one gripper
+action mapped to an absolute finger target in [-0.01, 0.04] m shared by both
+fingers. Physics runs `CONTROL_SUBSTEPS` MJX steps per control step.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from mjx_scenes.panda import ARM_HOME, ARM_JOINT_RANGES
+from mjx_scenes.two_panda import ARMS, CONTROL_SUBSTEPS
+
+ARM_DOF = 9  # 7 arm joints + 2 fingers
+ACTION_PER_ARM = 8
+ACTION_SIZE = 2 * ACTION_PER_ARM
+JOINT_DELTA = 0.1
+GRIPPER_LOW, GRIPPER_HIGH = -0.01, 0.04
+HOME_QPOS = np.array(ARM_HOME + (0.04, 0.04), dtype=np.float32)
+
+
+class ArmIndex:
+    """Static (numpy) indices of one arm in qpos / qvel / ctrl / sites / geoms."""
+
+    def __init__(self, m: mujoco.MjModel, names):
+        jid = [m.joint(n).id for n in names.arm_joints + names.finger_joints]
+        self.qpos = np.array([m.jnt_qposadr[j] for j in jid])
+        self.qvel = np.array([m.jnt_dofadr[j] for j in jid])
+        self.ctrl = np.array([m.actuator(n).id for n in names.actuators])
+        self.tcp_site = m.site(names.tcp_site).id
+        self.pad_geoms = np.array([m.geom(g).id for g in names.pad_geoms])
+        self.hand_geom = m.geom(names.hand_geom).id
+
+
+class TwoPandaModel:
+    """An MjModel plus its MJX copy and the static indices the tasks need."""
+
+    def __init__(self, xml: str):
+        self.mj_model = mujoco.MjModel.from_xml_string(xml)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self.arms = tuple(ArmIndex(self.mj_model, names) for names in ARMS)
+        lo = np.array([r[0] for r in ARM_JOINT_RANGES] + [0.0, 0.0], dtype=np.float32)
+        hi = np.array([r[1] for r in ARM_JOINT_RANGES] + [0.04, 0.04], dtype=np.float32)
+        self.joint_low, self.joint_high = jnp.asarray(lo), jnp.asarray(hi)
+
+    def body_id(self, name: str) -> int:
+        return self.mj_model.body(name).id
+
+    def geom_id(self, name: str) -> int:
+        return self.mj_model.geom(name).id
+
+    def free_joint_qpos(self, body: str) -> int:
+        return int(self.mj_model.jnt_qposadr[self.mj_model.body(body).jntadr[0]])
+
+    def free_joint_qvel(self, body: str) -> int:
+        return int(self.mj_model.jnt_dofadr[self.mj_model.body(body).jntadr[0]])
+
+
+def action_to_ctrl(model: TwoPandaModel, qpos: jax.Array, action: jax.Array) -> jax.Array:
+    """Map a (16,) action in [-1, 1] to the (nu,) position targets."""
+    action = jnp.clip(action, -1.0, 1.0)
+    ctrl = jnp.zeros(model.mj_model.nu, dtype=qpos.dtype)
+    for k, arm in enumerate(model.arms):
+        a = action[k * ACTION_PER_ARM : (k + 1) * ACTION_PER_ARM]
+        q = qpos[arm.qpos[:7]]
+        target = jnp.clip(q + JOINT_DELTA * a[:7], model.joint_low[:7], model.joint_high[:7])
+        grip = GRIPPER_LOW + (a[7] + 1.0) * 0.5 * (GRIPPER_HIGH - GRIPPER_LOW)
+        ctrl = ctrl.at[arm.ctrl[:7]].set(target)
+        ctrl = ctrl.at[arm.ctrl[7:]].set(grip)
+    return ctrl
+
+
+def physics_step(model: TwoPandaModel, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
+    """Advance one control step (CONTROL_SUBSTEPS physics steps) with fixed ctrl."""
+    data = data.replace(ctrl=ctrl)
+
+    def substep(d, _):
+        return mjx.step(model.mjx_model, d), None
+
+    data, _ = jax.lax.scan(substep, data, None, length=CONTROL_SUBSTEPS)
+    return data
+
+
+def contact_touching(data: mjx.Data, geom_a: int, geom_b, max_dist: float = 0.005) -> jax.Array:
+    """True where geom_a touches any geom in geom_b (penetration or gap below max_dist)."""
+    contact = data._impl.contact
+    geom_b = jnp.atleast_1d(jnp.asarray(geom_b))
+    g1, g2 = contact.geom[:, 0:1], contact.geom[:, 1:2]
+    hit = ((g1 == geom_a) & (g2 == geom_b)) | ((g2 == geom_a) & (g1 == geom_b))
+    return jnp.any(jnp.any(hit, axis=1) & (contact.dist < max_dist))
+
+
+def quat_from_yaw(yaw: jax.Array) -> jax.Array:
+    return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])

@@ -1,0 +1,47 @@
+"""Process-wide JAX set-up, done once before any kernel is built.
+
+Kept free of a top-level `import jax` so the platform can still be chosen.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+
+_configured = False
+
+
+def configure(platform: str = "auto", compilation_cache_dir: str | None = None) -> None:
+    """Pick the JAX platform ("cpu", "gpu" or "auto") and enable the persistent compile cache.
+
+    The cache makes a second process (a resumed run, `eval`, the test suite) skip
+    the tens of seconds XLA needs to compile an MJX step.
+    """
+    global _configured
+    if _configured:
+        return
+    # mujoco.mjx probes for the optional Warp backend and prints when it is absent.
+    with contextlib.redirect_stdout(io.StringIO()):
+        import mujoco.mjx  # noqa: F401
+    import jax
+
+    if platform != "auto":
+        jax.config.update("jax_platforms", "cuda" if platform == "gpu" else platform)
+    cache = compilation_cache_dir or os.environ.get("BIGRASP_JAX_CACHE")
+    if cache is None:
+        cache = os.path.join(os.path.expanduser("~"), ".cache", "bigrasp", "jax")
+    if cache:
+        os.makedirs(cache, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    _configured = True
+
+
+def device_description() -> str:
+    import jax
+
+    dev = jax.devices()[0]
+    kind = getattr(dev, "device_kind", dev.platform)
+    return f"{dev.platform}:{kind} x{jax.device_count()}"

@@ -1,0 +1,126 @@
+"""Scene builder: two Pandas facing each other across a table (FACTS section 1).
+
+The table top is the plane z = 0. The left arm (agent 0, prefix `l_`) stands at
+(0, -0.75, 0) facing +y, the right arm (agent 1, prefix `r_`) at (0, +0.75, 0)
+facing -y. Physics runs at 100 Hz with 5 substeps per 20 Hz control step.
+
+Every collision is an explicit `<pair>`: MJX pays for each *possible* contact
+pair on every step, so the scene lists exactly the pairs a task needs
+(object-table, object-pads, object-hands, pads-table, hands-table) and nothing
+else. Arm links do not collide.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from mjx_scenes.panda import ArmNames, arm_actuator_xml, arm_body_xml
+
+PHYSICS_DT = 0.01
+CONTROL_SUBSTEPS = 5
+CONTROL_DT = PHYSICS_DT * CONTROL_SUBSTEPS
+LEFT = ArmNames("l_")
+RIGHT = ArmNames("r_")
+ARMS = (LEFT, RIGHT)
+LEFT_BASE = (0.0, -0.75, 0.0)
+RIGHT_BASE = (0.0, 0.75, 0.0)
+TABLE_CENTRE_X = -0.12
+
+
+@dataclass
+class SceneObject:
+    """A free body the grippers manipulate; `geom_xml` holds its (named) geoms."""
+
+    name: str
+    geom_xml: str
+    geom_names: list[str]
+    pos: tuple[float, float, float]
+    # condim 3: sliding friction for everything that holds or rests the object.
+    condim: int = 3
+
+
+@dataclass
+class SceneSpec:
+    objects: list[SceneObject] = field(default_factory=list)
+    sites_xml: str = ""
+
+
+def _pair(g1: str, g2: str, condim: int) -> str:
+    return f'<pair geom1="{g1}" geom2="{g2}" condim="{condim}"/>'
+
+
+def build_scene_xml(spec: SceneSpec) -> str:
+    """Full MJCF for two Pandas, the table, the spec's objects and sites."""
+    bodies = [
+        arm_body_xml(LEFT.prefix, LEFT_BASE, math.pi / 2),
+        arm_body_xml(RIGHT.prefix, RIGHT_BASE, -math.pi / 2),
+    ]
+    for obj in spec.objects:
+        bodies.append(
+            f'<body name="{obj.name}" pos="{" ".join(map(str, obj.pos))}">'
+            f'<freejoint name="{obj.name}_joint"/>{obj.geom_xml}</body>'
+        )
+    pairs = []
+    for arm in ARMS:
+        # Frictionless (condim 1) keeps the fingertip/palm-table contacts cheap.
+        for pad in arm.pad_geoms:
+            pairs.append(_pair(pad, "table", 1))
+        pairs.append(_pair(arm.hand_geom, "table", 1))
+    for obj in spec.objects:
+        for g in obj.geom_names:
+            pairs.append(_pair(g, "table", obj.condim))
+            for arm in ARMS:
+                for pad in arm.pad_geoms:
+                    pairs.append(_pair(pad, g, obj.condim))
+                pairs.append(_pair(arm.hand_geom, g, obj.condim))
+    return f"""<mujoco model="two_panda">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{PHYSICS_DT}" integrator="implicitfast" solver="Newton" iterations="4"
+          ls_iterations="8" cone="pyramidal">
+    <flag eulerdamp="disable"/>
+  </option>
+  <size memory="1M"/>
+  <visual><global offwidth="512" offheight="512"/></visual>
+  <default>
+    <joint axis="0 0 1"/>
+    <geom solref="0.01 1" solimp="0.95 0.99 0.001"/>
+  </default>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" width="256" height="256" rgb1="0.35 0.3 0.25"
+             rgb2="0.4 0.35 0.3"/>
+    <material name="table" texture="grid" texrepeat="4 4"/>
+  </asset>
+  <worldbody>
+    <light pos="0 0 2.5" dir="0 0 -1" directional="true"/>
+    <camera name="third_person" pos="1.1 0 0.9" xyaxes="0 1 0 -0.6 0 0.8"/>
+    <geom name="table" type="plane" size="0 0 0.05" material="table" contype="0" conaffinity="0"/>
+    <geom name="table_top" type="box" size="0.6 0.9 0.01" pos="{TABLE_CENTRE_X} 0 -0.01"
+          contype="0" conaffinity="0" rgba="0.55 0.45 0.35 1"/>
+    {spec.sites_xml}
+    {chr(10).join(bodies)}
+  </worldbody>
+  <contact>
+    {chr(10).join("    " + p for p in pairs)}
+  </contact>
+  <actuator>
+    {arm_actuator_xml(LEFT.prefix)}
+    {arm_actuator_xml(RIGHT.prefix)}
+  </actuator>
+</mujoco>
+"""
+
+
+def pick_cube_spec(half_size: float = 0.02) -> SceneSpec:
+    """Two Robot Pick Cube: a red cube and a green goal marker (site, no collision)."""
+    cube = SceneObject(
+        name="cube",
+        geom_xml=(
+            f'<geom name="cube_geom" type="box" size="{half_size} {half_size} {half_size}" '
+            f'density="1000" contype="0" conaffinity="0" rgba="0.85 0.1 0.1 1"/>'
+        ),
+        geom_names=["cube_geom"],
+        pos=(0.0, -0.15, half_size),
+    )
+    goal = '<site name="goal" pos="0 0.15 0.1" size="0.025" rgba="0.1 0.9 0.1 0.4"/>'
+    return SceneSpec(objects=[cube], sites_xml=goal)

@@ -1,0 +1,396 @@
+//! The `bigrasp-pipeline` command line. Thin: it parses arguments, sets up
+//! logging and hands each subcommand to the library crates. The kernel backend
+//! is injected so the same CLI runs inside Python (pyo3) or in tests.
+
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use anyhow::{Context, Result};
+use bigrasp_config::{ConfigError, PipelineConfig};
+use bigrasp_orchestrator::{check_task, evaluate_checkpoint, run_training, Backend, OrchestratorError, RunOptions};
+use bigrasp_store::{read_table, RunDir, Value};
+use clap::{Args, Parser, Subcommand};
+
+/// Exit codes: 0 success, 1 runtime failure, 2 bad input (config, arguments,
+/// run directory), 130 interrupted after a clean checkpoint.
+pub const EXIT_FAILURE: i32 = 1;
+pub const EXIT_BAD_INPUT: i32 = 2;
+pub const EXIT_INTERRUPTED: i32 = 130;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "bigrasp-pipeline",
+    version,
+    about = "GPU-first RL for two-arm manipulation: Rust orchestrator over JAX/MJX kernels.",
+    propagate_version = true
+)]
+struct Cli {
+    /// Print only warnings and errors (no progress bar).
+    #[arg(long, global = true)]
+    quiet: bool,
+    /// Print a machine-readable JSON summary on stdout at the end.
+    #[arg(long, global = true)]
+    json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run a pipeline config: train, evaluate every `eval.every` iterations, checkpoint.
+    Run(RunArgs),
+    /// Evaluate a run's checkpoint on `eval.num_envs` fresh envs.
+    Eval(EvalArgs),
+    /// Show a run directory: config, progress, last metrics, evaluations, checkpoints.
+    Inspect(InspectArgs),
+    /// List the tasks with episode length, observation and action sizes.
+    Tasks,
+    /// Measure env-steps/s of physics alone and of the full PPO iteration.
+    Bench(BenchArgs),
+}
+
+#[derive(Args, Debug)]
+struct RunArgs {
+    /// Pipeline config (TOML), e.g. pipelines/smoke.toml.
+    config: PathBuf,
+    /// Run directory to create (must not exist or be empty); default runs/<run.name>-<UTC time>.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Override a config key, e.g. --set task.num_envs=4096 --set ppo.learning_rate=1e-4 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+}
+
+#[derive(Args, Debug)]
+struct EvalArgs {
+    /// Run directory made by `run`.
+    run_dir: PathBuf,
+    /// Checkpoint to evaluate: `best` (highest eval success_once) or `latest`.
+    #[arg(long, default_value = "best")]
+    checkpoint: String,
+    /// Override a config key for evaluation only, e.g. --set eval.num_envs=1024.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+}
+
+#[derive(Args, Debug)]
+struct InspectArgs {
+    /// Run directory made by `run`.
+    run_dir: PathBuf,
+}
+
+#[derive(Args, Debug)]
+struct BenchArgs {
+    /// Task to benchmark.
+    #[arg(long, default_value = "two_robot_pick_cube")]
+    task: String,
+    /// Parallel envs.
+    #[arg(long, default_value_t = 4096)]
+    envs: u32,
+    /// Timed iterations (after one compile iteration), each `ppo.rollout_steps` env steps.
+    #[arg(long, default_value_t = 5)]
+    iters: u32,
+    /// Base config to take PPO settings from (default: the documented defaults).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override a config key, as for `run`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+}
+
+/// Log writer that goes to the run's `run.log` once the run directory exists.
+#[derive(Clone, Default)]
+struct RunLog(Arc<Mutex<Option<std::fs::File>>>);
+
+impl Write for RunLog {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        match self.0.lock().ok().as_deref_mut().and_then(Option::as_mut) {
+            Some(f) => f.write(buf),
+            None => Ok(buf.len()),
+        }
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        match self.0.lock().ok().as_deref_mut().and_then(Option::as_mut) {
+            Some(f) => f.flush(),
+            None => Ok(()),
+        }
+    }
+}
+
+fn init_logging(quiet: bool) -> RunLog {
+    use tracing_subscriber::{fmt, layer::SubscriberExt, util::SubscriberInitExt, EnvFilter, Layer};
+    let log = RunLog::default();
+    let stderr_level = if quiet { "warn" } else { "info" };
+    let stderr_filter = EnvFilter::try_from_env("BIGRASP_LOG").unwrap_or_else(|_| EnvFilter::new(stderr_level));
+    let file_log = log.clone();
+    let _ = tracing_subscriber::registry()
+        .with(
+            fmt::layer()
+                .with_writer(std::io::stderr)
+                .with_ansi(std::io::stderr().is_terminal())
+                .with_target(false)
+                .with_filter(stderr_filter),
+        )
+        .with(
+            fmt::layer()
+                .with_ansi(false)
+                .with_target(false)
+                .with_writer(move || file_log.clone())
+                .with_filter(EnvFilter::new("info")),
+        )
+        .try_init();
+    log
+}
+
+/// Entry point: parse `argv` (program name first), run, return the exit code.
+pub fn main_with(argv: Vec<String>, backend: &dyn Backend) -> i32 {
+    let cli = match Cli::try_parse_from(argv) {
+        Ok(cli) => cli,
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() { EXIT_BAD_INPUT } else { 0 };
+        }
+    };
+    let log = init_logging(cli.quiet);
+    match dispatch(&cli, backend, &log) {
+        Ok(code) => code,
+        Err(err) => {
+            let code = exit_code(&err);
+            eprintln!("error: {err:#}");
+            if let Some(OrchestratorError::Kernel(k)) = err.downcast_ref::<OrchestratorError>() {
+                if let Some(tb) = &k.traceback {
+                    eprintln!("\nPython traceback:\n{tb}");
+                }
+            }
+            code
+        }
+    }
+}
+
+fn exit_code(err: &anyhow::Error) -> i32 {
+    if err.downcast_ref::<ConfigError>().is_some() {
+        return EXIT_BAD_INPUT;
+    }
+    match err.downcast_ref::<OrchestratorError>() {
+        Some(OrchestratorError::Invalid(_)) => EXIT_BAD_INPUT,
+        _ if err.downcast_ref::<BadInput>().is_some() => EXIT_BAD_INPUT,
+        _ => EXIT_FAILURE,
+    }
+}
+
+/// An error in what the user gave us (exit code 2).
+#[derive(Debug)]
+struct BadInput(String);
+
+impl std::fmt::Display for BadInput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for BadInput {}
+
+fn dispatch(cli: &Cli, backend: &dyn Backend, log: &RunLog) -> Result<i32> {
+    match &cli.command {
+        Command::Run(args) => cmd_run(cli, args, backend, log),
+        Command::Eval(args) => cmd_eval(cli, args, backend),
+        Command::Inspect(args) => cmd_inspect(cli, args),
+        Command::Tasks => cmd_tasks(cli, backend),
+        Command::Bench(args) => cmd_bench(cli, args, backend),
+    }
+}
+
+fn default_run_dir(name: &str) -> PathBuf {
+    PathBuf::from("runs").join(format!("{name}-{}", utc_stamp()))
+}
+
+/// `YYYYmmdd-HHMMSS` in UTC, from the system clock.
+fn utc_stamp() -> String {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let (days, rem) = (secs / 86_400, secs % 86_400);
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = days as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!("{year:04}{month:02}{day:02}-{:02}{:02}{:02}", rem / 3600, rem % 3600 / 60, rem % 60)
+}
+
+fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Result<i32> {
+    // Everything is validated before the run directory exists.
+    let cfg = bigrasp_config::load(&args.config, &args.overrides)?;
+    backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
+    check_task(backend, &cfg, &args.config)?;
+    let root = args.out.clone().unwrap_or_else(|| default_run_dir(&cfg.run.name));
+    let run = RunDir::create(&root).map_err(|e| BadInput(e.to_string()))?;
+    bigrasp_store::write_atomic(&run.config(), cfg.to_toml().as_bytes())?;
+    let file = std::fs::File::create(run.log()).with_context(|| format!("creating {}", run.log().display()))?;
+    if let Ok(mut slot) = log.0.lock() {
+        *slot = Some(file);
+    }
+    tracing::info!(run_dir = %run.root.display(), config = %args.config.display(), "run started");
+    let quiet = cli.quiet || !std::io::stderr().is_terminal();
+    let summary = run_training(backend, &cfg, &run, RunOptions { quiet })?;
+    tracing::info!(run_dir = %run.root.display(), env_steps_per_s = summary.env_steps_per_s as u64, "run finished");
+    if cli.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        let eval = summary
+            .final_eval
+            .as_ref()
+            .and_then(|e| e.get("success_once"))
+            .and_then(|v| v.as_f64())
+            .map_or("n/a".to_string(), |v| format!("{v:.3}"));
+        println!(
+            "results in {} ({} iterations, {} env steps, {:.0} env-steps/s, final eval success_once {eval})",
+            run.root.display(),
+            summary.iterations,
+            summary.env_steps,
+            summary.env_steps_per_s
+        );
+    }
+    Ok(if summary.interrupted { EXIT_INTERRUPTED } else { 0 })
+}
+
+fn load_run_config(run: &RunDir, overrides: &[String]) -> Result<PipelineConfig> {
+    Ok(bigrasp_config::load(&run.config(), overrides)?)
+}
+
+fn open_run(dir: &Path) -> Result<RunDir> {
+    RunDir::open(dir).map_err(|e| anyhow::Error::new(BadInput(e.to_string())))
+}
+
+fn cmd_eval(cli: &Cli, args: &EvalArgs, backend: &dyn Backend) -> Result<i32> {
+    let run = open_run(&args.run_dir)?;
+    let cfg = load_run_config(&run, &args.overrides)?;
+    backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
+    let row = evaluate_checkpoint(backend, &cfg, &run, &args.checkpoint)?;
+    if cli.json {
+        println!("{row}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&row)?);
+    }
+    Ok(0)
+}
+
+fn fmt_value(v: &Value) -> String {
+    match v {
+        Value::F64(x) => format!("{x:.4}"),
+        Value::I64(x) => x.to_string(),
+        Value::Bool(x) => x.to_string(),
+        Value::Str(s) => s.clone(),
+    }
+}
+
+fn cmd_inspect(cli: &Cli, args: &InspectArgs) -> Result<i32> {
+    let run = open_run(&args.run_dir)?;
+    let cfg = load_run_config(&run, &[])?;
+    let metrics = if run.metrics().exists() { read_table(&run.metrics())? } else { Vec::new() };
+    let evals = if run.eval().exists() { read_table(&run.eval())? } else { Vec::new() };
+    let checkpoints = run.list_checkpoints()?;
+    let to_json = |row: &Vec<(String, Value)>| serde_json::Value::Object(row.iter().map(|(k, v)| (k.clone(), v.to_json())).collect());
+    if cli.json {
+        let out = serde_json::json!({
+            "run_dir": run.root,
+            "task": cfg.task.name,
+            "num_envs": cfg.task.num_envs,
+            "iterations_planned": cfg.num_iterations(),
+            "iterations_done": metrics.len(),
+            "last_metrics": metrics.last().map(to_json),
+            "evaluations": evals.iter().map(to_json).collect::<Vec<_>>(),
+            "checkpoints": checkpoints,
+        });
+        println!("{out}");
+        return Ok(0);
+    }
+    println!("run dir     {}", run.root.display());
+    println!("task        {} ({} envs)", cfg.task.name, cfg.task.num_envs);
+    println!("iterations  {} of {}", metrics.len(), cfg.num_iterations());
+    if let Some(last) = metrics.last() {
+        println!("last iteration:");
+        for (k, v) in last {
+            println!("  {k:<22} {}", fmt_value(v));
+        }
+    }
+    if !evals.is_empty() {
+        println!("evaluations (env_steps: success_once / success_at_end / return):");
+        for row in &evals {
+            let get = |key: &str| row.iter().find(|(k, _)| k == key).map_or("-".into(), |(_, v)| fmt_value(v));
+            println!("  {:>12}: {} / {} / {}", get("env_steps"), get("success_once"), get("success_at_end"), get("episode_return"));
+        }
+    }
+    println!("checkpoints {}", if checkpoints.is_empty() { "none".into() } else { checkpoints.join(", ") });
+    Ok(0)
+}
+
+fn cmd_tasks(cli: &Cli, backend: &dyn Backend) -> Result<i32> {
+    backend.configure("cpu").map_err(OrchestratorError::from)?;
+    let tasks = backend.tasks().map_err(OrchestratorError::from)?;
+    if cli.json {
+        println!("{}", serde_json::to_string(&tasks)?);
+        return Ok(0);
+    }
+    println!("{:<24} {:>8} {:>5} {:>6} {:>8}  description", "task", "episode", "obs", "action", "control");
+    for t in tasks {
+        println!(
+            "{:<24} {:>8} {:>5} {:>6} {:>6.0}Hz  {}",
+            t.name,
+            t.episode_length,
+            t.observation_size,
+            t.action_size,
+            1.0 / t.control_dt,
+            t.description
+        );
+    }
+    Ok(0)
+}
+
+fn cmd_bench(cli: &Cli, args: &BenchArgs, backend: &dyn Backend) -> Result<i32> {
+    let mut overrides = vec![format!("task.name=\"{}\"", args.task), format!("task.num_envs={}", args.envs)];
+    overrides.extend(args.overrides.iter().cloned());
+    let cfg = match &args.config {
+        Some(path) => bigrasp_config::load(path, &overrides)?,
+        None => {
+            let base = bigrasp_config::default_for_task(&args.task).to_toml();
+            bigrasp_config::parse(&base, Path::new("(defaults)"), &overrides)?
+        }
+    };
+    backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
+    check_task(backend, &cfg, args.config.as_deref().unwrap_or(Path::new("(defaults)")))?;
+    if !cli.quiet {
+        eprintln!("benchmarking {} at {} envs for {} iterations (compiling first)...", cfg.task.name, cfg.task.num_envs, args.iters);
+    }
+    let result = backend.bench(&cfg.to_json(), args.iters).map_err(OrchestratorError::from)?;
+    println!("{}", if cli.json { result.to_string() } else { serde_json::to_string_pretty(&result)? });
+    Ok(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_subcommand_has_help() {
+        use clap::CommandFactory;
+        let cmd = Cli::command();
+        cmd.clone().debug_assert();
+        for sub in ["run", "eval", "inspect", "tasks", "bench"] {
+            let help = cmd.clone().try_get_matches_from(["bigrasp-pipeline", sub, "--help"]).unwrap_err().to_string();
+            assert!(help.contains("Usage: bigrasp-pipeline"), "{sub}: {help}");
+        }
+    }
+
+    #[test]
+    fn utc_stamp_has_expected_shape() {
+        let s = utc_stamp();
+        assert_eq!(s.len(), 15, "{s}");
+        assert_eq!(&s[8..9], "-");
+        assert!(s.starts_with("20"));
+    }
+}

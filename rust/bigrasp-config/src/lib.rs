@@ -1,0 +1,432 @@
+//! Pipeline configuration: the TOML schema, its defaults, validation and `--set` overrides.
+//!
+//! Every default lives in this file (the `Default` impls below); `docs/config.md`
+//! lists them for users and a test keeps the two in step. Loading never
+//! creates anything on disk, so a bad config leaves no run directory behind.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+/// Why a config could not be loaded. Every variant names the file and, where
+/// there is one, the dotted key and what would be accepted.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{file}: cannot read config: {source}")]
+    Read {
+        file: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{file}: not valid TOML: {message}")]
+    Syntax { file: PathBuf, message: String },
+    #[error("{file}: key `{key}`: {message}")]
+    Schema { file: PathBuf, key: String, message: String },
+    #[error("{file}: key `{key}` = {value} is out of range; allowed: {allowed}")]
+    Range { file: PathBuf, key: String, value: String, allowed: String },
+    #[error("{file}: {message}")]
+    Inconsistent { file: PathBuf, message: String },
+    #[error("--set `{arg}`: {message}")]
+    Override { arg: String, message: String },
+}
+
+/// The JAX platform the kernels run on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Platform {
+    /// GPU when JAX finds one, else CPU.
+    #[default]
+    Auto,
+    Cpu,
+    Gpu,
+}
+
+impl fmt::Display for Platform {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Platform::Auto => "auto",
+            Platform::Cpu => "cpu",
+            Platform::Gpu => "gpu",
+        })
+    }
+}
+
+/// A whole pipeline: `[run]`, `[task]`, `[ppo]`, `[train]`, `[eval]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    #[serde(default)]
+    pub run: RunConfig,
+    pub task: TaskConfig,
+    #[serde(default)]
+    pub ppo: PpoConfig,
+    #[serde(default)]
+    pub train: TrainConfig,
+    #[serde(default)]
+    pub eval: EvalConfig,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Prefix of the run directory name (`runs/<name>-<UTC time>` unless `--out`).
+    pub name: String,
+    /// Seed of every PRNG key the kernels derive.
+    pub seed: u64,
+    /// JAX platform: "auto", "cpu" or "gpu".
+    pub platform: Platform,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self { name: "run".into(), seed: 0, platform: Platform::Auto }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskConfig {
+    /// Task name from `bigrasp-pipeline tasks`.
+    pub name: String,
+    /// Parallel training envs (one batched MJX model).
+    #[serde(default = "default_num_envs")]
+    pub num_envs: u32,
+    /// Episode length in control steps; the task's own default when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episode_length: Option<u32>,
+}
+
+fn default_num_envs() -> u32 {
+    2048
+}
+
+/// PPO hyperparameters (FACTS section 5 / ManiSkill's PPO baseline).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    pub rollout_steps: u32,
+    pub gamma: f64,
+    pub gae_lambda: f64,
+    pub clip_coef: f64,
+    pub clip_value_loss: bool,
+    pub learning_rate: f64,
+    pub adam_eps: f64,
+    pub update_epochs: u32,
+    pub num_minibatches: u32,
+    pub ent_coef: f64,
+    pub vf_coef: f64,
+    pub max_grad_norm: f64,
+    /// Stop the epoch loop once a minibatch's approximate KL exceeds this.
+    pub target_kl: f64,
+    pub normalize_advantages: bool,
+    /// Hidden layer widths of actor and critic (tanh); output layer added on top.
+    pub hidden_sizes: Vec<u32>,
+    pub init_log_std: f64,
+    pub reward_scale: f64,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            rollout_steps: 50,
+            gamma: 0.8,
+            gae_lambda: 0.9,
+            clip_coef: 0.2,
+            clip_value_loss: true,
+            learning_rate: 3e-4,
+            adam_eps: 1e-5,
+            update_epochs: 4,
+            num_minibatches: 32,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            max_grad_norm: 0.5,
+            target_kl: 0.1,
+            normalize_advantages: true,
+            hidden_sizes: vec![256, 256, 256],
+            init_log_std: -0.5,
+            reward_scale: 1.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Training budget in env steps, rounded up to whole iterations.
+    pub total_env_steps: u64,
+    /// Checkpoint every this many iterations (and always after the last).
+    pub checkpoint_every: u32,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self { total_env_steps: 20_000_000, checkpoint_every: 10 }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Evaluate every this many iterations (0: only after the last).
+    pub every: u32,
+    /// Evaluation envs, one deterministic episode each.
+    pub num_envs: u32,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self { every: 10, num_envs: 512 }
+    }
+}
+
+impl PipelineConfig {
+    /// Env steps one training iteration collects.
+    pub fn steps_per_iteration(&self) -> u64 {
+        u64::from(self.task.num_envs) * u64::from(self.ppo.rollout_steps)
+    }
+
+    /// Iterations needed to cover `train.total_env_steps`.
+    pub fn num_iterations(&self) -> u64 {
+        self.train.total_env_steps.div_ceil(self.steps_per_iteration()).max(1)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("a validated config always serialises")
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("a validated config always serialises")
+    }
+
+    /// Range and consistency checks that serde's types cannot express.
+    pub fn validate(&self, file: &Path) -> Result<(), ConfigError> {
+        let range = |key: &str, value: String, allowed: &str| ConfigError::Range {
+            file: file.to_path_buf(),
+            key: key.into(),
+            value,
+            allowed: allowed.into(),
+        };
+        macro_rules! check {
+            ($key:literal, $v:expr, $ok:expr, $allowed:literal) => {
+                let v = $v;
+                #[allow(clippy::redundant_closure_call)]
+                if !($ok)(v) {
+                    return Err(range($key, format!("{v}"), $allowed));
+                }
+            };
+        }
+        check!("run.name", &self.run.name, |n: &String| valid_name(n), "1-64 characters of letters, digits, '-', '_', '.'");
+        check!("task.name", &self.task.name, |n: &String| !n.is_empty(), "a task from `bigrasp-pipeline tasks`");
+        check!("task.num_envs", self.task.num_envs, |v| (1..=262_144).contains(&v), "1 to 262144");
+        if let Some(len) = self.task.episode_length {
+            check!("task.episode_length", len, |v| (1..=10_000).contains(&v), "1 to 10000");
+        }
+        let p = &self.ppo;
+        check!("ppo.rollout_steps", p.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
+        check!("ppo.gamma", p.gamma, |v| (0.0..=1.0).contains(&v), "0 to 1");
+        check!("ppo.gae_lambda", p.gae_lambda, |v| (0.0..=1.0).contains(&v), "0 to 1");
+        check!("ppo.clip_coef", p.clip_coef, |v: f64| v > 0.0 && v < 1.0, "greater than 0, less than 1");
+        check!("ppo.learning_rate", p.learning_rate, |v: f64| v > 0.0 && v <= 1.0, "greater than 0, at most 1");
+        check!("ppo.adam_eps", p.adam_eps, |v: f64| v > 0.0 && v < 1.0, "greater than 0, less than 1");
+        check!("ppo.update_epochs", p.update_epochs, |v| (1..=100).contains(&v), "1 to 100");
+        check!("ppo.num_minibatches", p.num_minibatches, |v| (1..=4096).contains(&v), "1 to 4096");
+        check!("ppo.ent_coef", p.ent_coef, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
+        check!("ppo.vf_coef", p.vf_coef, |v: f64| v > 0.0 && v <= 10.0, "greater than 0, at most 10");
+        check!("ppo.max_grad_norm", p.max_grad_norm, |v: f64| v > 0.0, "greater than 0");
+        check!("ppo.target_kl", p.target_kl, |v: f64| v > 0.0, "greater than 0 (use a large value to disable)");
+        check!("ppo.hidden_sizes", p.hidden_sizes.len(), |n| (1..=8).contains(&n), "1 to 8 layers");
+        if let Some(w) = p.hidden_sizes.iter().find(|w| !(1..=4096).contains(*w)) {
+            return Err(range("ppo.hidden_sizes", w.to_string(), "layer widths of 1 to 4096"));
+        }
+        check!("ppo.init_log_std", p.init_log_std, |v: f64| (-5.0..=2.0).contains(&v), "-5 to 2");
+        check!("ppo.reward_scale", p.reward_scale, |v: f64| v > 0.0 && v.is_finite(), "greater than 0");
+        check!("train.total_env_steps", self.train.total_env_steps, |v| v >= 1, "at least 1");
+        check!("train.checkpoint_every", self.train.checkpoint_every, |v| v >= 1, "at least 1");
+        check!("eval.num_envs", self.eval.num_envs, |v| (1..=65_536).contains(&v), "1 to 65536");
+        let batch = self.steps_per_iteration();
+        if batch % u64::from(p.num_minibatches) != 0 {
+            return Err(ConfigError::Inconsistent {
+                file: file.to_path_buf(),
+                message: format!(
+                    "`task.num_envs` * `ppo.rollout_steps` = {batch} must be divisible by `ppo.num_minibatches` = {}; \
+                     change one of the three",
+                    p.num_minibatches
+                ),
+            });
+        }
+        Ok(())
+    }
+}
+
+fn valid_name(name: &str) -> bool {
+    (1..=64).contains(&name.len())
+        && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+        && !name.starts_with('.')
+}
+
+/// Load a config file, apply `--set key=value` overrides, deserialize and validate.
+pub fn load(path: &Path, overrides: &[String]) -> Result<PipelineConfig, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { file: path.to_path_buf(), source })?;
+    parse(&text, path, overrides)
+}
+
+/// Parse config text (named `file` in errors), apply overrides, validate.
+pub fn parse(text: &str, file: &Path, overrides: &[String]) -> Result<PipelineConfig, ConfigError> {
+    let mut table: toml::Table =
+        text.parse().map_err(|e: toml::de::Error| ConfigError::Syntax { file: file.to_path_buf(), message: e.to_string() })?;
+    for arg in overrides {
+        apply_override(&mut table, arg)?;
+    }
+    let config: PipelineConfig = serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(|e| {
+        let key = e.path().to_string();
+        ConfigError::Schema {
+            file: file.to_path_buf(),
+            key: if key == "." { "(top level)".into() } else { key },
+            message: e.into_inner().to_string(),
+        }
+    })?;
+    config.validate(file)?;
+    Ok(config)
+}
+
+/// Apply one `dotted.key=value` override; the value is TOML (`3e-4`, `true`,
+/// `[64, 64]`, `"text"`), and bare words are taken as strings.
+pub fn apply_override(table: &mut toml::Table, arg: &str) -> Result<(), ConfigError> {
+    let err = |message: String| ConfigError::Override { arg: arg.to_string(), message };
+    let (key, raw) = arg.split_once('=').ok_or_else(|| err("expected KEY=VALUE, e.g. ppo.learning_rate=1e-4".into()))?;
+    let key = key.trim();
+    let parts: Vec<&str> = key.split('.').collect();
+    if key.is_empty() || parts.iter().any(|p| p.is_empty() || !p.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')) {
+        return Err(err("the key must be dotted names of letters, digits and '_', e.g. task.num_envs".into()));
+    }
+    let raw = raw.trim();
+    let value = match format!("v = {raw}").parse::<toml::Table>() {
+        Ok(mut t) => t.remove("v").ok_or_else(|| err("empty value".into()))?,
+        Err(_) if !raw.is_empty() && !raw.contains(['"', '\'', '[', ']', '{', '}', '\n']) => toml::Value::String(raw.into()),
+        Err(e) => return Err(err(format!("value is not valid TOML: {}", e.message()))),
+    };
+    let (last, parents) = parts.split_last().expect("split of a non-empty key has a last part");
+    let mut node = table;
+    for (i, part) in parents.iter().enumerate() {
+        let entry = node.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        node = entry
+            .as_table_mut()
+            .ok_or_else(|| err(format!("`{}` is not a table", parts[..=i].join("."))))?;
+    }
+    node.insert(last.to_string(), value);
+    Ok(())
+}
+
+/// The default config for a task, as `run` resolves it (used by `bench`).
+pub fn default_for_task(task: &str) -> PipelineConfig {
+    PipelineConfig {
+        run: RunConfig::default(),
+        task: TaskConfig { name: task.into(), num_envs: default_num_envs(), episode_length: None },
+        ppo: PpoConfig::default(),
+        train: TrainConfig::default(),
+        eval: EvalConfig::default(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse_str(text: &str, overrides: &[&str]) -> Result<PipelineConfig, ConfigError> {
+        let overrides: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
+        parse(text, Path::new("pipelines/test.toml"), &overrides)
+    }
+
+    const MINIMAL: &str = "[task]\nname = \"two_robot_pick_cube\"\n";
+
+    #[test]
+    fn minimal_config_gets_documented_defaults() {
+        let cfg = parse_str(MINIMAL, &[]).unwrap();
+        assert_eq!(cfg.task.num_envs, 2048);
+        assert_eq!(cfg.ppo, PpoConfig::default());
+        assert_eq!(cfg.ppo.gamma, 0.8);
+        assert_eq!(cfg.eval.num_envs, 512);
+        assert_eq!(cfg.num_iterations(), 20_000_000u64.div_ceil(2048 * 50));
+    }
+
+    #[test]
+    fn unknown_key_names_key_and_allowed_fields() {
+        let err = parse_str(&format!("{MINIMAL}[ppo]\nlearning_rat = 1e-3\n"), &[]).unwrap_err().to_string();
+        assert!(err.contains("pipelines/test.toml"), "{err}");
+        assert!(err.contains("learning_rat"), "{err}");
+        assert!(err.contains("learning_rate"), "allowed keys listed: {err}");
+    }
+
+    #[test]
+    fn wrong_type_names_key() {
+        let err = parse_str(&format!("{MINIMAL}[ppo]\nupdate_epochs = \"four\"\n"), &[]).unwrap_err().to_string();
+        assert!(err.contains("key `ppo.update_epochs`"), "{err}");
+        assert!(err.contains("invalid type"), "{err}");
+    }
+
+    #[test]
+    fn out_of_range_names_key_value_and_range() {
+        let err = parse_str(&format!("{MINIMAL}[ppo]\ngamma = 1.5\n"), &[]).unwrap_err().to_string();
+        assert_eq!(err, "pipelines/test.toml: key `ppo.gamma` = 1.5 is out of range; allowed: 0 to 1");
+    }
+
+    #[test]
+    fn missing_task_section_is_reported() {
+        let err = parse_str("[run]\nseed = 1\n", &[]).unwrap_err().to_string();
+        assert!(err.contains("missing field `task`"), "{err}");
+    }
+
+    #[test]
+    fn bad_platform_lists_variants() {
+        let err = parse_str(&format!("{MINIMAL}[run]\nplatform = \"tpu\"\n"), &[]).unwrap_err().to_string();
+        assert!(err.contains("run.platform") && err.contains("`cpu`") && err.contains("`gpu`"), "{err}");
+    }
+
+    #[test]
+    fn overrides_are_typed_and_validated() {
+        let cfg = parse_str(MINIMAL, &["ppo.learning_rate=1e-4", "task.num_envs=64", "run.name=abc", "ppo.hidden_sizes=[32, 32]"])
+            .unwrap();
+        assert_eq!(cfg.ppo.learning_rate, 1e-4);
+        assert_eq!(cfg.task.num_envs, 64);
+        assert_eq!(cfg.run.name, "abc");
+        assert_eq!(cfg.ppo.hidden_sizes, vec![32, 32]);
+        let err = parse_str(MINIMAL, &["ppo.gamma=2"]).unwrap_err().to_string();
+        assert!(err.contains("`ppo.gamma` = 2"), "{err}");
+        let err = parse_str(MINIMAL, &["ppo.nope=2"]).unwrap_err().to_string();
+        assert!(err.contains("nope"), "{err}");
+        let err = parse_str(MINIMAL, &["gamma"]).unwrap_err().to_string();
+        assert!(err.contains("expected KEY=VALUE"), "{err}");
+        let err = parse_str(MINIMAL, &["task.name.x=1"]).unwrap_err().to_string();
+        assert!(err.contains("`task.name` is not a table"), "{err}");
+    }
+
+    #[test]
+    fn minibatch_divisibility_is_checked() {
+        let err = parse_str(MINIMAL, &["task.num_envs=3", "ppo.rollout_steps=5"]).unwrap_err().to_string();
+        assert!(err.contains("ppo.num_minibatches"), "{err}");
+    }
+
+    #[test]
+    fn resolved_config_round_trips() {
+        let cfg = parse_str(MINIMAL, &["task.episode_length=50"]).unwrap();
+        let again = parse_str(&cfg.to_toml(), &[]).unwrap();
+        assert_eq!(cfg, again);
+    }
+
+    #[test]
+    fn docs_list_every_key_with_its_default() {
+        let docs = include_str!("../../../docs/config.md");
+        let value = toml::Value::try_from(default_for_task("two_robot_pick_cube")).unwrap();
+        for (section, table) in value.as_table().unwrap() {
+            for (key, default) in table.as_table().unwrap() {
+                let dotted = format!("`{section}.{key}`");
+                let line = docs.lines().find(|l| l.contains(&dotted)).unwrap_or_else(|| panic!("{dotted} missing from docs/config.md"));
+                if section != "task" || key != "name" {
+                    let shown = default.to_string().replace('"', "");
+                    assert!(line.contains(&shown), "docs/config.md row for {dotted} should show default {shown}: {line}");
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,342 @@
+//! Schedules a pipeline's phases over a kernel backend.
+//!
+//! The backend (JAX kernels behind pyo3 in production) is a trait so this crate
+//! has no Python dependency. Per training iteration the orchestrator makes one
+//! backend call (a fused, jitted rollout + update) and writes one metrics row.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use bigrasp_config::PipelineConfig;
+use bigrasp_store::{publish_checkpoint, write_atomic, RunDir, StoreError, TableWriter, Value};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+/// A failure inside the kernels, with the Python traceback when there is one.
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("{message}")]
+pub struct KernelError {
+    pub message: String,
+    pub traceback: Option<String>,
+}
+
+impl KernelError {
+    pub fn new(message: impl Into<String>) -> Self {
+        Self { message: message.into(), traceback: None }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum OrchestratorError {
+    #[error("kernel failed: {0}")]
+    Kernel(#[from] KernelError),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// One array the kernels return: a scalar, or one value per env.
+#[derive(Debug, Clone, PartialEq)]
+pub enum KernelValue {
+    F64(f64),
+    I64(i64),
+    Bool(bool),
+    PerEnv(Vec<f64>),
+}
+
+/// Named arrays from one kernel call, in the kernels' order.
+pub type KernelOutput = Vec<(String, KernelValue)>;
+
+/// What the task registry reports about one task.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskInfo {
+    pub name: String,
+    pub description: String,
+    pub episode_length: u32,
+    pub observation_size: u32,
+    pub action_size: u32,
+    pub control_dt: f64,
+    pub physics_dt: f64,
+}
+
+/// The kernel side of the pipeline.
+pub trait Backend {
+    /// Choose the JAX platform; must come before any other call.
+    fn configure(&self, platform: &str) -> Result<(), KernelError>;
+    fn tasks(&self) -> Result<Vec<TaskInfo>, KernelError>;
+    fn device(&self) -> Result<String, KernelError>;
+    fn new_trainer(&self, config_json: &str) -> Result<Box<dyn Trainer>, KernelError>;
+    /// env-steps/s of physics alone and of the full training iteration, as JSON.
+    fn bench(&self, config_json: &str, iterations: u32) -> Result<serde_json::Value, KernelError>;
+    /// True once the user asked to stop (Ctrl-C / SIGTERM).
+    fn interrupted(&self) -> bool {
+        false
+    }
+}
+
+/// A live training state held by the kernels (an opaque handle here).
+pub trait Trainer {
+    fn env_steps_per_iteration(&self) -> Result<u64, KernelError>;
+    /// One fused rollout + update; returns scalar metrics.
+    fn train_iteration(&mut self) -> Result<KernelOutput, KernelError>;
+    /// Deterministic evaluation on fresh envs; returns per-env arrays.
+    fn evaluate(&mut self) -> Result<KernelOutput, KernelError>;
+    fn save_checkpoint(&mut self, dir: &Path) -> Result<(), KernelError>;
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<(), KernelError>;
+}
+
+/// Check a config against the task registry before anything touches disk.
+pub fn check_task(backend: &dyn Backend, cfg: &PipelineConfig, file: &Path) -> Result<TaskInfo, OrchestratorError> {
+    let tasks = backend.tasks()?;
+    tasks.iter().find(|t| t.name == cfg.task.name).cloned().ok_or_else(|| {
+        let known: Vec<&str> = tasks.iter().map(|t| t.name.as_str()).collect();
+        OrchestratorError::Invalid(format!(
+            "{}: key `task.name` = \"{}\" is not a known task; allowed: {}",
+            file.display(),
+            cfg.task.name,
+            known.join(", ")
+        ))
+    })
+}
+
+/// Per-env arrays -> one evaluation row (means, and std of the return).
+pub fn summarise_eval(output: &KernelOutput) -> Vec<(String, Value)> {
+    let mut row = Vec::new();
+    for (name, value) in output {
+        match value {
+            KernelValue::PerEnv(xs) => {
+                let n = xs.len().max(1) as f64;
+                let mean = xs.iter().sum::<f64>() / n;
+                row.push((name.clone(), Value::F64(mean)));
+                if name == "episode_return" {
+                    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+                    row.push(("episode_return_std".into(), Value::F64(var.sqrt())));
+                }
+            }
+            other => row.push((name.clone(), scalar(other))),
+        }
+    }
+    row
+}
+
+fn scalar(v: &KernelValue) -> Value {
+    match v {
+        KernelValue::F64(x) => Value::F64(*x),
+        KernelValue::I64(x) => Value::I64(*x),
+        KernelValue::Bool(x) => Value::Bool(*x),
+        KernelValue::PerEnv(xs) => Value::F64(xs.iter().sum::<f64>() / xs.len().max(1) as f64),
+    }
+}
+
+fn get_f64(row: &[(String, Value)], key: &str) -> Option<f64> {
+    row.iter().find(|(k, _)| k == key).and_then(|(_, v)| v.as_f64())
+}
+
+/// How `run` reports progress.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RunOptions {
+    pub quiet: bool,
+}
+
+/// What a finished (or interrupted) run reports, also written as `summary.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunSummary {
+    pub run_dir: PathBuf,
+    pub task: String,
+    pub device: String,
+    pub iterations: u64,
+    pub env_steps: u64,
+    pub wall_time_s: f64,
+    /// Training throughput: env steps of iterations 2.. over their time (compile, eval and checkpoints excluded).
+    pub env_steps_per_s: f64,
+    pub final_eval: Option<serde_json::Value>,
+    pub best_success_once: Option<f64>,
+    pub best_checkpoint: Option<String>,
+    pub interrupted: bool,
+}
+
+fn row_json(row: &[(String, Value)]) -> serde_json::Value {
+    serde_json::Value::Object(row.iter().map(|(k, v)| (k.clone(), v.to_json())).collect())
+}
+
+/// Train a base policy: iterations, periodic evaluation, checkpoints, summary.
+pub fn run_training(
+    backend: &dyn Backend,
+    cfg: &PipelineConfig,
+    run: &RunDir,
+    opts: RunOptions,
+) -> Result<RunSummary, OrchestratorError> {
+    let device = backend.device()?;
+    tracing::info!(task = %cfg.task.name, num_envs = cfg.task.num_envs, device = %device, "building kernels (first iteration compiles)");
+    let build_start = Instant::now();
+    let mut trainer = backend.new_trainer(&cfg.to_json())?;
+    let steps_per_iter = trainer.env_steps_per_iteration()?;
+    let iterations = cfg.num_iterations();
+    tracing::info!(iterations, steps_per_iter, built_in_s = build_start.elapsed().as_secs_f64(), "training");
+
+    let mut metrics = TableWriter::create(run.metrics());
+    let mut evals = TableWriter::create(run.eval());
+    let progress = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(iterations) };
+    progress.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} it  {msg}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    progress.enable_steady_tick(Duration::from_millis(250));
+
+    let start = Instant::now();
+    let mut train_time_s = 0.0;
+    let mut best: Option<(f64, String)> = None;
+    let mut final_eval = None;
+    let mut last_log = Instant::now();
+    let mut done_iterations = 0;
+    let mut interrupted = false;
+    let eval_every = u64::from(cfg.eval.every);
+    let ckpt_every = u64::from(cfg.train.checkpoint_every);
+
+    for it in 1..=iterations {
+        let t0 = Instant::now();
+        let out = trainer.train_iteration()?;
+        let dt = t0.elapsed().as_secs_f64();
+        let env_steps = it * steps_per_iter;
+        let sps = steps_per_iter as f64 / dt;
+        // The first iteration includes compilation; the run's throughput counts from the second.
+        if it > 1 {
+            train_time_s += dt;
+        }
+        let mut row = vec![
+            ("iteration".to_string(), Value::I64(it as i64)),
+            ("env_steps".to_string(), Value::I64(env_steps as i64)),
+            ("wall_time_s".to_string(), Value::F64(start.elapsed().as_secs_f64())),
+            ("iteration_time_s".to_string(), Value::F64(dt)),
+            ("env_steps_per_s".to_string(), Value::F64(sps)),
+        ];
+        row.extend(out.iter().map(|(k, v)| (k.clone(), scalar(v))));
+        metrics.append(&row)?;
+        done_iterations = it;
+
+        let success = get_f64(&row, "success_once").unwrap_or(f64::NAN);
+        progress.set_position(it);
+        progress.set_message(format!("{:.0} steps/s  train success_once {:.3}", sps, success));
+        if last_log.elapsed() > Duration::from_secs(30) || it == 1 {
+            tracing::info!(iteration = it, env_steps, env_steps_per_s = sps as u64, success_once = success, "progress");
+            last_log = Instant::now();
+        }
+
+        let stop = backend.interrupted();
+        let last = it == iterations || stop;
+        if (eval_every > 0 && it % eval_every == 0) || last {
+            let out = trainer.evaluate()?;
+            let mut row = vec![
+                ("iteration".to_string(), Value::I64(it as i64)),
+                ("env_steps".to_string(), Value::I64(env_steps as i64)),
+                ("num_envs".to_string(), Value::I64(i64::from(cfg.eval.num_envs))),
+            ];
+            row.extend(summarise_eval(&out));
+            evals.append(&row)?;
+            let s = get_f64(&row, "success_once").unwrap_or(0.0);
+            tracing::info!(iteration = it, eval_success_once = s, eval_success_at_end = get_f64(&row, "success_at_end"), "evaluation");
+            progress.println(format!("eval @ {env_steps} steps: success_once {s:.3}"));
+            if best.as_ref().is_none_or(|(b, _)| s > *b) {
+                save_checkpoint(trainer.as_mut(), run, "best", it, env_steps)?;
+                best = Some((s, "best".into()));
+            }
+            final_eval = Some(row_json(&row));
+        }
+        if it % ckpt_every == 0 || last {
+            save_checkpoint(trainer.as_mut(), run, "latest", it, env_steps)?;
+        }
+        if stop {
+            interrupted = true;
+            progress.println("interrupted: checkpoint written, stopping");
+            break;
+        }
+    }
+    progress.finish_and_clear();
+    metrics.finish()?;
+    evals.finish()?;
+    let wall = start.elapsed().as_secs_f64();
+    let env_steps = done_iterations * steps_per_iter;
+    let timed_sps = if done_iterations > 1 && train_time_s > 0.0 {
+        ((done_iterations - 1) * steps_per_iter) as f64 / train_time_s
+    } else {
+        env_steps as f64 / wall
+    };
+    let summary = RunSummary {
+        run_dir: run.root.clone(),
+        task: cfg.task.name.clone(),
+        device,
+        iterations: done_iterations,
+        env_steps,
+        wall_time_s: wall,
+        env_steps_per_s: timed_sps,
+        final_eval,
+        best_success_once: best.as_ref().map(|b| b.0),
+        best_checkpoint: best.map(|b| b.1),
+        interrupted,
+    };
+    write_atomic(&run.summary(), &serde_json::to_vec_pretty(&summary).expect("summary serialises"))?;
+    Ok(summary)
+}
+
+fn save_checkpoint(trainer: &mut dyn Trainer, run: &RunDir, name: &str, iteration: u64, env_steps: u64) -> Result<(), OrchestratorError> {
+    let manifest = serde_json::json!({"iteration": iteration, "env_steps": env_steps, "format": 1});
+    let mut kernel_error = None;
+    let result = publish_checkpoint(&run.checkpoint(name), &manifest, |dir| {
+        trainer.save_checkpoint(dir).map_err(|e| {
+            let msg = e.message.clone();
+            kernel_error = Some(e);
+            msg
+        })
+    });
+    if let Some(e) = kernel_error {
+        return Err(e.into());
+    }
+    result?;
+    Ok(())
+}
+
+/// Evaluate a run's checkpoint (`best` or `latest`) and return the eval row.
+pub fn evaluate_checkpoint(
+    backend: &dyn Backend,
+    cfg: &PipelineConfig,
+    run: &RunDir,
+    checkpoint: &str,
+) -> Result<serde_json::Value, OrchestratorError> {
+    let dir = run.checkpoint(checkpoint);
+    if !dir.join(bigrasp_store::CHECKPOINT_MANIFEST).is_file() {
+        let have = run.list_checkpoints()?;
+        return Err(OrchestratorError::Invalid(format!(
+            "{}: no complete checkpoint `{checkpoint}`; available: {}",
+            run.root.display(),
+            if have.is_empty() { "none".to_string() } else { have.join(", ") }
+        )));
+    }
+    let mut trainer = backend.new_trainer(&cfg.to_json())?;
+    trainer.load_checkpoint(&dir)?;
+    let out = trainer.evaluate()?;
+    let mut row = vec![
+        ("checkpoint".to_string(), Value::Str(checkpoint.into())),
+        ("num_envs".to_string(), Value::I64(i64::from(cfg.eval.num_envs))),
+    ];
+    row.extend(summarise_eval(&out));
+    Ok(row_json(&row))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn eval_summary_means_and_std() {
+        let out = vec![
+            ("success_once".to_string(), KernelValue::PerEnv(vec![1.0, 0.0, 1.0, 1.0])),
+            ("episode_return".to_string(), KernelValue::PerEnv(vec![1.0, 3.0])),
+        ];
+        let row = summarise_eval(&out);
+        assert_eq!(get_f64(&row, "success_once"), Some(0.75));
+        assert_eq!(get_f64(&row, "episode_return"), Some(2.0));
+        assert_eq!(get_f64(&row, "episode_return_std"), Some(1.0));
+    }
+}

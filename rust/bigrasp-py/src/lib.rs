@@ -1,0 +1,153 @@
+//! The Python bridge: `bigrasp._native.main(argv)` runs the CLI inside the
+//! Python process, and `PyBackend` drives the JAX kernels in `jax_kernels.api`.
+//!
+//! Built as an abi3 extension so one wheel (made on a CPU machine) runs on any
+//! CPython >= 3.11, including the GPU machine's. Only whole iterations cross
+//! the boundary; numpy arrays come back through the `numpy` crate.
+
+use std::path::Path;
+
+use bigrasp_orchestrator::{Backend, KernelError, KernelOutput, KernelValue, TaskInfo, Trainer};
+use numpy::{PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+const API: &str = "jax_kernels.api";
+const RUNTIME: &str = "jax_kernels.runtime";
+
+/// Python exception -> KernelError, keeping the formatted traceback.
+fn kernel_error(py: Python<'_>, err: PyErr) -> KernelError {
+    let message = err.value(py).str().map(|s| s.to_string()).unwrap_or_else(|_| err.to_string());
+    let kind = err.get_type(py).name().map(|n| n.to_string()).unwrap_or_else(|_| "Exception".into());
+    let traceback = py
+        .import("traceback")
+        .and_then(|tb| tb.call_method1("format_exception", (err.value(py),)))
+        .and_then(|lines| lines.extract::<Vec<String>>())
+        .map(|lines| lines.concat())
+        .ok();
+    KernelError { message: format!("{kind}: {message}"), traceback }
+}
+
+fn with_py<T>(f: impl for<'py> FnOnce(Python<'py>) -> PyResult<T>) -> Result<T, KernelError> {
+    Python::attach(|py| f(py).map_err(|e| kernel_error(py, e)))
+}
+
+/// dict[str, np.ndarray] -> ordered named values (0-d: scalar, 1-d: per env).
+fn kernel_output(dict: &Bound<'_, PyAny>) -> PyResult<KernelOutput> {
+    let dict = dict.downcast::<PyDict>()?;
+    let mut out = Vec::with_capacity(dict.len());
+    for (key, value) in dict.iter() {
+        let name: String = key.extract()?;
+        let array = value.downcast::<PyUntypedArray>()?;
+        let kind = array.dtype().kind();
+        let as_f64 = value.call_method1("astype", ("float64",))?;
+        let typed = as_f64.downcast::<PyArrayDyn<f64>>()?.readonly();
+        let view = typed.as_array();
+        let v = match view.ndim() {
+            0 => {
+                let x = *view.first().expect("0-d array has one element");
+                match kind {
+                    b'b' => KernelValue::Bool(x != 0.0),
+                    b'i' | b'u' => KernelValue::I64(x as i64),
+                    _ => KernelValue::F64(x),
+                }
+            }
+            1 => KernelValue::PerEnv(view.iter().copied().collect()),
+            n => {
+                return Err(pyo3::exceptions::PyValueError::new_err(format!(
+                    "kernel output `{name}` has {n} dimensions; only scalars and per-env vectors are accepted"
+                )))
+            }
+        };
+        out.push((name, v));
+    }
+    Ok(out)
+}
+
+struct PyBackend;
+
+impl Backend for PyBackend {
+    fn configure(&self, platform: &str) -> Result<(), KernelError> {
+        with_py(|py| {
+            py.import(RUNTIME)?.call_method1("configure", (platform,))?;
+            Ok(())
+        })
+    }
+
+    fn tasks(&self) -> Result<Vec<TaskInfo>, KernelError> {
+        with_py(|py| {
+            let infos = py.import(API)?.call_method0("task_infos")?;
+            let json = py.import("json")?.call_method1("dumps", (infos,))?.extract::<String>()?;
+            serde_json::from_str(&json)
+                .map_err(|e| pyo3::exceptions::PyValueError::new_err(format!("task_infos returned bad JSON: {e}")))
+        })
+    }
+
+    fn device(&self) -> Result<String, KernelError> {
+        with_py(|py| py.import(RUNTIME)?.call_method0("device_description")?.extract())
+    }
+
+    fn new_trainer(&self, config_json: &str) -> Result<Box<dyn Trainer>, KernelError> {
+        with_py(|py| {
+            let trainer = py.import(API)?.getattr("PpoTrainer")?.call1((config_json,))?;
+            Ok(Box::new(PyTrainer { handle: trainer.unbind() }) as Box<dyn Trainer>)
+        })
+    }
+
+    fn bench(&self, config_json: &str, iterations: u32) -> Result<serde_json::Value, KernelError> {
+        with_py(|py| {
+            let result = py.import(API)?.call_method1("bench", (config_json, iterations))?;
+            let json = py.import("json")?.call_method1("dumps", (result,))?.extract::<String>()?;
+            serde_json::from_str(&json).map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))
+        })
+    }
+
+    fn interrupted(&self) -> bool {
+        Python::attach(|py| py.check_signals().is_err())
+    }
+}
+
+/// Opaque handle on a `jax_kernels.api.PpoTrainer`.
+struct PyTrainer {
+    handle: Py<PyAny>,
+}
+
+impl Trainer for PyTrainer {
+    fn env_steps_per_iteration(&self) -> Result<u64, KernelError> {
+        with_py(|py| self.handle.bind(py).getattr("env_steps_per_iteration")?.extract())
+    }
+
+    fn train_iteration(&mut self) -> Result<KernelOutput, KernelError> {
+        with_py(|py| kernel_output(&self.handle.bind(py).call_method0("train_iteration")?))
+    }
+
+    fn evaluate(&mut self) -> Result<KernelOutput, KernelError> {
+        with_py(|py| kernel_output(&self.handle.bind(py).call_method0("evaluate")?))
+    }
+
+    fn save_checkpoint(&mut self, dir: &Path) -> Result<(), KernelError> {
+        with_py(|py| {
+            self.handle.bind(py).call_method1("save_checkpoint", (dir.to_string_lossy().into_owned(),))?;
+            Ok(())
+        })
+    }
+
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<(), KernelError> {
+        with_py(|py| {
+            self.handle.bind(py).call_method1("load_checkpoint", (dir.to_string_lossy().into_owned(),))?;
+            Ok(())
+        })
+    }
+}
+
+/// Run `bigrasp-pipeline` with `argv` (program name first); returns the exit code.
+#[pyfunction]
+fn main(argv: Vec<String>) -> i32 {
+    bigrasp_cli::main_with(argv, &PyBackend)
+}
+
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(main, m)?)?;
+    Ok(())
+}

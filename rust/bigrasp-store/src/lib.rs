@@ -1,0 +1,411 @@
+//! Run directories and the Arrow IPC tables inside them.
+//!
+//! A table is written one record batch per row (one iteration, one evaluation)
+//! and flushed after each, so a reader sees every finished iteration even while
+//! the run goes on. A file whose writer died before its footer is still read
+//! back (as the IPC stream it contains).
+
+use std::fs::{self, File};
+use std::io::{BufWriter, Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow_array::{Array, ArrayRef, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow_ipc::reader::{FileReader, StreamReader};
+use arrow_ipc::writer::FileWriter;
+use arrow_schema::{ArrowError, DataType, Field, Schema, SchemaRef};
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: Arrow error: {source}")]
+    Arrow {
+        path: PathBuf,
+        #[source]
+        source: ArrowError,
+    },
+    #[error("{path}: row does not match the table's schema: {message}")]
+    Schema { path: PathBuf, message: String },
+    #[error("{path}: {message}")]
+    RunDir { path: PathBuf, message: String },
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
+    move |source| StoreError::Io { path: path.to_path_buf(), source }
+}
+
+fn arrow_err(path: &Path) -> impl FnOnce(ArrowError) -> StoreError + '_ {
+    move |source| StoreError::Arrow { path: path.to_path_buf(), source }
+}
+
+/// One cell of a table row.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Value {
+    F64(f64),
+    I64(i64),
+    Bool(bool),
+    Str(String),
+}
+
+impl Value {
+    fn data_type(&self) -> DataType {
+        match self {
+            Value::F64(_) => DataType::Float64,
+            Value::I64(_) => DataType::Int64,
+            Value::Bool(_) => DataType::Boolean,
+            Value::Str(_) => DataType::Utf8,
+        }
+    }
+
+    pub fn as_f64(&self) -> Option<f64> {
+        match self {
+            Value::F64(v) => Some(*v),
+            Value::I64(v) => Some(*v as f64),
+            Value::Bool(v) => Some(f64::from(u8::from(*v))),
+            Value::Str(_) => None,
+        }
+    }
+
+    pub fn to_json(&self) -> serde_json::Value {
+        match self {
+            Value::F64(v) => serde_json::Number::from_f64(*v).map_or(serde_json::Value::Null, serde_json::Value::Number),
+            Value::I64(v) => serde_json::Value::from(*v),
+            Value::Bool(v) => serde_json::Value::from(*v),
+            Value::Str(v) => serde_json::Value::from(v.as_str()),
+        }
+    }
+}
+
+/// An ordered row: column name and value.
+pub type Row = Vec<(String, Value)>;
+
+/// Append-only Arrow IPC file with a schema fixed by its first row.
+pub struct TableWriter {
+    path: PathBuf,
+    writer: Option<FileWriter<BufWriter<File>>>,
+    schema: Option<SchemaRef>,
+}
+
+impl TableWriter {
+    /// Create (truncate) the file; the schema comes with the first row.
+    pub fn create(path: impl Into<PathBuf>) -> Self {
+        Self { path: path.into(), writer: None, schema: None }
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn append(&mut self, row: &Row) -> Result<(), StoreError> {
+        if self.schema.is_none() {
+            let fields: Vec<Field> = row.iter().map(|(name, v)| Field::new(name, v.data_type(), false)).collect();
+            let schema = Arc::new(Schema::new(fields));
+            let file = File::create(&self.path).map_err(io_err(&self.path))?;
+            let writer = FileWriter::try_new(BufWriter::new(file), &schema).map_err(arrow_err(&self.path))?;
+            self.writer = Some(writer);
+            self.schema = Some(schema);
+        }
+        let schema = self.schema.clone().expect("schema set above");
+        if schema.fields().len() != row.len() {
+            return Err(StoreError::Schema {
+                path: self.path.clone(),
+                message: format!("{} columns, the table has {}", row.len(), schema.fields().len()),
+            });
+        }
+        let mut columns: Vec<ArrayRef> = Vec::with_capacity(row.len());
+        for (field, (name, value)) in schema.fields().iter().zip(row) {
+            if field.name() != name || field.data_type() != &value.data_type() {
+                return Err(StoreError::Schema {
+                    path: self.path.clone(),
+                    message: format!("column `{name}` ({}) where `{}` ({}) was expected", value.data_type(), field.name(), field.data_type()),
+                });
+            }
+            columns.push(match value {
+                Value::F64(v) => Arc::new(Float64Array::from(vec![*v])),
+                Value::I64(v) => Arc::new(Int64Array::from(vec![*v])),
+                Value::Bool(v) => Arc::new(BooleanArray::from(vec![*v])),
+                Value::Str(v) => Arc::new(StringArray::from(vec![v.as_str()])),
+            });
+        }
+        let batch = RecordBatch::try_new(schema, columns).map_err(arrow_err(&self.path))?;
+        let writer = self.writer.as_mut().expect("writer set with schema");
+        writer.write(&batch).map_err(arrow_err(&self.path))?;
+        writer.flush().map_err(arrow_err(&self.path))?;
+        Ok(())
+    }
+
+    /// Write the footer and sync. Dropping without `finish` leaves a footer-less file
+    /// that `read_table` still reads.
+    pub fn finish(&mut self) -> Result<(), StoreError> {
+        if let Some(mut writer) = self.writer.take() {
+            writer.finish().map_err(arrow_err(&self.path))?;
+            let file = writer.into_inner().map_err(arrow_err(&self.path))?;
+            let file = file.into_inner().map_err(|e| StoreError::Io { path: self.path.clone(), source: e.into_error() })?;
+            file.sync_all().map_err(io_err(&self.path))?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for TableWriter {
+    fn drop(&mut self) {
+        let _ = self.finish();
+    }
+}
+
+/// Read every row of an Arrow IPC file written by `TableWriter`.
+pub fn read_table(path: &Path) -> Result<Vec<Row>, StoreError> {
+    let batches = read_batches(path)?;
+    let mut rows = Vec::new();
+    for batch in batches {
+        let schema = batch.schema();
+        for i in 0..batch.num_rows() {
+            let mut row = Row::new();
+            for (field, column) in schema.fields().iter().zip(batch.columns()) {
+                row.push((field.name().clone(), cell(column.as_ref(), i, path)?));
+            }
+            rows.push(row);
+        }
+    }
+    Ok(rows)
+}
+
+fn read_batches(path: &Path) -> Result<Vec<RecordBatch>, StoreError> {
+    let mut file = File::open(path).map_err(io_err(path))?;
+    match FileReader::try_new(&mut file, None) {
+        Ok(reader) => reader.collect::<Result<Vec<_>, _>>().map_err(arrow_err(path)),
+        Err(_) => {
+            // No footer (writer killed): after the magic and its padding (up to the
+            // writer's alignment) the body is an IPC stream, starting with 0xFFFFFFFF.
+            file.seek(SeekFrom::Start(0)).map_err(io_err(path))?;
+            let mut bytes = Vec::new();
+            file.read_to_end(&mut bytes).map_err(io_err(path))?;
+            if !bytes.starts_with(b"ARROW1") {
+                return Err(StoreError::RunDir { path: path.to_path_buf(), message: "not an Arrow IPC file".into() });
+            }
+            let start = (8..bytes.len().min(128)).step_by(8).find(|&i| bytes[i..].starts_with(&[0xFF; 4]));
+            let Some(start) = start else {
+                return Ok(Vec::new());
+            };
+            let mut file = std::io::Cursor::new(&bytes[start..]);
+            let reader = StreamReader::try_new(&mut file, None).map_err(arrow_err(path))?;
+            // Keep the complete batches; a torn last message ends the table.
+            Ok(reader.take_while(Result::is_ok).map(Result::unwrap).collect())
+        }
+    }
+}
+
+fn cell(column: &dyn Array, i: usize, path: &Path) -> Result<Value, StoreError> {
+    let any = column.as_any();
+    if let Some(a) = any.downcast_ref::<Float64Array>() {
+        Ok(Value::F64(a.value(i)))
+    } else if let Some(a) = any.downcast_ref::<Int64Array>() {
+        Ok(Value::I64(a.value(i)))
+    } else if let Some(a) = any.downcast_ref::<BooleanArray>() {
+        Ok(Value::Bool(a.value(i)))
+    } else if let Some(a) = any.downcast_ref::<StringArray>() {
+        Ok(Value::Str(a.value(i).to_string()))
+    } else {
+        Err(StoreError::Schema { path: path.to_path_buf(), message: format!("unsupported column type {}", column.data_type()) })
+    }
+}
+
+/// Write `bytes` to `path` atomically: temporary file, fsync, rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp"));
+    let mut f = File::create(&tmp).map_err(io_err(&tmp))?;
+    f.write_all(bytes).map_err(io_err(&tmp))?;
+    f.sync_all().map_err(io_err(&tmp))?;
+    fs::rename(&tmp, path).map_err(io_err(path))?;
+    Ok(())
+}
+
+/// The layout of a run directory.
+#[derive(Debug, Clone)]
+pub struct RunDir {
+    pub root: PathBuf,
+}
+
+impl RunDir {
+    pub const CONFIG: &'static str = "config.toml";
+    pub const METRICS: &'static str = "metrics.arrow";
+    pub const EVAL: &'static str = "eval.arrow";
+    pub const SUMMARY: &'static str = "summary.json";
+    pub const LOG: &'static str = "run.log";
+    pub const CHECKPOINTS: &'static str = "checkpoints";
+
+    /// Create a new run directory; refuses an existing non-empty one.
+    pub fn create(root: &Path) -> Result<Self, StoreError> {
+        if root.exists() && fs::read_dir(root).map_err(io_err(root))?.next().is_some() {
+            return Err(StoreError::RunDir {
+                path: root.to_path_buf(),
+                message: "already exists and is not empty; pick another --out".into(),
+            });
+        }
+        fs::create_dir_all(root.join(Self::CHECKPOINTS)).map_err(io_err(root))?;
+        Ok(Self { root: root.to_path_buf() })
+    }
+
+    /// Open an existing run directory (it must hold a resolved config).
+    pub fn open(root: &Path) -> Result<Self, StoreError> {
+        if !root.is_dir() {
+            return Err(StoreError::RunDir { path: root.to_path_buf(), message: "no such run directory".into() });
+        }
+        if !root.join(Self::CONFIG).is_file() {
+            return Err(StoreError::RunDir {
+                path: root.to_path_buf(),
+                message: format!("not a run directory: no {}", Self::CONFIG),
+            });
+        }
+        Ok(Self { root: root.to_path_buf() })
+    }
+
+    pub fn config(&self) -> PathBuf {
+        self.root.join(Self::CONFIG)
+    }
+    pub fn metrics(&self) -> PathBuf {
+        self.root.join(Self::METRICS)
+    }
+    pub fn eval(&self) -> PathBuf {
+        self.root.join(Self::EVAL)
+    }
+    pub fn summary(&self) -> PathBuf {
+        self.root.join(Self::SUMMARY)
+    }
+    pub fn log(&self) -> PathBuf {
+        self.root.join(Self::LOG)
+    }
+    pub fn checkpoints(&self) -> PathBuf {
+        self.root.join(Self::CHECKPOINTS)
+    }
+    pub fn checkpoint(&self, name: &str) -> PathBuf {
+        self.checkpoints().join(name)
+    }
+
+    /// Names of the complete checkpoints (those with a manifest), oldest first.
+    pub fn list_checkpoints(&self) -> Result<Vec<String>, StoreError> {
+        let dir = self.checkpoints();
+        if !dir.is_dir() {
+            return Ok(Vec::new());
+        }
+        let mut names: Vec<String> = fs::read_dir(&dir)
+            .map_err(io_err(&dir))?
+            .filter_map(Result::ok)
+            .filter(|e| e.path().join(CHECKPOINT_MANIFEST).is_file())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| !n.starts_with('.'))
+            .collect();
+        names.sort();
+        Ok(names)
+    }
+}
+
+/// Written last into a checkpoint directory: its presence marks it complete.
+pub const CHECKPOINT_MANIFEST: &str = "manifest.json";
+
+/// Save a checkpoint directory atomically: `fill` writes into a temporary
+/// directory, the manifest goes in last, then one rename publishes it
+/// (replacing an older checkpoint of the same name).
+pub fn publish_checkpoint(
+    target: &Path,
+    manifest: &serde_json::Value,
+    fill: impl FnOnce(&Path) -> Result<(), String>,
+) -> Result<(), StoreError> {
+    let parent = target.parent().unwrap_or(Path::new("."));
+    let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = parent.join(format!(".{name}.partial"));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+    }
+    fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    fill(&tmp).map_err(|message| StoreError::RunDir { path: tmp.clone(), message })?;
+    let bytes = serde_json::to_vec_pretty(manifest).expect("json value serialises");
+    write_atomic(&tmp.join(CHECKPOINT_MANIFEST), &bytes)?;
+    if target.exists() {
+        let old = parent.join(format!(".{name}.old"));
+        if old.exists() {
+            fs::remove_dir_all(&old).map_err(io_err(&old))?;
+        }
+        fs::rename(target, &old).map_err(io_err(target))?;
+        fs::rename(&tmp, target).map_err(io_err(target))?;
+        fs::remove_dir_all(&old).map_err(io_err(&old))?;
+    } else {
+        fs::rename(&tmp, target).map_err(io_err(target))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(i: i64, x: f64) -> Row {
+        vec![
+            ("iteration".into(), Value::I64(i)),
+            ("loss".into(), Value::F64(x)),
+            ("ok".into(), Value::Bool(i % 2 == 0)),
+            ("phase".into(), Value::Str("ppo".into())),
+        ]
+    }
+
+    #[test]
+    fn rows_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.arrow");
+        let mut w = TableWriter::create(&path);
+        for i in 0..5 {
+            w.append(&row(i, i as f64 * 0.5)).unwrap();
+        }
+        w.finish().unwrap();
+        let rows = read_table(&path).unwrap();
+        assert_eq!(rows.len(), 5);
+        assert_eq!(rows[3], row(3, 1.5));
+    }
+
+    #[test]
+    fn footerless_file_is_still_readable() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.arrow");
+        let mut w = TableWriter::create(&path);
+        for i in 0..3 {
+            w.append(&row(i, 1.0)).unwrap();
+        }
+        std::mem::forget(w); // as if the process was killed: no footer
+        let rows = read_table(&path).unwrap();
+        assert_eq!(rows.len(), 3);
+    }
+
+    #[test]
+    fn schema_mismatch_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut w = TableWriter::create(dir.path().join("m.arrow"));
+        w.append(&row(0, 1.0)).unwrap();
+        let mut bad = row(1, 1.0);
+        bad[1].1 = Value::I64(3);
+        let err = w.append(&bad).unwrap_err().to_string();
+        assert!(err.contains("`loss`"), "{err}");
+    }
+
+    #[test]
+    fn run_dir_refuses_non_empty_and_checkpoints_publish_atomically() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = RunDir::create(&dir.path().join("r")).unwrap();
+        fs::write(run.config(), "x").unwrap();
+        assert!(RunDir::create(&run.root).is_err());
+        let target = run.checkpoint("iter_000001");
+        let manifest = serde_json::json!({"iteration": 1});
+        publish_checkpoint(&target, &manifest, |d| fs::write(d.join("a"), "1").map_err(|e| e.to_string())).unwrap();
+        // A failing fill leaves the published checkpoint untouched.
+        let failed = publish_checkpoint(&target, &manifest, |_| Err("boom".into()));
+        assert!(failed.is_err());
+        assert_eq!(fs::read_to_string(target.join("a")).unwrap(), "1");
+        assert_eq!(run.list_checkpoints().unwrap(), vec!["iter_000001".to_string()]);
+    }
+}
