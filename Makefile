@@ -1,0 +1,41 @@
+# `make run`: set up .venv on a fresh machine and run the default pipeline on CPU.
+# `make test`: the same set-up, then every Rust and Python test.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.deps-installed
+# Compiled XLA programs are cached here and shared by all test processes.
+export BIGRASP_JAX_CACHE ?= $(CURDIR)/.cache/jax
+
+.PHONY: run test build test-rust test-python install-cuda device-bundle clean
+
+$(STAMP): requirements-dev.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements-dev.txt
+	touch $(STAMP)
+
+build: $(STAMP)
+	$(VENV)/bin/maturin develop --release -q
+
+run: build
+	$(VENV)/bin/bigrasp-pipeline run pipelines/default.toml
+
+test-rust:
+	cargo test --release --workspace --exclude bigrasp-py
+
+test-python: build
+	$(PY) -m pytest -q
+
+test: build test-rust test-python
+
+# Replace the CPU JAX with CUDA JAX (NVIDIA GPU machines with network access).
+install-cuda: build
+	$(PY) -m pip install -q "jax[cuda12]==$$($(PY) -c 'import jax; print(jax.__version__)')"
+
+# Wheels for the offline GPU machine (see README, "Running on the GPU machine").
+device-bundle: $(STAMP)
+	bash scripts/device_bundle.sh
+
+clean:
+	rm -rf target .cache .device

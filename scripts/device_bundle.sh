@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Build what the GPU machine needs into .device/ (git-ignored, < 64 MiB):
+#   .device/wheels/  the bigrasp abi3 wheel + the Python 3.12 wheels the GPU image lacks
+#                    (mujoco, mujoco-core, mujoco-mjx, glfw, pyopengl; FACTS section 4)
+#   .device/setup.sh installs them into /tmp/site there and exports PYTHONPATH.
+# Then one device call runs e.g.:
+#   source .device/setup.sh && bigrasp-pipeline bench --task two_robot_pick_cube --envs 4096
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+OUT=.device
+rm -rf "$OUT/wheels" && mkdir -p "$OUT/wheels"
+MUJOCO_VERSION=$("$PY" -c 'import importlib.metadata as m; print(m.version("mujoco"))')
+MJX_VERSION=$("$PY" -c 'import importlib.metadata as m; print(m.version("mujoco-mjx"))')
+
+echo "building the bigrasp wheel (release, abi3)..."
+"$PY" -m maturin build --release --quiet --out "$OUT/wheels" 2>&1 | grep -v '^$' || true
+ls "$OUT"/wheels/bigrasp-*.whl >/dev/null
+
+echo "downloading Python 3.12 wheels: mujoco $MUJOCO_VERSION, mujoco-mjx $MJX_VERSION, glfw, pyopengl..."
+"$PY" -m pip download --quiet --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+  --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
+  --platform manylinux2014_x86_64 --platform manylinux1_x86_64 --platform any \
+  -d "$OUT/wheels" "mujoco==$MUJOCO_VERSION" "mujoco-core==$MUJOCO_VERSION" "mujoco-mjx==$MJX_VERSION" glfw pyopengl
+
+cat > "$OUT/setup.sh" <<'SETUP'
+# Source on the device machine from the repo root: installs the carried wheels.
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .device/wheels/*.whl || return 1
+export PYTHONPATH=/tmp/site${PYTHONPATH:+:$PYTHONPATH}
+export PATH=/tmp/site/bin:$PATH
+export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_triton_gemm_any=true"
+export BIGRASP_JAX_CACHE=/tmp/jax_cache
+SETUP
+du -sh "$OUT"
+ls -la "$OUT/wheels"

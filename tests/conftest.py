@@ -1,0 +1,30 @@
+"""Shared fixtures: one JAX set-up per session and compiled functions reused across tests."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+os.environ.setdefault("BIGRASP_JAX_CACHE", str(ROOT / ".cache" / "jax"))
+
+from jax_kernels.runtime import configure  # noqa: E402
+
+configure("cpu")
+
+
+@pytest.fixture(scope="session")
+def pick_cube_env():
+    from jax_kernels.envs import make_env
+
+    return make_env("two_robot_pick_cube", episode_length=6)
+
+
+@pytest.fixture(scope="session")
+def batched(pick_cube_env):
+    """jit(vmap(reset)) and jit(vmap(step)) for a batch of 4, compiled once per session."""
+    import jax
+
+    return jax.jit(jax.vmap(pick_cube_env.reset)), jax.jit(jax.vmap(pick_cube_env.step))

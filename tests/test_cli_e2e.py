@@ -1,0 +1,149 @@
+"""End to end through the real CLI: Rust orchestrator -> pyo3 -> JAX/MJX kernels -> Arrow files."""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import subprocess
+import sys
+
+import polars as pl
+import pyarrow as pa
+import pyarrow.ipc as ipc
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+CLI = str(pathlib.Path(sys.executable).parent / "bigrasp-pipeline")
+
+METRIC_COLUMNS = {
+    "iteration": pa.int64(),
+    "env_steps": pa.int64(),
+    "wall_time_s": pa.float64(),
+    "iteration_time_s": pa.float64(),
+    "env_steps_per_s": pa.float64(),
+    "success_once": pa.float64(),
+    "episode_return": pa.float64(),
+    "pg_loss": pa.float64(),
+    "v_loss": pa.float64(),
+    "approx_kl": pa.float64(),
+    "reward_mean": pa.float64(),
+}
+EVAL_COLUMNS = {
+    "iteration": pa.int64(),
+    "env_steps": pa.int64(),
+    "num_envs": pa.int64(),
+    "success_once": pa.float64(),
+    "success_at_end": pa.float64(),
+    "episode_return": pa.float64(),
+    "episode_return_std": pa.float64(),
+    "episode_length": pa.float64(),
+}
+
+
+def cli(*args, check=True):
+    proc = subprocess.run([CLI, *args], cwd=ROOT, capture_output=True, text=True, timeout=900)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{args} exited {proc.returncode}\nstdout:{proc.stdout}\nstderr:{proc.stderr}")
+    return proc
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "smoke"
+    proc = cli("--quiet", "--json", "run", "pipelines/smoke.toml", "--out", str(out))
+    return out, json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_run_writes_metrics_eval_checkpoints_and_summary(smoke_run):
+    out, summary = smoke_run
+    assert summary["iterations"] == 3 and summary["env_steps"] == 240
+    assert summary["interrupted"] is False
+    assert summary["env_steps_per_s"] > 0
+    for name in ["config.toml", "metrics.arrow", "eval.arrow", "summary.json", "run.log"]:
+        assert (out / name).is_file(), name
+    for ckpt in ["best", "latest"]:
+        assert (out / "checkpoints" / ckpt / "manifest.json").is_file()
+        assert (out / "checkpoints" / ckpt / "state.npz").stat().st_size > 0
+    assert "run started" in (out / "run.log").read_text()
+
+
+def _assert_schema_and_finite(table: pa.Table, columns: dict, rows: int):
+    assert table.num_rows == rows
+    for name, dtype in columns.items():
+        assert name in table.column_names, name
+        assert table.schema.field(name).type == dtype, name
+    for name in table.column_names:
+        if pa.types.is_floating(table.schema.field(name).type):
+            values = table.column(name).to_pylist()
+            assert all(math.isfinite(v) for v in values), (name, values)
+
+
+def test_metrics_file_schema_and_values(smoke_run):
+    out, _ = smoke_run
+    table = ipc.open_file(out / "metrics.arrow").read_all()
+    _assert_schema_and_finite(table, METRIC_COLUMNS, rows=3)
+    assert table.column("iteration").to_pylist() == [1, 2, 3]
+    assert table.column("env_steps").to_pylist() == [80, 160, 240]
+    df = pl.read_ipc(out / "metrics.arrow")
+    assert df.height == 3 and df["env_steps_per_s"].min() > 0
+
+
+def test_eval_file_schema_and_values(smoke_run):
+    out, summary = smoke_run
+    table = ipc.open_file(out / "eval.arrow").read_all()
+    _assert_schema_and_finite(table, EVAL_COLUMNS, rows=2)
+    assert table.column("iteration").to_pylist() == [2, 3]
+    assert table.column("num_envs").to_pylist() == [8, 8]
+    for v in table.column("success_once").to_pylist():
+        assert 0.0 <= v <= 1.0
+    assert table.column("episode_length").to_pylist() == [20.0, 20.0]
+    assert summary["final_eval"]["iteration"] == 3
+
+
+def test_resolved_config_is_complete(smoke_run):
+    out, _ = smoke_run
+    text = (out / "config.toml").read_text()
+    for key in ["[run]", "[task]", "[ppo]", "[train]", "[eval]", "gamma = 0.8", "num_envs = 8"]:
+        assert key in text, key
+
+
+def test_inspect_and_eval_read_the_run(smoke_run):
+    out, _ = smoke_run
+    info = json.loads(cli("--json", "inspect", str(out)).stdout)
+    assert info["iterations_done"] == 3 and info["task"] == "two_robot_pick_cube"
+    assert info["checkpoints"] == ["best", "latest"]
+    assert len(info["evaluations"]) == 2
+    result = json.loads(cli("--quiet", "--json", "eval", str(out), "--checkpoint", "latest").stdout)
+    assert result["checkpoint"] == "latest" and result["num_envs"] == 8
+    assert 0.0 <= result["success_once"] <= 1.0 and math.isfinite(result["episode_return"])
+
+
+def test_tasks_lists_pick_cube():
+    tasks = json.loads(cli("--json", "tasks").stdout)
+    pick = next(t for t in tasks if t["name"] == "two_robot_pick_cube")
+    assert pick["episode_length"] == 100 and pick["action_size"] == 16 and pick["observation_size"] == 61
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("ppo.gamma=3", "key `ppo.gamma` = 3 is out of range; allowed: 0 to 1"),
+        ("ppo.learning_rat=0.1", "unknown field `learning_rat`"),
+        ("task.num_envs=many", "key `task.num_envs`"),
+        ("task.name=no_such_task", "key `task.name` = \"no_such_task\" is not a known task; allowed: two_robot_pick_cube"),
+    ],
+)
+def test_bad_config_exits_2_and_creates_nothing(tmp_path, override, message):
+    out = tmp_path / "never"
+    proc = cli("run", "pipelines/smoke.toml", "--out", str(out), "--set", override, check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr, proc.stderr
+    assert "pipelines/smoke.toml" in proc.stderr
+    assert not out.exists()
+
+
+def test_missing_run_dir_is_a_clear_error(tmp_path):
+    proc = cli("inspect", str(tmp_path / "nope"), check=False)
+    assert proc.returncode == 2
+    assert "no such run directory" in proc.stderr

@@ -1,0 +1,198 @@
+"""Two Robot Pick Cube: kinematics, success, reward stages, auto-reset, non-finite handling."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from jax_kernels.envs.pick_cube import GOAL_THRESHOLD, pick_cube_reward
+from mjx_scenes.panda import ARM_HOME, TCP_OFFSET
+from mjx_scenes.two_panda import LEFT_BASE, RIGHT_BASE
+
+# Franka's published (Craig) DH parameters: a, d, alpha per joint, then the flange.
+DH = [
+    (0.0, 0.333, 0.0),
+    (0.0, 0.0, -math.pi / 2),
+    (0.0, 0.316, math.pi / 2),
+    (0.0825, 0.0, math.pi / 2),
+    (-0.0825, 0.384, -math.pi / 2),
+    (0.0, 0.0, math.pi / 2),
+    (0.088, 0.0, math.pi / 2),
+]
+FLANGE_D = 0.107
+
+
+def rot_x(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1.0]])
+
+
+def rot_z(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+
+
+def trans(x=0.0, y=0.0, z=0.0):
+    t = np.eye(4)
+    t[:3, 3] = (x, y, z)
+    return t
+
+
+def dh_tcp(q, base, yaw):
+    """TCP position from the DH table: independent of the MJCF chain."""
+    t = trans(*base) @ rot_z(yaw)
+    for (a, d, alpha), theta in zip(DH, q):
+        t = t @ rot_x(alpha) @ trans(x=a) @ rot_z(theta) @ trans(z=d)
+    t = t @ trans(z=FLANGE_D) @ trans(z=TCP_OFFSET)
+    return t[:3, 3]
+
+
+def test_dh_reference_at_zero_pose_is_hand_computed():
+    # q = 0: flange at x = 0.088, z = 0.333 + 0.316 + 0.384 - 0.107 (pointing down), TCP 0.1034 lower.
+    tcp = dh_tcp(np.zeros(7), (0, 0, 0), 0.0)
+    np.testing.assert_allclose(tcp, [0.088, 0.0, 0.926 - TCP_OFFSET], atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_forward_kinematics_matches_dh(pick_cube_env, seed):
+    model = pick_cube_env.model
+    m = model.mj_model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(seed)
+    qs = []
+    for arm in model.arms:
+        lo, hi = np.asarray(model.joint_low[:7]), np.asarray(model.joint_high[:7])
+        q = np.asarray(ARM_HOME) if seed == 0 else rng.uniform(lo, hi)
+        d.qpos[arm.qpos[:7]] = q
+        qs.append(q)
+    mujoco.mj_kinematics(m, d)
+    left = d.site_xpos[model.arms[0].tcp_site]
+    right = d.site_xpos[model.arms[1].tcp_site]
+    np.testing.assert_allclose(left, dh_tcp(qs[0], LEFT_BASE, math.pi / 2), atol=2e-4)
+    np.testing.assert_allclose(right, dh_tcp(qs[1], RIGHT_BASE, -math.pi / 2), atol=2e-4)
+
+
+def test_home_pose_tcps_face_each_other_over_the_table(pick_cube_env):
+    model = pick_cube_env.model
+    d = mujoco.MjData(model.mj_model)
+    for arm in model.arms:
+        d.qpos[arm.qpos[:7]] = ARM_HOME
+    mujoco.mj_kinematics(model.mj_model, d)
+    left, right = (d.site_xpos[a.tcp_site] for a in model.arms)
+    assert left[1] < 0 < right[1]
+    np.testing.assert_allclose(left, right * [1, -1, 1], atol=1e-6)
+    assert 0.1 < left[2] < 0.25
+
+
+def _set_cube(state, i, pos):
+    env_qpos = state.data.qpos
+    c = 18  # cube free joint follows the two arms' 9 + 9 joints
+    return env_qpos.at[i, c : c + 3].set(jnp.asarray(pos))
+
+
+def test_cube_at_goal_with_static_right_arm_is_success(pick_cube_env, batched):
+    reset, step = batched
+    state = reset(jax.random.split(jax.random.PRNGKey(0), 4))
+    assert pick_cube_env.cube_qpos == 18
+    goal = jnp.array([0.0, 0.15, 0.05])
+    qpos = state.data.qpos
+    qpos = qpos.at[0, 18:21].set(goal)
+    qpos = qpos.at[1, 18:21].set(goal + jnp.array([0.0, 0.0, 0.1]))
+    qpos = qpos.at[2, 18:21].set(goal + jnp.array([0.05, 0.0, 0.0]))
+    task = state.task.replace(goal=jnp.broadcast_to(goal, (4, 3)))
+    state = state.replace(data=state.data.replace(qpos=qpos), task=task)
+    nxt = step(state, jnp.zeros((4, 16)))
+    cube = np.asarray(nxt.data.qpos[:, 18:21])
+    dist = np.linalg.norm(cube - np.asarray(goal), axis=1)
+    assert dist[0] < GOAL_THRESHOLD
+    success = np.asarray(nxt.success)
+    assert success[0], dist
+    assert not success[1] and not success[2] and not success[3], (success, dist)
+    assert float(nxt.reward[0]) == 1.0
+    assert np.all(np.asarray(nxt.reward[1:]) < 1.0)
+
+
+def _reward(**overrides):
+    base = dict(
+        cube_pos=jnp.array([0.0, -0.15, 0.02]),
+        goal=jnp.array([0.0, 0.15, 0.2]),
+        left_tcp=jnp.array([0.0, -0.15, 0.17]),
+        right_tcp=jnp.array([0.0, 0.15, 0.17]),
+        right_pad_z=jnp.array([0.1, 0.1]),
+        right_gap=jnp.array(0.08),
+        right_grasping=jnp.array(False),
+        left_arm_q=jnp.asarray(ARM_HOME),
+        left_arm_init=jnp.asarray(ARM_HOME),
+        left_arm_qvel=jnp.zeros(7),
+        right_arm_qvel=jnp.zeros(7),
+    )
+    base.update(overrides)
+    reward, stage, success = pick_cube_reward(**base)
+    return float(reward) * 21.0, int(stage), bool(success)
+
+
+def test_reward_stages_are_reached_in_order():
+    goal = jnp.array([0.0, 0.15, 0.2])
+    moving = jnp.full(7, 0.5)
+    scripted = [
+        # 1: cube on the left, left arm above it.
+        dict(),
+        # 2: pushed across the midline.
+        dict(cube_pos=jnp.array([0.0, 0.02, 0.02])),
+        # 3: right arm grasps it, far from the goal.
+        dict(cube_pos=jnp.array([0.0, 0.3, 0.02]), right_tcp=jnp.array([0.0, 0.3, 0.02]), right_grasping=jnp.array(True),
+             goal=jnp.array([0.0, 0.0, 0.32]) + jnp.array([0.0, 0.0, 0.3])),
+        # 4: grasped within 0.25 of the goal.
+        dict(cube_pos=goal - jnp.array([0.0, 0.0, 0.1]), right_grasping=jnp.array(True)),
+        # 5: at the goal, right arm still moving.
+        dict(cube_pos=goal, right_grasping=jnp.array(True), right_arm_qvel=moving),
+        # 6: at the goal, right arm static: success.
+        dict(cube_pos=goal, right_grasping=jnp.array(True)),
+    ]
+    bands = {1: (0, 1), 2: (2, 7), 3: (8, 11), 4: (12, 18), 5: (19, 20), 6: (21, 21)}
+    results = [_reward(**s) for s in scripted]
+    stages = [r[1] for r in results]
+    assert stages == [1, 2, 3, 4, 5, 6], results
+    rewards = [r[0] for r in results]
+    assert all(a < b for a, b in zip(rewards, rewards[1:])), rewards
+    for r, stage, _ in results:
+        lo, hi = bands[stage]
+        assert lo - 1e-5 <= r <= hi + 1e-5, (stage, r)
+    assert [r[2] for r in results] == [False] * 5 + [True]
+
+
+def test_episodes_auto_reset_and_counters_restart(pick_cube_env, batched):
+    reset, step = batched
+    state = reset(jax.random.split(jax.random.PRNGKey(1), 4))
+    first_cube = np.asarray(state.data.qpos[:, 18:21])
+    key = jax.random.PRNGKey(2)
+    for t in range(1, pick_cube_env.episode_length + 1):
+        key, k = jax.random.split(key)
+        state = step(state, jax.random.uniform(k, (4, 16), minval=-1, maxval=1))
+        assert np.all(np.isfinite(np.asarray(state.obs)))
+        assert np.all(np.asarray(state.done) == (t == pick_cube_env.episode_length))
+    # The done step reports the finished episode; the env itself is already reset.
+    assert np.all(np.asarray(state.step_count) == pick_cube_env.episode_length)
+    assert not np.allclose(np.asarray(state.data.qpos[:, 18:21]), first_cube)
+    np.testing.assert_allclose(np.asarray(state.data.qpos[:, 20]), 0.02)
+    state = step(state, jnp.zeros((4, 16)))
+    assert np.all(np.asarray(state.step_count) == 1)
+    assert not np.any(np.asarray(state.done))
+
+
+def test_non_finite_env_is_reset_alone(batched):
+    reset, step = batched
+    state = reset(jax.random.split(jax.random.PRNGKey(3), 4))
+    qvel = state.data.qvel.at[2, 0].set(jnp.nan)
+    state = state.replace(data=state.data.replace(qvel=qvel))
+    nxt = step(state, jnp.zeros((4, 16)))
+    assert np.asarray(nxt.terminated).tolist() == [False, False, True, False]
+    assert np.asarray(nxt.done).tolist() == [False, False, True, False]
+    assert float(nxt.reward[2]) == 0.0
+    assert np.all(np.isfinite(np.asarray(nxt.obs)))
+    assert np.all(np.isfinite(np.asarray(nxt.data.qvel)))

@@ -1,0 +1,98 @@
+"""GAE and the PPO loss against plain numpy references on random inputs."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jax_kernels.agents.networks import Critic, GaussianActor
+from jax_kernels.agents.ppo import PpoConfig, compute_gae, gaussian_log_prob, ppo_loss
+
+
+def numpy_gae(rewards, values, next_values, dones, terminated, gamma, lam):
+    T, N = rewards.shape
+    adv = np.zeros((T, N))
+    last = np.zeros(N)
+    for t in reversed(range(T)):
+        delta = rewards[t] + gamma * (1 - terminated[t]) * next_values[t] - values[t]
+        last = delta + gamma * lam * (1 - dones[t]) * last
+        adv[t] = last
+    return adv, adv + values
+
+
+def test_gae_matches_numpy():
+    rng = np.random.default_rng(0)
+    T, N = 17, 5
+    rewards, values, next_values = (rng.normal(size=(T, N)) for _ in range(3))
+    dones = (rng.random((T, N)) < 0.2).astype(np.float32)
+    terminated = dones * (rng.random((T, N)) < 0.5)
+    adv, ret = compute_gae(*(jnp.asarray(x) for x in (rewards, values, next_values, dones, terminated)), 0.8, 0.9)
+    ref_adv, ref_ret = numpy_gae(rewards, values, next_values, dones, terminated, 0.8, 0.9)
+    np.testing.assert_allclose(np.asarray(adv), ref_adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(ret), ref_ret, rtol=1e-5, atol=1e-5)
+
+
+def test_truncation_bootstraps_and_termination_does_not():
+    # One step, done: truncated keeps gamma * V(final), terminated drops it.
+    r, v, nv = jnp.array([[1.0]]), jnp.array([[0.0]]), jnp.array([[10.0]])
+    done = jnp.array([[1.0]])
+    adv_trunc, _ = compute_gae(r, v, nv, done, jnp.array([[0.0]]), 0.5, 0.9)
+    adv_term, _ = compute_gae(r, v, nv, done, jnp.array([[1.0]]), 0.5, 0.9)
+    assert float(adv_trunc[0, 0]) == 6.0
+    assert float(adv_term[0, 0]) == 1.0
+
+
+def numpy_mlp(params, x, final_tanh=False):
+    layers = sorted(params, key=lambda k: int(k.split("_")[1]))
+    for i, name in enumerate(layers):
+        x = x @ np.asarray(params[name]["kernel"]) + np.asarray(params[name]["bias"])
+        if i < len(layers) - 1:
+            x = np.tanh(x)
+    return x
+
+
+def test_ppo_loss_matches_numpy():
+    rng = np.random.default_rng(1)
+    B, obs_dim, act_dim = 64, 7, 3
+    cfg = PpoConfig(hidden_sizes=(16, 16), clip_coef=0.2, vf_coef=0.5, ent_coef=0.01)
+    actor, critic = GaussianActor(cfg.hidden_sizes, act_dim, -0.5), Critic(cfg.hidden_sizes)
+    obs = rng.normal(size=(B, obs_dim)).astype(np.float32)
+    a_params = actor.init(jax.random.PRNGKey(0), obs)
+    c_params = critic.init(jax.random.PRNGKey(1), obs)
+    # Perturb the log-std so the ratio moves away from 1 (clipping active on some samples).
+    a_params = jax.tree.map(lambda x: x, a_params)
+    a_params["params"]["log_std"] = jnp.asarray(rng.normal(scale=0.3, size=act_dim) - 0.5, jnp.float32)
+    action = rng.normal(size=(B, act_dim)).astype(np.float32)
+    old_log_prob = rng.normal(scale=0.5, size=B).astype(np.float32) - 4.0
+    old_value = rng.normal(size=B).astype(np.float32)
+    adv = rng.normal(size=B).astype(np.float32)
+    returns = rng.normal(size=B).astype(np.float32)
+    batch = tuple(jnp.asarray(x) for x in (obs, action, old_log_prob, old_value, adv, returns))
+    total, aux = ppo_loss(a_params, c_params, actor, critic, batch, cfg)
+
+    p = jax.tree.map(np.asarray, a_params["params"])
+    mean = numpy_mlp(p["MLP_0"], obs)
+    log_std = p["log_std"]
+    logp = np.sum(-0.5 * ((action - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi), axis=-1)
+    ratio = np.exp(logp - old_log_prob)
+    a = (adv - adv.mean()) / (adv.std() + 1e-8)
+    pg = np.maximum(-a * ratio, -a * np.clip(ratio, 0.8, 1.2)).mean()
+    value = numpy_mlp(jax.tree.map(np.asarray, c_params["params"])["MLP_0"], obs)[:, 0]
+    clipped = old_value + np.clip(value - old_value, -0.2, 0.2)
+    v_loss = 0.5 * np.maximum((value - returns) ** 2, (clipped - returns) ** 2).mean()
+    entropy = np.sum(log_std + 0.5 * (1 + np.log(2 * np.pi)))
+    ref_total = pg - 0.01 * entropy + 0.5 * v_loss
+    assert 0 < float(aux["clip_frac"]) < 1, "test inputs should exercise clipping"
+    np.testing.assert_allclose(float(aux["pg_loss"]), pg, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(float(aux["v_loss"]), v_loss, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(float(aux["entropy"]), entropy, rtol=1e-5)
+    np.testing.assert_allclose(float(total), ref_total, rtol=1e-4, atol=1e-5)
+
+
+def test_gaussian_log_prob_matches_numpy():
+    rng = np.random.default_rng(2)
+    mean, x = rng.normal(size=(2, 10, 4))
+    log_std = rng.normal(size=(10, 4)) * 0.3
+    ref = np.sum(-0.5 * ((x - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi), axis=-1)
+    np.testing.assert_allclose(np.asarray(gaussian_log_prob(mean, log_std, x)), ref, rtol=1e-5)
