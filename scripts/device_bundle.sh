@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Build what the GPU machine needs into .device/ (git-ignored, < 64 MiB):
 #   .device/wheels/  the bigrasp abi3 wheel + the Python 3.12 wheels the GPU image lacks
-#                    (mujoco, mujoco-core, mujoco-mjx, glfw, pyopengl; FACTS section 4)
+#                    (mujoco, mujoco-core, mujoco-mjx, glfw, pyopengl, trimesh)
 #   .device/setup.sh installs them into /tmp/site there and exports PYTHONPATH.
 # Then one device call runs e.g.:
 #   source .device/setup.sh && bigrasp-pipeline bench --task two_robot_pick_cube --envs 4096
@@ -21,7 +21,7 @@ echo "downloading Python 3.12 wheels: mujoco $MUJOCO_VERSION, mujoco-mjx $MJX_VE
 "$PY" -m pip download --quiet --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
   --platform manylinux2014_x86_64 --platform manylinux1_x86_64 --platform any \
-  -d "$OUT/wheels" "mujoco==$MUJOCO_VERSION" "mujoco-core==$MUJOCO_VERSION" "mujoco-mjx==$MJX_VERSION" glfw pyopengl
+  -d "$OUT/wheels" "mujoco==$MUJOCO_VERSION" "mujoco-core==$MUJOCO_VERSION" "mujoco-mjx==$MJX_VERSION" glfw pyopengl trimesh
 
 cat > "$OUT/setup.sh" <<'SETUP'
 # Source on the device machine from the repo root: installs the carried wheels.
