@@ -40,6 +40,10 @@ ARMATURE = 0.1
 GRIPPER_KP = 350.0
 GRIPPER_KV = 10.0
 GRIPPER_FORCE_LIMIT = 70.0
+# Finger joint damping (N s/m): with kp 350 the fingers close at <= 0.2 m/s, about 2 mm per
+# physics step, so a pad cannot tunnel through a 4 cm object in one step (as ManiSkill's
+# gripper PD, damping 1e2).
+GRIPPER_DAMPING = 100.0
 # TCP: the point between the finger pads, 0.1034 m along the hand's z axis.
 TCP_OFFSET = 0.1034
 PAD_RADIUS = 0.008
@@ -156,7 +160,7 @@ def arm_body_xml(prefix: str, base_pos, base_yaw: float, rgba: str = "0.9 0.9 0.
         parts.append(f'<body name="{body}" pos="{_fmt(FINGER_POS)}" quat="{quat}" gravcomp="1">')
         parts.append(
             f'<joint name="{joint}" type="slide" axis="0 1 0" range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}" '
-            f'damping="1" armature="0.01"/>'
+            f'damping="{GRIPPER_DAMPING}" armature="0.01"/>'
         )
         parts.append(
             f'<geom type="box" size="0.01 0.006 0.025" pos="0 0.016 0.028" mass="{FINGER_MASS}" '

@@ -46,8 +46,14 @@ class SceneSpec:
     sites_xml: str = ""
 
 
+# Explicit pairs take no geom defaults: stiff contacts (5 mm penetration at most under a
+# full grip) keep grasped objects from sinking into the pads.
+PAIR_SOLREF = "0.01 1"
+PAIR_SOLIMP = "0.95 0.99 0.001"
+
+
 def _pair(g1: str, g2: str, condim: int) -> str:
-    return f'<pair geom1="{g1}" geom2="{g2}" condim="{condim}"/>'
+    return f'<pair geom1="{g1}" geom2="{g2}" condim="{condim}" solref="{PAIR_SOLREF}" solimp="{PAIR_SOLIMP}"/>'
 
 
 def build_scene_xml(spec: SceneSpec) -> str:

@@ -196,3 +196,48 @@ def test_non_finite_env_is_reset_alone(batched):
     assert float(nxt.reward[2]) == 0.0
     assert np.all(np.isfinite(np.asarray(nxt.obs)))
     assert np.all(np.isfinite(np.asarray(nxt.data.qvel)))
+
+
+def _right_arm_ik_action(m, d, qpos, target, grip):
+    """One pd_joint_delta_pos action moving the right TCP toward `target`, hand pointing down."""
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_comPos(m, d)
+    site = m.site("r_tcp").id
+    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jacp, jacr, site)
+    cols = np.arange(9, 16)
+    J = np.vstack([jacp[:, cols], jacr[:, cols]])
+    z_axis = d.site_xmat[site].reshape(3, 3)[:, 2]
+    err = np.concatenate([target - d.site_xpos[site], 0.5 * np.cross(z_axis, [0.0, 0.0, -1.0])])
+    dq = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
+    action = np.zeros(16)
+    action[8:15] = np.clip(dq / 0.1, -1.0, 1.0)
+    action[15] = grip
+    return action
+
+
+def test_scripted_right_arm_grasp_carries_cube_to_goal(pick_cube_env, batched):
+    """Real MJX contacts: the right gripper closes on the cube, holds it and succeeds."""
+    reset, step = batched
+    m = pick_cube_env.model.mj_model
+    d = mujoco.MjData(m)
+    state = reset(jax.random.split(jax.random.PRNGKey(4), 4))
+    cube = np.array([0.0, 0.05, 0.02])
+    goal = np.array([0.0, 0.15, 0.2])
+    qpos = state.data.qpos.at[:, 18:21].set(jnp.asarray(cube)).at[:, 21:25].set(jnp.array([1.0, 0, 0, 0]))
+    # Long episodes for this test: step_count stays below the fixture's episode length.
+    state = state.replace(data=state.data.replace(qpos=qpos), task=state.task.replace(goal=jnp.broadcast_to(goal, (4, 3))))
+    plan = [(cube + [0, 0, 0.08], 1.0, 25), (cube, 1.0, 20), (cube, -1.0, 10), (goal, -1.0, 35)]
+    grasped, success = [], []
+    for target, grip, steps in plan:
+        for _ in range(steps):
+            action = _right_arm_ik_action(m, d, np.asarray(state.data.qpos[0]), target, grip)
+            state = step(state.replace(step_count=jnp.zeros(4, jnp.int32)), jnp.broadcast_to(jnp.asarray(action, jnp.float32), (4, 16)))
+            grasped.append(bool(pick_cube_env.right_grasping(jax.tree.map(lambda x: x[0], state.data))))
+            success.append(bool(state.success[0]))
+    final_cube = np.asarray(state.data.qpos[0, 18:21])
+    assert not any(grasped[:45]), "no grasp before the gripper closes"
+    assert all(grasped[-30:]), grasped
+    assert np.linalg.norm(final_cube - goal) < GOAL_THRESHOLD, final_cube
+    assert success[-1]
