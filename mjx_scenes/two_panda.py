@@ -130,3 +130,29 @@ def pick_cube_spec(half_size: float = 0.02) -> SceneSpec:
     )
     goal = '<site name="goal" pos="0 0.15 0.1" size="0.025" rgba="0.1 0.9 0.1 0.4"/>'
     return SceneSpec(objects=[cube], sites_xml=goal)
+
+
+OBJECT_GEOMS = ("object_sphere", "object_capsule", "object_box", "object_cylinder")
+
+
+def ycb_object_spec() -> SceneSpec:
+    """One object body holding one geom per primitive type (see docs/objects.md).
+
+    Every env activates one geom by giving it the drawn object's size and pair
+    margins of 0; the other three shrink to 1 mm at the centre and get pair margins
+    of -1000 (a contact there is never active). Sizes here are placeholders.
+    """
+    capsule_along_x = "0.7071068 0 0.7071068 0"
+    geoms = (
+        '<geom name="object_sphere" type="sphere" size="0.03" density="300" contype="0" conaffinity="0" '
+        'rgba="0.85 0.35 0.1 1"/>'
+        f'<geom name="object_capsule" type="capsule" size="0.02 0.05" quat="{capsule_along_x}" density="300" '
+        'contype="0" conaffinity="0" rgba="0.85 0.75 0.1 1"/>'
+        '<geom name="object_box" type="box" size="0.03 0.03 0.03" density="300" contype="0" conaffinity="0" '
+        'rgba="0.2 0.4 0.85 1"/>'
+        '<geom name="object_cylinder" type="cylinder" size="0.03 0.05" density="300" contype="0" '
+        'conaffinity="0" rgba="0.6 0.6 0.65 1"/>'
+    )
+    obj = SceneObject(name="object", geom_xml=geoms, geom_names=list(OBJECT_GEOMS), pos=(0.0, -0.15, 0.05))
+    goal = '<site name="goal" pos="0 0.15 0.1" size="0.025" rgba="0.1 0.9 0.1 0.4"/>'
+    return SceneSpec(objects=[obj], sites_xml=goal)

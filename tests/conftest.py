@@ -28,3 +28,17 @@ def batched(pick_cube_env):
     import jax
 
     return jax.jit(jax.vmap(pick_cube_env.reset)), jax.jit(jax.vmap(pick_cube_env.step))
+
+
+@pytest.fixture(scope="session")
+def pick_ycb_env():
+    from jax_kernels.envs import make_env
+
+    return make_env("two_robot_pick_ycb", episode_length=400)
+
+
+@pytest.fixture(scope="session")
+def ycb_batched(pick_ycb_env):
+    import jax
+
+    return jax.jit(jax.vmap(pick_ycb_env.reset)), jax.jit(jax.vmap(pick_ycb_env.step))

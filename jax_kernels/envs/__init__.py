@@ -15,6 +15,13 @@ def _pick_cube(**kwargs):
     return PickCubeEnv(**kwargs)
 
 
+def _pick_ycb(**kwargs):
+    from jax_kernels.envs.pick_ycb import PickYcbEnv
+
+    return PickYcbEnv(**kwargs)
+
+
+_REGISTRY["two_robot_pick_ycb"] = ("Pick Cube's handover with a YCB object drawn per env.", _pick_ycb)
 _REGISTRY["two_robot_pick_cube"] = ("Left arm pushes a cube across, right arm carries it to a goal.", _pick_cube)
 
 

@@ -32,9 +32,11 @@ class EnvState:
     success: jax.Array
     success_once: jax.Array
     episode_return: jax.Array
-    # Task-specific per-episode values (goal, initial joint positions, ...).
+    # Task-specific per-episode values (goal, initial joint positions, object draw, ...).
     task: Any
     key: jax.Array
+    # Domain-randomisation ramp factor in [0, 1] (report Algorithm 1), set by the trainer.
+    rand_beta: jax.Array
 
 
 @dataclass(frozen=True)

@@ -128,7 +128,7 @@ class PickCubeEnv:
         )
 
     # -- reset -----------------------------------------------------------------
-    def _initial_data(self, key: jax.Array):
+    def _initial_data(self, key: jax.Array, rand_beta):
         k_arm, k_xy, k_yaw, k_goal = jax.random.split(key, 4)
         qpos = jnp.asarray(self.model.mj_model.qpos0, dtype=jnp.float32)
         home = jnp.asarray(HOME_QPOS)
@@ -156,9 +156,10 @@ class PickCubeEnv:
         task = PickCubeTask(goal=goal, left_arm_init=qpos[self.left.qpos[:7]])
         return data, task
 
-    def reset(self, key: jax.Array) -> EnvState:
+    def reset(self, key: jax.Array, rand_beta=0.0) -> EnvState:
         key, sub = jax.random.split(key)
-        data, task = self._initial_data(sub)
+        rand_beta = jnp.asarray(rand_beta, jnp.float32)
+        data, task = self._initial_data(sub, rand_beta)
         obs = self.observe(data, task)
         zero = jnp.zeros(())
         return EnvState(
@@ -174,6 +175,7 @@ class PickCubeEnv:
             episode_return=zero,
             task=task,
             key=key,
+            rand_beta=rand_beta,
         )
 
     # -- observation and reward -------------------------------------------------
@@ -221,10 +223,14 @@ class PickCubeEnv:
             right_arm_qvel=data.qvel[self.right.qvel[:7]],
         )
 
+    def mjx_model_for(self, task) -> mjx.Model:
+        """The physics model of one env (shared here; per-env objects override it)."""
+        return self.model.mjx_model
+
     # -- step --------------------------------------------------------------------
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         ctrl = action_to_ctrl(self.model, state.data.qpos, action)
-        data = physics_step(self.model, state.data, ctrl)
+        data = physics_step(self.mjx_model_for(state.task), state.data, ctrl)
         finite = is_finite_data(data)
         # A diverged env keeps its last finite state for this step's outputs, then resets.
         data = select_tree(finite, data, state.data)
@@ -249,7 +255,7 @@ class PickCubeEnv:
             success_once=success_once,
             episode_return=episode_return,
         )
-        fresh = self.reset(state.key)
+        fresh = self.reset(state.key, state.rand_beta)
         # Episode statistics of the finished episode stay readable on the done step.
         reset_state = fresh.replace(
             reward=reward,

@@ -76,12 +76,15 @@ def action_to_ctrl(model: TwoPandaModel, qpos: jax.Array, action: jax.Array) -> 
     return ctrl
 
 
-def physics_step(model: TwoPandaModel, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
-    """Advance one control step (CONTROL_SUBSTEPS physics steps) with fixed ctrl."""
+def physics_step(mjx_model: mjx.Model, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
+    """Advance one control step (CONTROL_SUBSTEPS physics steps) with fixed ctrl.
+
+    `mjx_model` may carry per-env fields (object sizes, masses, frictions).
+    """
     data = data.replace(ctrl=ctrl)
 
     def substep(d, _):
-        return mjx.step(model.mjx_model, d), None
+        return mjx.step(mjx_model, d), None
 
     data, _ = jax.lax.scan(substep, data, None, length=CONTROL_SUBSTEPS)
     return data

@@ -1,0 +1,109 @@
+"""YCB catalog (stable ids, real masses), per-env objects in one model, the randomisation ramp."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from jax_kernels.envs.objects import ramp
+from mjx_scenes.ycb import BY_NAME, CATALOG, CATEGORIES, catalog_arrays, catalog_fingerprint
+
+
+def test_catalog_has_30_plus_objects_with_stable_explicit_ids():
+    assert len(CATALOG) >= 30
+    ids = [o.object_id for o in CATALOG]
+    assert len(set(ids)) == len(ids)
+    # Pinned: renumbering would silently break every checkpoint.
+    assert BY_NAME["002_master_chef_can"].object_id == 0
+    assert BY_NAME["011_banana"].object_id == 9
+    assert BY_NAME["077_rubiks_cube"].object_id == 38
+    assert CATEGORIES["ball"] == 8 and BY_NAME["056_tennis_ball"].category_id == 8
+    assert catalog_fingerprint() == "5d986329fe15663b"
+
+
+@pytest.mark.parametrize("name", ["003_cracker_box", "011_banana", "013_apple", "005_tomato_soup_can"])
+def test_nominal_mass_is_real_mass_and_inertia_matches_mujoco(name):
+    obj = BY_NAME[name]
+    arrays = catalog_arrays([obj.object_id])
+    assert arrays["mass"][0] == pytest.approx(obj.mass_kg)
+    # MuJoCo's own inertia for the same primitive, density = real mass / volume.
+    size = " ".join(f"{x:.6f}" for x in obj.size)
+    quat = ' quat="0.7071068 0 0.7071068 0"' if obj.primitive == "capsule" else ""
+    xml = (
+        f'<mujoco><worldbody><body><freejoint/><geom type="{obj.primitive}" size="{size}"{quat} '
+        f'density="{obj.mass_kg / obj.volume()}"/></body></worldbody></mujoco>'
+    )
+    m = mujoco.MjModel.from_xml_string(xml)
+    assert m.body_mass[1] == pytest.approx(obj.mass_kg, rel=1e-4)
+    # MuJoCo stores principal axes (sorted); compare as multisets.
+    np.testing.assert_allclose(sorted(m.body_inertia[1]), sorted(obj.unit_inertia() * obj.mass_kg), rtol=1e-3)
+
+
+def test_ramp_follows_algorithm_1():
+    assert ramp(1.0, 0.5, 5.0, 0.0) == (1.0, 1.0)
+    assert ramp(1.0, 0.5, 5.0, 0.5) == (0.75, 3.0)
+    assert ramp(1.0, 0.5, 5.0, 1.0) == (0.5, 5.0)
+
+
+def test_draws_stay_in_the_ramped_ranges(pick_ycb_env):
+    table = pick_ycb_env.objects
+    keys = jax.random.split(jax.random.PRNGKey(0), 2000)
+    for beta in (0.0, 0.5, 1.0):
+        draws = jax.jit(jax.vmap(lambda k: table.draw(k, beta)))(keys)
+        for name, (default, lo, hi) in table.ranges.items():
+            values = np.asarray(getattr(draws, name))
+            rlo, rhi = ramp(default, lo, hi, beta)
+            assert values.min() >= rlo - 1e-6 and values.max() <= rhi + 1e-6, (name, beta)
+            if beta == 1.0:
+                assert values.min() < rlo + 0.1 * (rhi - rlo) and values.max() > rhi - 0.1 * (rhi - rlo)
+        mass = np.asarray(draws.mass)
+        real = np.asarray(table.arrays["mass"])[np.asarray(draws.index)]
+        np.testing.assert_allclose(mass, real * np.asarray(draws.density) * np.asarray(draws.scale) ** 3, rtol=1e-5)
+    assert len(np.unique(np.asarray(draws.object_id))) == table.num_objects
+
+
+def test_different_objects_rest_at_different_heights(pick_ycb_env, ycb_batched):
+    """One compiled model, four envs, four balls dropped from 15 cm: each settles at its own radius."""
+    reset, step = ycb_batched
+    table = pick_ycb_env.objects
+    names = ["058_golf_ball", "057_racquetball", "056_tennis_ball", "014_lemon"]
+    ids = list(np.asarray(table.arrays["object_id"]))
+    index = jnp.array([ids.index(BY_NAME[n].object_id) for n in names])
+    state = reset(jax.random.split(jax.random.PRNGKey(7), 4))
+    draws = jax.vmap(lambda k, i: table.draw(k, 0.0, i))(jax.random.split(jax.random.PRNGKey(8), 4), index)
+    c = pick_ycb_env.cube_qpos
+    qpos = state.data.qpos.at[:, c + 2].set(0.15)
+    state = state.replace(data=state.data.replace(qpos=qpos), task=state.task.replace(obj=draws))
+    for _ in range(20):
+        state = step(state, jnp.zeros((4, 16)))
+    assert not np.any(np.asarray(state.done))
+    z = np.asarray(state.data.xpos[:, pick_ycb_env.object_body, 2])
+    radii = np.array([BY_NAME[n].size[0] for n in names])
+    np.testing.assert_allclose(z, radii, atol=2e-3)
+    assert len(set(np.round(z, 3).tolist())) == 4, z
+
+
+def test_pick_ycb_shapes_finite_rollout_and_success(pick_ycb_env, ycb_batched):
+    reset, step = ycb_batched
+    state = reset(jax.random.split(jax.random.PRNGKey(8), 4))
+    assert state.obs.shape == (4, 68)
+    priv = jax.vmap(pick_ycb_env.privileged)(state.data, state.task)
+    assert priv.shape == (4, 11)
+    key = jax.random.PRNGKey(9)
+    for _ in range(60):
+        key, k = jax.random.split(key)
+        state = step(state, jax.random.uniform(k, (4, 16), minval=-1, maxval=1))
+        assert np.all(np.isfinite(np.asarray(state.obs)))
+        assert not np.any(np.asarray(state.success))
+    # Scripted goal state: the object held at the goal (placed there, static arms) succeeds.
+    c = pick_ycb_env.cube_qpos
+    goal = jnp.array([0.0, 0.15, 0.06])
+    state = reset(jax.random.split(jax.random.PRNGKey(10), 4))
+    qpos = state.data.qpos.at[:2, c : c + 3].set(goal)
+    task = state.task.replace(goal=jnp.broadcast_to(goal, (4, 3)))
+    state = state.replace(data=state.data.replace(qpos=qpos), task=task)
+    nxt = step(state, jnp.zeros((4, 16)))
+    assert np.asarray(nxt.success).tolist() == [True, True, False, False]
