@@ -128,13 +128,20 @@ class PickCubeEnv:
         )
 
     # -- reset -----------------------------------------------------------------
-    def _initial_data(self, key: jax.Array, rand_beta):
-        k_arm, k_xy, k_yaw, k_goal = jax.random.split(key, 4)
+    def _arms_at_home(self, key: jax.Array):
+        """qpos0 with both arms at the start pose plus N(0, START_NOISE) joint noise, and its ctrl."""
         qpos = jnp.asarray(self.model.mj_model.qpos0, dtype=jnp.float32)
         home = jnp.asarray(HOME_QPOS)
-        noise = START_NOISE * jax.random.normal(k_arm, (2, 7))
+        noise = START_NOISE * jax.random.normal(key, (2, 7))
+        ctrl = jnp.zeros(self.model.mj_model.nu)
         for k, arm in enumerate(self.model.arms):
             qpos = qpos.at[arm.qpos].set(home.at[:7].add(noise[k]))
+            ctrl = ctrl.at[arm.ctrl].set(qpos[arm.qpos])
+        return qpos, ctrl
+
+    def _initial_data(self, key: jax.Array, rand_beta):
+        k_arm, k_xy, k_yaw, k_goal = jax.random.split(key, 4)
+        qpos, ctrl = self._arms_at_home(k_arm)
         lo = jnp.array([CUBE_X[0], CUBE_Y[0]])
         hi = jnp.array([CUBE_X[1], CUBE_Y[1]])
         xy = jax.random.uniform(k_xy, (2,), minval=lo, maxval=hi)
@@ -148,8 +155,6 @@ class PickCubeEnv:
             minval=jnp.array([GOAL_X[0], GOAL_Y[0], GOAL_Z[0]]),
             maxval=jnp.array([GOAL_X[1], GOAL_Y[1], GOAL_Z[1]]),
         )
-        ctrl = jnp.zeros(self.model.mj_model.nu).at[self.left.ctrl].set(qpos[self.left.qpos])
-        ctrl = ctrl.at[self.right.ctrl].set(qpos[self.right.qpos])
         data = self._data_template.replace(qpos=qpos, ctrl=ctrl)
         # Kinematics only: the next physics step recomputes everything else.
         data = mjx.kinematics(self.model.mjx_model, data)

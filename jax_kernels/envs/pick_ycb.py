@@ -30,11 +30,10 @@ from jax_kernels.envs.pick_cube import (
     CUBE_Y,
     GOAL_X,
     GOAL_Y,
-    START_NOISE,
     PickCubeEnv,
     pick_cube_reward,
 )
-from jax_kernels.envs.two_panda import ACTION_SIZE, HOME_QPOS, TwoPandaModel, contact_touching, quat_from_yaw
+from jax_kernels.envs.two_panda import ACTION_SIZE, TwoPandaModel, contact_touching, quat_from_yaw
 from mjx_scenes.two_panda import CONTROL_DT, PHYSICS_DT, build_scene_xml, ycb_object_spec
 from mjx_scenes.ycb import CATALOG
 
@@ -90,11 +89,7 @@ class PickYcbEnv(PickCubeEnv):
     def _initial_data(self, key, rand_beta):
         k_arm, k_obj, k_xy, k_yaw, k_goal, k_lift = jax.random.split(key, 6)
         obj = self.objects.draw(k_obj, rand_beta)
-        qpos = jnp.asarray(self.model.mj_model.qpos0, dtype=jnp.float32)
-        noise = START_NOISE * jax.random.normal(k_arm, (2, 7))
-        home = jnp.asarray(HOME_QPOS)
-        for k, arm in enumerate(self.model.arms):
-            qpos = qpos.at[arm.qpos].set(home.at[:7].add(noise[k]))
+        qpos, ctrl = self._arms_at_home(k_arm)
         xy = jax.random.uniform(k_xy, (2,), minval=jnp.array([CUBE_X[0], CUBE_Y[0]]), maxval=jnp.array([CUBE_X[1], CUBE_Y[1]]))
         yaw = jax.random.uniform(k_yaw, (), minval=0.0, maxval=2 * jnp.pi)
         c = self.cube_qpos
@@ -103,9 +98,6 @@ class PickYcbEnv(PickCubeEnv):
         goal_xy = jax.random.uniform(k_goal, (2,), minval=jnp.array([GOAL_X[0], GOAL_Y[0]]), maxval=jnp.array([GOAL_X[1], GOAL_Y[1]]))
         lift = jax.random.uniform(k_lift, (), minval=GOAL_LIFT[0], maxval=GOAL_LIFT[1])
         goal = jnp.array([goal_xy[0], goal_xy[1], obj.half_height + lift])
-        ctrl = jnp.zeros(self.model.mj_model.nu)
-        for arm in self.model.arms:
-            ctrl = ctrl.at[arm.ctrl].set(qpos[arm.qpos])
         data = mjx.kinematics(self.model.mjx_model, self._data_template.replace(qpos=qpos, ctrl=ctrl))
         return data, PickYcbTask(goal=goal, left_arm_init=qpos[self.left.qpos[:7]], obj=obj)
 
