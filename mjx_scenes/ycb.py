@@ -186,19 +186,24 @@ def catalog_fingerprint() -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def catalog_arrays(object_ids=None) -> dict[str, np.ndarray]:
-    """Per-object arrays (indexed by position in `object_ids`) for the JAX kernels."""
+def catalog_arrays(object_ids=None, base_scale=None) -> dict[str, np.ndarray]:
+    """Per-object arrays (indexed by position in `object_ids`) for the JAX kernels.
+
+    `base_scale` (one per object) is a task's own resizing (Lift YCB enlarges round
+    objects beyond one gripper); it scales sizes, and mass as scale^3 like any scale.
+    """
     objs = [CATALOG[i] for i in (object_ids if object_ids is not None else range(len(CATALOG)))]
+    base = np.ones(len(objs)) if base_scale is None else np.asarray(base_scale, np.float64)
     size = np.zeros((len(objs), 3), np.float32)
     for k, o in enumerate(objs):
-        size[k, : len(o.size)] = o.size
+        size[k, : len(o.size)] = np.asarray(o.size) * base[k]
     return dict(
         object_id=np.array([o.object_id for o in objs], np.int32),
         category_id=np.array([o.category_id for o in objs], np.int32),
         primitive=np.array([o.primitive_id for o in objs], np.int32),
         size=size,
-        mass=np.array([o.mass_kg for o in objs], np.float32),
-        unit_inertia=np.stack([o.unit_inertia() for o in objs]).astype(np.float32),
-        half_height=np.array([o.resting_half_height() for o in objs], np.float32),
-        rbound=np.array([o.bounding_radius() for o in objs], np.float32),
+        mass=(np.array([o.mass_kg for o in objs]) * base**3).astype(np.float32),
+        unit_inertia=(np.stack([o.unit_inertia() for o in objs]) * base[:, None] ** 2).astype(np.float32),
+        half_height=(np.array([o.resting_half_height() for o in objs]) * base).astype(np.float32),
+        rbound=(np.array([o.bounding_radius() for o in objs]) * base).astype(np.float32),
     )

@@ -22,6 +22,13 @@ def _pick_ycb(**kwargs):
 
 
 _REGISTRY["two_robot_pick_ycb"] = ("Pick Cube's handover with a YCB object drawn per env.", _pick_ycb)
+def _lift_ycb(**kwargs):
+    from jax_kernels.envs.lift_ycb import LiftYcbEnv
+
+    return LiftYcbEnv(**kwargs)
+
+
+_REGISTRY["two_robot_lift_ycb"] = ("Both arms lift a round YCB object too large for one gripper.", _lift_ycb)
 _REGISTRY["two_robot_pick_cube"] = ("Left arm pushes a cube across, right arm carries it to a goal.", _pick_cube)
 
 

@@ -48,9 +48,17 @@ def ramp(default: float, low: float, high: float, beta):
 class ObjectTable:
     """Static arrays of a task's object list plus the model indices they write to."""
 
-    def __init__(self, model, object_ids, scale=(1.0, 0.7, 1.2), density=(1.0, 0.5, 5.0), friction=(1.0, 0.5, 1.1)):
+    def __init__(
+        self,
+        model,
+        object_ids,
+        scale=(1.0, 0.7, 1.2),
+        density=(1.0, 0.5, 5.0),
+        friction=(1.0, 0.5, 1.1),
+        base_scale=None,
+    ):
         m = model.mj_model
-        self.arrays = {k: jnp.asarray(v) for k, v in catalog_arrays(object_ids).items()}
+        self.arrays = {k: jnp.asarray(v) for k, v in catalog_arrays(object_ids, base_scale).items()}
         self.num_objects = len(object_ids)
         self.geom_ids = np.array([m.geom(g).id for g in OBJECT_GEOMS])
         assert tuple(OBJECT_GEOMS) == tuple(f"object_{p}" for p in PRIMITIVES)
