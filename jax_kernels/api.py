@@ -52,6 +52,8 @@ def _make_task(cfg: dict):
     kwargs = {}
     if task.get("episode_length"):
         kwargs["episode_length"] = task["episode_length"]
+    if cfg.get("randomization"):
+        kwargs["randomization"] = cfg["randomization"]
     return make_env(task["name"], **kwargs)
 
 
@@ -88,7 +90,8 @@ class PpoTrainer:
     def evaluate(self) -> dict[str, np.ndarray]:
         key = jax.random.fold_in(self._eval_key, self.evaluations)
         self.evaluations += 1
-        return _to_numpy(self._evaluate(self.state.actor_params, key, self.eval_envs))
+        beta = self.env.rand.beta(self.state.iteration * self.ppo_cfg.batch_size)
+        return _to_numpy(self._evaluate(self.state.actor_params, key, self.eval_envs, beta))
 
     def save_checkpoint(self, directory: str) -> None:
         """Every leaf of the training state (params, optimiser, env states, keys) as .npz."""
@@ -135,7 +138,9 @@ def bench(config_json: str, iterations: int) -> dict:
         return s
 
     physics = jax.jit(physics, donate_argnums=0)
-    env_state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
+    # With randomisation enabled, bench at the end of the ramp (every range at full width).
+    full_beta = env.rand.beta(np.iinfo(np.int64).max)
+    env_state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), n), full_beta)
     t0 = time.perf_counter()
     env_state = jax.block_until_ready(physics(env_state, jax.random.PRNGKey(1)))
     physics_compile = time.perf_counter() - t0
@@ -165,5 +170,6 @@ def bench(config_json: str, iterations: int) -> dict:
         ppo_env_steps_per_s=iterations * n * steps / ppo_s,
         physics_compile_s=physics_compile,
         ppo_compile_s=ppo_compile,
+        randomization=bool(env.rand.enabled),
         jax_version=jax.__version__,
     )

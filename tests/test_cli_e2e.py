@@ -85,6 +85,8 @@ def test_metrics_file_schema_and_values(smoke_run):
     _assert_schema_and_finite(table, METRIC_COLUMNS, rows=3)
     assert table.column("iteration").to_pylist() == [1, 2, 3]
     assert table.column("env_steps").to_pylist() == [80, 160, 240]
+    # smoke.toml ramps the randomisation over steps 0..160 (iteration k starts at step 80 (k - 1)).
+    assert table.column("rand_beta").to_pylist() == [0.0, 0.5, 1.0]
     df = pl.read_ipc(out / "metrics.arrow")
     assert df.height == 3 and df["env_steps_per_s"].min() > 0
 
@@ -119,10 +121,15 @@ def test_inspect_and_eval_read_the_run(smoke_run):
     assert 0.0 <= result["success_once"] <= 1.0 and math.isfinite(result["episode_return"])
 
 
-def test_tasks_lists_pick_cube():
-    tasks = json.loads(cli("--json", "tasks").stdout)
-    pick = next(t for t in tasks if t["name"] == "two_robot_pick_cube")
-    assert pick["episode_length"] == 100 and pick["action_size"] == 16 and pick["observation_size"] == 61
+def test_tasks_lists_every_task_with_sizes():
+    tasks = {t["name"]: t for t in json.loads(cli("--json", "tasks").stdout)}
+    assert sorted(tasks) == ["two_robot_lift_ycb", "two_robot_pick_cube", "two_robot_pick_ycb"]
+    sizes = {name: (t["episode_length"], t["observation_size"], t["action_size"]) for name, t in tasks.items()}
+    assert sizes == {
+        "two_robot_pick_cube": (100, 61, 16),
+        "two_robot_pick_ycb": (50, 68, 16),
+        "two_robot_lift_ycb": (50, 68, 16),
+    }
 
 
 @pytest.mark.parametrize(
@@ -131,7 +138,7 @@ def test_tasks_lists_pick_cube():
         ("ppo.gamma=3", "key `ppo.gamma` = 3 is out of range; allowed: 0 to 1"),
         ("ppo.learning_rat=0.1", "unknown field `learning_rat`"),
         ("task.num_envs=many", "key `task.num_envs`"),
-        ("task.name=no_such_task", "key `task.name` = \"no_such_task\" is not a known task; allowed: two_robot_pick_cube"),
+        ("task.name=no_such_task", "key `task.name` = \"no_such_task\" is not a known task; allowed: two_robot_lift_ycb, two_robot_pick_cube, two_robot_pick_ycb"),
     ],
 )
 def test_bad_config_exits_2_and_creates_nothing(tmp_path, override, message):

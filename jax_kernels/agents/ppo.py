@@ -150,6 +150,10 @@ def make_ppo(env, cfg: PpoConfig):
         return PpoState(actor_params, critic_params, opt_state, env_state, key, jnp.zeros((), jnp.int32))
 
     def rollout(state: PpoState):
+        # Algorithm 1: the ramp factor of this iteration's global step, read by resets and pushes.
+        beta = env.rand.beta(state.iteration * cfg.batch_size)
+        start = state.env_state.replace(rand_beta=jnp.full_like(state.env_state.rand_beta, beta))
+
         def one_step(carry, _):
             env_state, key = carry
             key, k_act = jax.random.split(key)
@@ -174,7 +178,7 @@ def make_ppo(env, cfg: PpoConfig):
             )
             return (nxt, key), tr
 
-        (env_state, key), traj = jax.lax.scan(one_step, (state.env_state, state.key), None, length=cfg.rollout_steps)
+        (env_state, key), traj = jax.lax.scan(one_step, (start, state.key), None, length=cfg.rollout_steps)
         return env_state, key, traj
 
     def update(state: PpoState, traj: Transition, key):
@@ -242,13 +246,14 @@ def make_ppo(env, cfg: PpoConfig):
             success_at_end=(traj.success * done).sum() / safe,
             nonfinite_resets=traj.terminated.sum(),
             action_std=jnp.exp(log_std).mean(),
+            rand_beta=env.rand.beta(state.iteration * cfg.batch_size),
         )
         new_state = PpoState(actor_params, critic_params, opt_state, env_state, key, state.iteration + 1)
         return new_state, metrics
 
-    def evaluate(actor_params, key, num_envs: int):
-        """One episode per env with the deterministic (mean) policy."""
-        env_state = v_reset(jax.random.split(key, num_envs))
+    def evaluate(actor_params, key, num_envs: int, rand_beta=0.0):
+        """One episode per env with the deterministic (mean) policy, randomised at `rand_beta`."""
+        env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), rand_beta)
 
         def one_step(carry, _):
             env_state, finished, once, at_end, ret, length = carry

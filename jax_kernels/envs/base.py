@@ -37,6 +37,10 @@ class EnvState:
     key: jax.Array
     # Domain-randomisation ramp factor in [0, 1] (report Algorithm 1), set by the trainer.
     rand_beta: jax.Array
+    # Per-episode observation noise: 18 arm joint positions, then 3 object position.
+    obs_noise: jax.Array
+    # External force on the object (world frame, N), decaying between pushes.
+    disturbance: jax.Array
 
 
 @dataclass(frozen=True)

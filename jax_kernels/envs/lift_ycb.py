@@ -58,10 +58,10 @@ def lift_ycb_reward(obj_pos, goal, left_tcp, right_tcp, left_contact, right_cont
 class LiftYcbEnv(PickYcbEnv):
     name = "two_robot_lift_ycb"
 
-    def __init__(self, episode_length: int = 50, object_ids=ROUND_OBJECT_IDS):
-        super().__init__(episode_length=episode_length, object_ids=object_ids)
+    def __init__(self, episode_length: int = 50, object_ids=ROUND_OBJECT_IDS, randomization: dict | None = None):
+        super().__init__(episode_length=episode_length, object_ids=object_ids, randomization=randomization)
         base_scale = [LIFT_DIAMETER / (2 * CATALOG[i].size[0]) for i in object_ids]
-        self.objects = ObjectTable(self.model, list(object_ids), base_scale=base_scale)
+        self.objects = ObjectTable(self.model, list(object_ids), base_scale=base_scale, **self._object_ranges())
         self.spec = replace(
             self.spec,
             name=self.name,
@@ -81,6 +81,9 @@ class LiftYcbEnv(PickYcbEnv):
         goal = jnp.array([xy[0], xy[1], obj.half_height + lift])
         data = mjx.kinematics(self.model.mjx_model, self._data_template.replace(qpos=qpos, ctrl=ctrl))
         return data, PickYcbTask(goal=goal, left_arm_init=qpos[self.left.qpos[:7]], obj=obj)
+
+    def object_grasped(self, data, task: PickYcbTask) -> jax.Array:
+        return self.touching(data, task, self.left) & self.touching(data, task, self.right)
 
     def touching(self, data, task: PickYcbTask, arm) -> jax.Array:
         """Either finger pad of `arm` touches the object."""

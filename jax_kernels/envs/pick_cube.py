@@ -23,6 +23,7 @@ from flax import struct
 from mujoco import mjx
 
 from jax_kernels.envs.base import EnvState, TaskSpec, is_finite_data, select_tree
+from jax_kernels.envs.randomization import Randomization, disturbance_step, sample_obs_noise
 from jax_kernels.envs.two_panda import (
     ACTION_SIZE,
     HOME_QPOS,
@@ -108,8 +109,9 @@ class PickCubeEnv:
 
     name = "two_robot_pick_cube"
 
-    def __init__(self, episode_length: int = 100):
+    def __init__(self, episode_length: int = 100, randomization: dict | None = None):
         self.episode_length = episode_length
+        self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF)))
         self.left, self.right = self.model.arms
         self.cube_body = self.model.body_id("cube")
@@ -162,10 +164,16 @@ class PickCubeEnv:
         return data, task
 
     def reset(self, key: jax.Array, rand_beta=0.0) -> EnvState:
-        key, sub = jax.random.split(key)
+        key, sub, k_joint, k_obj = jax.random.split(key, 4)
         rand_beta = jnp.asarray(rand_beta, jnp.float32)
         data, task = self._initial_data(sub, rand_beta)
-        obs = self.observe(data, task)
+        obs_noise = jnp.concatenate(
+            [
+                sample_obs_noise(k_joint, rand_beta, 18, self.rand.joint_noise),
+                sample_obs_noise(k_obj, rand_beta, 3, self.rand.object_noise),
+            ]
+        )
+        obs = self.observe(self._noisy(data, obs_noise), task)
         zero = jnp.zeros(())
         return EnvState(
             data=data,
@@ -181,6 +189,8 @@ class PickCubeEnv:
             task=task,
             key=key,
             rand_beta=rand_beta,
+            obs_noise=obs_noise,
+            disturbance=jnp.zeros(3),
         )
 
     # -- observation and reward -------------------------------------------------
@@ -205,11 +215,15 @@ class PickCubeEnv:
         ]
         return jnp.concatenate(parts).astype(jnp.float32)
 
-    def right_grasping(self, data: mjx.Data) -> jax.Array:
-        pads = self.right.pad_geoms
+    def arm_grasping(self, data: mjx.Data, arm) -> jax.Array:
+        """Both finger pads of `arm` touch the cube."""
+        pads = arm.pad_geoms
         return contact_touching(data, int(pads[0]), self.cube_geom) & contact_touching(
             data, int(pads[1]), self.cube_geom
         )
+
+    def right_grasping(self, data: mjx.Data) -> jax.Array:
+        return self.arm_grasping(data, self.right)
 
     def reward(self, data: mjx.Data, task: PickCubeTask):
         pads = self.right.pad_geoms
@@ -228,6 +242,22 @@ class PickCubeEnv:
             right_arm_qvel=data.qvel[self.right.qvel[:7]],
         )
 
+    def _noisy(self, data: mjx.Data, obs_noise: jax.Array) -> mjx.Data:
+        """The data the policy observes: joint and object positions with the episode's noise."""
+        idx = jnp.concatenate([jnp.asarray(self.left.qpos), jnp.asarray(self.right.qpos)])
+        qpos = data.qpos.at[idx].add(obs_noise[:18])
+        qpos = qpos.at[self.cube_qpos : self.cube_qpos + 3].add(obs_noise[18:])
+        return data.replace(qpos=qpos)
+
+    def object_body_id(self) -> int:
+        return self.cube_body
+
+    def object_mass(self, task) -> jax.Array:
+        return jnp.asarray(self.model.mj_model.body_mass[self.cube_body], jnp.float32)
+
+    def object_grasped(self, data: mjx.Data, task) -> jax.Array:
+        return self.arm_grasping(data, self.left) | self.arm_grasping(data, self.right)
+
     def mjx_model_for(self, task) -> mjx.Model:
         """The physics model of one env (shared here; per-env objects override it)."""
         return self.model.mjx_model
@@ -235,11 +265,19 @@ class PickCubeEnv:
     # -- step --------------------------------------------------------------------
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         ctrl = action_to_ctrl(self.model, state.data.qpos, action)
-        data = physics_step(self.mjx_model_for(state.task), state.data, ctrl)
+        # External disturbance on the object while it is grasped (FACTS section 5).
+        k_push = jax.random.fold_in(state.key, state.step_count)
+        grasped = self.object_grasped(state.data, state.task)
+        force = disturbance_step(
+            k_push, state.disturbance, state.rand_beta, self.object_mass(state.task), grasped, self.rand
+        )
+        body = self.object_body_id()
+        xfrc = state.data.xfrc_applied.at[body, :3].set(force)
+        data = physics_step(self.mjx_model_for(state.task), state.data.replace(xfrc_applied=xfrc), ctrl)
         finite = is_finite_data(data)
         # A diverged env keeps its last finite state for this step's outputs, then resets.
         data = select_tree(finite, data, state.data)
-        obs = self.observe(data, state.task)
+        obs = self.observe(self._noisy(data, state.obs_noise), state.task)
         reward, _, success = self.reward(data, state.task)
         reward = jnp.where(finite, reward, 0.0)
         # Counters restart on the step after a done (whose state still shows the old episode).
@@ -259,6 +297,7 @@ class PickCubeEnv:
             success=success,
             success_once=success_once,
             episode_return=episode_return,
+            disturbance=force,
         )
         fresh = self.reset(state.key, state.rand_beta)
         # Episode statistics of the finished episode stay readable on the done step.

@@ -25,6 +25,7 @@ from mujoco import mjx
 
 from jax_kernels.envs.base import TaskSpec
 from jax_kernels.envs.objects import ObjectDraw, ObjectTable
+from jax_kernels.envs.randomization import Randomization
 from jax_kernels.envs.pick_cube import (
     CUBE_X,
     CUBE_Y,
@@ -65,12 +66,13 @@ class PickYcbTask:
 class PickYcbEnv(PickCubeEnv):
     name = "two_robot_pick_ycb"
 
-    def __init__(self, episode_length: int = 50, object_ids=PICK_OBJECT_IDS):
+    def __init__(self, episode_length: int = 50, object_ids=PICK_OBJECT_IDS, randomization: dict | None = None):
         self.episode_length = episode_length
+        self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(ycb_object_spec()))
         self.left, self.right = self.model.arms
         self.cube_qpos = self.model.free_joint_qpos("object")
-        self.objects = ObjectTable(self.model, list(object_ids))
+        self.objects = ObjectTable(self.model, list(object_ids), **self._object_ranges())
         self.object_body = self.objects.body_id
         self._data_template = mjx.make_data(self.model.mjx_model)
         self.spec = TaskSpec(
@@ -82,6 +84,19 @@ class PickYcbEnv(PickCubeEnv):
             control_dt=CONTROL_DT,
             physics_dt=PHYSICS_DT,
         )
+
+    def _object_ranges(self) -> dict:
+        # Table 1: every parameter defaults to 1 and ramps to its configured [low, high].
+        return {k: (1.0, *getattr(self.rand, k)) for k in ("scale", "density", "friction")}
+
+    def object_body_id(self) -> int:
+        return self.object_body
+
+    def object_mass(self, task: PickYcbTask) -> jax.Array:
+        return task.obj.mass
+
+    def object_grasped(self, data, task: PickYcbTask) -> jax.Array:
+        return self.grasping(data, task, self.left) | self.grasping(data, task, self.right)
 
     def mjx_model_for(self, task: PickYcbTask) -> mjx.Model:
         return self.objects.apply(self.model.mjx_model, task.obj)
@@ -105,7 +120,8 @@ class PickYcbEnv(PickCubeEnv):
         return data.site_xpos[arm.tcp_site], data.site_xmat[arm.tcp_site].reshape(3, 3)
 
     def observe(self, data, task: PickYcbTask):
-        obj_pos = data.xpos[self.object_body]
+        # Position from qpos (equal to the body position), where the observation noise goes.
+        obj_pos = data.qpos[self.cube_qpos : self.cube_qpos + 3]
         obj_rot = data.xmat[self.object_body].reshape(3, 3)
         parts_x = [data.qpos[self.left.qpos], data.qpos[self.right.qpos], data.qvel[self.left.qvel], data.qvel[self.right.qvel]]
         rel, goal_in = [], []

@@ -65,6 +65,8 @@ pub struct PipelineConfig {
     pub train: TrainConfig,
     #[serde(default)]
     pub eval: EvalConfig,
+    #[serde(default)]
+    pub randomization: RandomizationConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -180,6 +182,51 @@ impl Default for EvalConfig {
     }
 }
 
+/// Domain randomisation (report Algorithm 1, Table 1): every range ramps from its
+/// default (1 for scale, density, friction; 0 for force and noise) to its full
+/// width between `start_step` and `end_step` global env steps.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RandomizationConfig {
+    pub enabled: bool,
+    pub start_step: u64,
+    pub end_step: u64,
+    /// Object scale [low, high].
+    pub scale: [f64; 2],
+    /// Object density factor [low, high] (1 = the object's real mass).
+    pub density: [f64; 2],
+    /// Friction coefficient of the object's contacts [low, high].
+    pub friction: [f64; 2],
+    /// Largest external push on a grasped object, N per kg of object mass.
+    pub disturbance_force: f64,
+    /// Per-step decay of the previous push.
+    pub disturbance_decay: f64,
+    /// Per-step probability of a new push.
+    pub disturbance_probability: f64,
+    /// Per-episode uniform noise on observed joint positions (rad).
+    pub joint_noise: f64,
+    /// Per-episode uniform noise on the observed object position (m).
+    pub object_noise: f64,
+}
+
+impl Default for RandomizationConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            start_step: 0,
+            end_step: 10_000_000,
+            scale: [0.7, 1.2],
+            density: [0.5, 5.0],
+            friction: [0.5, 1.1],
+            disturbance_force: 2.0,
+            disturbance_decay: 0.8,
+            disturbance_probability: 0.1,
+            joint_noise: 0.005,
+            object_noise: 0.005,
+        }
+    }
+}
+
 impl PipelineConfig {
     /// Env steps one training iteration collects.
     pub fn steps_per_iteration(&self) -> u64 {
@@ -244,6 +291,20 @@ impl PipelineConfig {
         check!("train.total_env_steps", self.train.total_env_steps, |v| v >= 1, "at least 1");
         check!("train.checkpoint_every", self.train.checkpoint_every, |v| v >= 1, "at least 1");
         check!("eval.num_envs", self.eval.num_envs, |v| (1..=65_536).contains(&v), "1 to 65536");
+        let r = &self.randomization;
+        if r.end_step <= r.start_step {
+            return Err(range("randomization.end_step", r.end_step.to_string(), "greater than randomization.start_step"));
+        }
+        for (key, [lo, hi]) in [("randomization.scale", r.scale), ("randomization.density", r.density), ("randomization.friction", r.friction)] {
+            if !(lo > 0.0 && lo <= hi && hi.is_finite()) {
+                return Err(range(key, format!("[{lo}, {hi}]"), "[low, high] with 0 < low <= high"));
+            }
+        }
+        check!("randomization.disturbance_force", r.disturbance_force, |v: f64| (0.0..=100.0).contains(&v), "0 to 100");
+        check!("randomization.disturbance_decay", r.disturbance_decay, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
+        check!("randomization.disturbance_probability", r.disturbance_probability, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
+        check!("randomization.joint_noise", r.joint_noise, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
+        check!("randomization.object_noise", r.object_noise, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
         let batch = self.steps_per_iteration();
         if batch % u64::from(p.num_minibatches) != 0 {
             return Err(ConfigError::Inconsistent {
@@ -326,6 +387,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
         ppo: PpoConfig::default(),
         train: TrainConfig::default(),
         eval: EvalConfig::default(),
+        randomization: RandomizationConfig::default(),
     }
 }
 
@@ -405,6 +467,17 @@ mod tests {
     fn minibatch_divisibility_is_checked() {
         let err = parse_str(MINIMAL, &["task.num_envs=3", "ppo.rollout_steps=5"]).unwrap_err().to_string();
         assert!(err.contains("ppo.num_minibatches"), "{err}");
+    }
+
+    #[test]
+    fn randomization_ranges_are_checked() {
+        let err = parse_str(MINIMAL, &["randomization.density=[2.0, 1.0]"]).unwrap_err().to_string();
+        assert!(err.contains("key `randomization.density` = [2, 1]"), "{err}");
+        let err = parse_str(MINIMAL, &["randomization.start_step=5", "randomization.end_step=5"]).unwrap_err().to_string();
+        assert!(err.contains("randomization.end_step"), "{err}");
+        let cfg = parse_str(MINIMAL, &["randomization.enabled=true", "randomization.scale=[0.8, 1.1]"]).unwrap();
+        assert!(cfg.randomization.enabled);
+        assert_eq!(cfg.randomization.scale, [0.8, 1.1]);
     }
 
     #[test]
