@@ -44,6 +44,8 @@ class SceneObject:
 class SceneSpec:
     objects: list[SceneObject] = field(default_factory=list)
     sites_xml: str = ""
+    # Object-object pairs (geom1, geom2, condim), e.g. a cube stacked on another.
+    extra_pairs: list[tuple[str, str, int]] = field(default_factory=list)
 
 
 # Explicit pairs take no geom defaults: stiff contacts (5 mm penetration at most under a
@@ -80,6 +82,7 @@ def build_scene_xml(spec: SceneSpec) -> str:
                 for pad in arm.pad_geoms:
                     pairs.append(_pair(pad, g, obj.condim))
                 pairs.append(_pair(arm.hand_geom, g, obj.condim))
+    pairs.extend(_pair(g1, g2, condim) for g1, g2, condim in spec.extra_pairs)
     return f"""<mujoco model="two_panda">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{PHYSICS_DT}" integrator="implicitfast" solver="Newton" iterations="4"
@@ -115,6 +118,26 @@ def build_scene_xml(spec: SceneSpec) -> str:
   </actuator>
 </mujoco>
 """
+
+
+def _cube(name: str, half: float, pos, rgba: str) -> SceneObject:
+    return SceneObject(
+        name=name,
+        geom_xml=(
+            f'<geom name="{name}_geom" type="box" size="{half} {half} {half}" density="1000" '
+            f'contype="0" conaffinity="0" rgba="{rgba}"/>'
+        ),
+        geom_names=[f"{name}_geom"],
+        pos=pos,
+    )
+
+
+def stack_cube_spec(half_size: float = 0.02) -> SceneSpec:
+    """Two Robot Stack Cube: blue cube A (left), green cube B (right), a goal disc (site)."""
+    a = _cube("cube_a", half_size, (0.0, -0.15, half_size), "0.1 0.2 0.9 1")
+    b = _cube("cube_b", half_size, (0.0, 0.15, half_size), "0.1 0.8 0.2 1")
+    goal = '<site name="goal" type="cylinder" pos="0 0 0.001" size="0.06 0.001" rgba="0.9 0.9 0.9 0.6"/>'
+    return SceneSpec(objects=[a, b], sites_xml=goal, extra_pairs=[("cube_a_geom", "cube_b_geom", 3)])
 
 
 def pick_cube_spec(half_size: float = 0.02) -> SceneSpec:

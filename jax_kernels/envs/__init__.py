@@ -29,6 +29,13 @@ def _lift_ycb(**kwargs):
 
 
 _REGISTRY["two_robot_lift_ycb"] = ("Both arms lift a round YCB object too large for one gripper.", _lift_ycb)
+def _stack_cube(**kwargs):
+    from jax_kernels.envs.stack_cube import StackCubeEnv
+
+    return StackCubeEnv(**kwargs)
+
+
+_REGISTRY["two_robot_stack_cube"] = ("Right arm places the green cube, left arm stacks the blue one on it.", _stack_cube)
 _REGISTRY["two_robot_pick_cube"] = ("Left arm pushes a cube across, right arm carries it to a goal.", _pick_cube)
 
 
