@@ -52,6 +52,8 @@ def _make_task(cfg: dict):
     kwargs = {}
     if task.get("episode_length"):
         kwargs["episode_length"] = task["episode_length"]
+    if task.get("depth_cameras"):
+        kwargs["depth_size"] = task["depth_size"]
     if cfg.get("randomization"):
         kwargs["randomization"] = cfg["randomization"]
     return make_env(task["name"], **kwargs)

@@ -41,6 +41,8 @@ class EnvState:
     obs_noise: jax.Array
     # External force on the object (world frame, N), decaying between pushes.
     disturbance: jax.Array
+    # Wrist depth images (2, D, D) in [0, 1] when the task renders them, else shape (0,).
+    depth: jax.Array
 
 
 @dataclass(frozen=True)

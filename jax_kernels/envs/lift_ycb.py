@@ -58,8 +58,12 @@ def lift_ycb_reward(obj_pos, goal, left_tcp, right_tcp, left_contact, right_cont
 class LiftYcbEnv(PickYcbEnv):
     name = "two_robot_lift_ycb"
 
-    def __init__(self, episode_length: int = 50, object_ids=ROUND_OBJECT_IDS, randomization: dict | None = None):
-        super().__init__(episode_length=episode_length, object_ids=object_ids, randomization=randomization)
+    def __init__(
+        self, episode_length: int = 50, object_ids=ROUND_OBJECT_IDS, randomization: dict | None = None, depth_size: int = 0
+    ):
+        super().__init__(
+            episode_length=episode_length, object_ids=object_ids, randomization=randomization, depth_size=depth_size
+        )
         base_scale = [LIFT_DIAMETER / (2 * CATALOG[i].size[0]) for i in object_ids]
         self.objects = ObjectTable(self.model, list(object_ids), base_scale=base_scale, **self._object_ranges())
         self.spec = replace(

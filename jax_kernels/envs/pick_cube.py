@@ -23,6 +23,7 @@ from flax import struct
 from mujoco import mjx
 
 from jax_kernels.envs.base import EnvState, TaskSpec, is_finite_data, select_tree
+from jax_kernels.envs.depth import WristDepth
 from jax_kernels.envs.randomization import Randomization, disturbance_step, sample_obs_noise
 from jax_kernels.envs.two_panda import (
     ACTION_SIZE,
@@ -109,10 +110,11 @@ class PickCubeEnv:
 
     name = "two_robot_pick_cube"
 
-    def __init__(self, episode_length: int = 100, randomization: dict | None = None):
+    def __init__(self, episode_length: int = 100, randomization: dict | None = None, depth_size: int = 0):
         self.episode_length = episode_length
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF)))
+        self._setup_depth(depth_size)
         self.left, self.right = self.model.arms
         self.cube_body = self.model.body_id("cube")
         self.cube_geom = self.model.geom_id("cube_geom")
@@ -128,6 +130,15 @@ class PickCubeEnv:
             control_dt=CONTROL_DT,
             physics_dt=PHYSICS_DT,
         )
+
+    def _setup_depth(self, depth_size: int) -> None:
+        """Wrist depth cameras of depth_size^2 pixels, or none (0): tasks that don't need them pay nothing."""
+        self.depth = WristDepth(self.model, size=depth_size) if depth_size else None
+
+    def render_depth(self, task, data: mjx.Data) -> jax.Array:
+        if self.depth is None:
+            return jnp.zeros((0,))
+        return self.depth.render(self.mjx_model_for(task), data)
 
     # -- reset -----------------------------------------------------------------
     def _arms_at_home(self, key: jax.Array):
@@ -191,6 +202,7 @@ class PickCubeEnv:
             rand_beta=rand_beta,
             obs_noise=obs_noise,
             disturbance=jnp.zeros(3),
+            depth=self.render_depth(task, data),
         )
 
     # -- observation and reward -------------------------------------------------
@@ -298,6 +310,7 @@ class PickCubeEnv:
             success_once=success_once,
             episode_return=episode_return,
             disturbance=force,
+            depth=self.render_depth(state.task, data),
         )
         fresh = self.reset(state.key, state.rand_beta)
         # Episode statistics of the finished episode stay readable on the done step.

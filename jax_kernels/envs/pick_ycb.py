@@ -66,10 +66,11 @@ class PickYcbTask:
 class PickYcbEnv(PickCubeEnv):
     name = "two_robot_pick_ycb"
 
-    def __init__(self, episode_length: int = 50, object_ids=PICK_OBJECT_IDS, randomization: dict | None = None):
+    def __init__(self, episode_length: int = 50, object_ids=PICK_OBJECT_IDS, randomization: dict | None = None, depth_size: int = 0):
         self.episode_length = episode_length
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(ycb_object_spec()))
+        self._setup_depth(depth_size)
         self.left, self.right = self.model.arms
         self.cube_qpos = self.model.free_joint_qpos("object")
         self.objects = ObjectTable(self.model, list(object_ids), **self._object_ranges())

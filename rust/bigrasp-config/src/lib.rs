@@ -97,6 +97,16 @@ pub struct TaskConfig {
     /// Episode length in control steps; the task's own default when absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub episode_length: Option<u32>,
+    /// Render the two wrist depth cameras (ray casting) at every step.
+    #[serde(default)]
+    pub depth_cameras: bool,
+    /// Wrist depth image side in pixels.
+    #[serde(default = "default_depth_size")]
+    pub depth_size: u32,
+}
+
+fn default_depth_size() -> u32 {
+    32
 }
 
 fn default_num_envs() -> u32 {
@@ -269,6 +279,7 @@ impl PipelineConfig {
         if let Some(len) = self.task.episode_length {
             check!("task.episode_length", len, |v| (1..=10_000).contains(&v), "1 to 10000");
         }
+        check!("task.depth_size", self.task.depth_size, |v| (4..=256).contains(&v), "4 to 256");
         let p = &self.ppo;
         check!("ppo.rollout_steps", p.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
         check!("ppo.gamma", p.gamma, |v| (0.0..=1.0).contains(&v), "0 to 1");
@@ -383,7 +394,13 @@ pub fn apply_override(table: &mut toml::Table, arg: &str) -> Result<(), ConfigEr
 pub fn default_for_task(task: &str) -> PipelineConfig {
     PipelineConfig {
         run: RunConfig::default(),
-        task: TaskConfig { name: task.into(), num_envs: default_num_envs(), episode_length: None },
+        task: TaskConfig {
+            name: task.into(),
+            num_envs: default_num_envs(),
+            episode_length: None,
+            depth_cameras: false,
+            depth_size: default_depth_size(),
+        },
         ppo: PpoConfig::default(),
         train: TrainConfig::default(),
         eval: EvalConfig::default(),
