@@ -12,7 +12,6 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jax_kernels.agents.ppo import PpoConfig, make_ppo

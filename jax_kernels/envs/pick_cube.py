@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 from mujoco import mjx
 
@@ -121,11 +120,17 @@ class PickCubeEnv:
         self.cube_qpos = self.model.free_joint_qpos("cube")
         self.cube_qvel = self.model.free_joint_qvel("cube")
         self._data_template = mjx.make_data(self.model.mjx_model)
-        self.spec = TaskSpec(
+        self.spec = self._task_spec(
+            "Left arm pushes a cube across the table, right arm carries it to a goal (handover).", OBS_SIZE
+        )
+
+    def _task_spec(self, description: str, observation_size: int) -> TaskSpec:
+        """The registry entry of this task (two Pandas: shared action size and rates)."""
+        return TaskSpec(
             name=self.name,
-            description="Left arm pushes a cube across the table, right arm carries it to a goal (handover).",
-            episode_length=episode_length,
-            observation_size=OBS_SIZE,
+            description=description,
+            episode_length=self.episode_length,
+            observation_size=observation_size,
             action_size=ACTION_SIZE,
             control_dt=CONTROL_DT,
             physics_dt=PHYSICS_DT,

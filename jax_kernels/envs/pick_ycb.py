@@ -23,7 +23,6 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
-from jax_kernels.envs.base import TaskSpec
 from jax_kernels.envs.objects import ObjectDraw, ObjectTable
 from jax_kernels.envs.randomization import Randomization
 from jax_kernels.envs.pick_cube import (
@@ -34,8 +33,8 @@ from jax_kernels.envs.pick_cube import (
     PickCubeEnv,
     pick_cube_reward,
 )
-from jax_kernels.envs.two_panda import ACTION_SIZE, TwoPandaModel, contact_touching, quat_from_yaw
-from mjx_scenes.two_panda import CONTROL_DT, PHYSICS_DT, build_scene_xml, ycb_object_spec
+from jax_kernels.envs.two_panda import TwoPandaModel, contact_touching, quat_from_yaw
+from mjx_scenes.two_panda import build_scene_xml, ycb_object_spec
 from mjx_scenes.ycb import CATALOG
 
 OBS_SIZE = 68
@@ -76,14 +75,8 @@ class PickYcbEnv(PickCubeEnv):
         self.objects = ObjectTable(self.model, list(object_ids), **self._object_ranges())
         self.object_body = self.objects.body_id
         self._data_template = mjx.make_data(self.model.mjx_model)
-        self.spec = TaskSpec(
-            name=self.name,
-            description="Pick Cube's handover with a YCB object, scale, density and friction drawn per env.",
-            episode_length=episode_length,
-            observation_size=OBS_SIZE,
-            action_size=ACTION_SIZE,
-            control_dt=CONTROL_DT,
-            physics_dt=PHYSICS_DT,
+        self.spec = self._task_spec(
+            "Pick Cube's handover with a YCB object, scale, density and friction drawn per env.", OBS_SIZE
         )
 
     def _object_ranges(self) -> dict:

@@ -24,11 +24,10 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
-from jax_kernels.envs.base import TaskSpec
 from jax_kernels.envs.pick_cube import PickCubeEnv, reach
 from jax_kernels.envs.randomization import Randomization
-from jax_kernels.envs.two_panda import ACTION_SIZE, TwoPandaModel, contact_touching, quat_from_yaw
-from mjx_scenes.two_panda import CONTROL_DT, PHYSICS_DT, build_scene_xml, stack_cube_spec
+from jax_kernels.envs.two_panda import TwoPandaModel, contact_touching, quat_from_yaw
+from mjx_scenes.two_panda import build_scene_xml, stack_cube_spec
 
 HALF = 0.02
 OBS_SIZE = 76
@@ -94,14 +93,8 @@ class StackCubeEnv(PickCubeEnv):
         self.b_geom = self.model.geom_id("cube_b_geom")
         self.b_qpos = self.model.free_joint_qpos("cube_b")
         self._data_template = mjx.make_data(self.model.mjx_model)
-        self.spec = TaskSpec(
-            name=self.name,
-            description="Right arm brings the green cube to the goal, left arm stacks the blue cube on it.",
-            episode_length=episode_length,
-            observation_size=OBS_SIZE,
-            action_size=ACTION_SIZE,
-            control_dt=CONTROL_DT,
-            physics_dt=PHYSICS_DT,
+        self.spec = self._task_spec(
+            "Right arm brings the green cube to the goal, left arm stacks the blue cube on it.", OBS_SIZE
         )
 
     def _initial_data(self, key, rand_beta):
