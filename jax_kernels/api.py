@@ -53,6 +53,8 @@ def _make_task(cfg: dict):
         kwargs["episode_length"] = task["episode_length"]
     if task.get("depth_cameras"):
         kwargs["depth_size"] = task["depth_size"]
+    if task.get("history_length"):
+        kwargs["history_length"] = task["history_length"]
     if cfg.get("randomization"):
         kwargs["randomization"] = cfg["randomization"]
     return make_env(task["name"], **kwargs)

@@ -14,6 +14,9 @@ from jax_kernels.runtime import configure  # noqa: E402
 
 configure("cpu")
 
+# Proprioception history kept by the Pick YCB fixture (short: the real one is 50 steps).
+HISTORY_LENGTH = 5
+
 
 @pytest.fixture(scope="session")
 def pick_cube_env():
@@ -34,7 +37,7 @@ def batched(pick_cube_env):
 def pick_ycb_env():
     from jax_kernels.envs import make_env
 
-    return make_env("two_robot_pick_ycb", episode_length=400)
+    return make_env("two_robot_pick_ycb", episode_length=400, history_length=HISTORY_LENGTH)
 
 
 @pytest.fixture(scope="session")

@@ -107,3 +107,29 @@ def test_pick_ycb_shapes_finite_rollout_and_success(pick_ycb_env, ycb_batched):
     state = state.replace(data=state.data.replace(qpos=qpos), task=task)
     nxt = step(state, jnp.zeros((4, 16)))
     assert np.asarray(nxt.success).tolist() == [True, True, False, False]
+
+
+def test_proprioception_history_holds_the_last_steps_oldest_first(pick_ycb_env, ycb_batched):
+    HISTORY_LENGTH = pick_ycb_env.history_length
+    assert HISTORY_LENGTH >= 2
+    reset, step = ycb_batched
+    state = reset(jax.random.split(jax.random.PRNGKey(11), 4))
+    assert state.history.shape == (4, HISTORY_LENGTH, 56 + 16)
+    assert not np.any(np.asarray(state.history))
+    key = jax.random.PRNGKey(12)
+    rows = []
+    for _ in range(HISTORY_LENGTH + 2):
+        key, k = jax.random.split(key)
+        # Out-of-range actions are stored as applied (clipped to [-1, 1]).
+        action = jax.random.uniform(k, (4, 16), minval=-1.5, maxval=1.5)
+        state = step(state, action)
+        rows.append(np.concatenate([np.asarray(state.obs)[:, :56], np.clip(np.asarray(action), -1, 1)], axis=1))
+        if len(rows) == 2:
+            hist = np.asarray(state.history)
+            assert not np.any(hist[:, :-2]), "rows before the episode's first steps stay zero"
+            np.testing.assert_allclose(hist[:, -2:], np.stack(rows, axis=1), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(state.history), np.stack(rows[-HISTORY_LENGTH:], axis=1), atol=1e-6)
+    # An auto-reset starts the next episode with an empty history.
+    done = step(state.replace(step_count=jnp.full(4, 399, jnp.int32)), jnp.zeros((4, 16)))
+    assert np.all(np.asarray(done.done))
+    assert not np.any(np.asarray(done.history))

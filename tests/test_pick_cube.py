@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from jax_kernels.envs.pick_cube import GOAL_THRESHOLD, pick_cube_reward
+from jax_kernels.envs.two_panda import contact_impulse
 from mjx_scenes.panda import ARM_HOME, TCP_OFFSET
-from mjx_scenes.two_panda import LEFT_BASE, RIGHT_BASE
+from mjx_scenes.two_panda import LEFT_BASE, PHYSICS_DT, RIGHT_BASE
 
 # Franka's published (Craig) DH parameters: a, d, alpha per joint, then the flange.
 DH = [
@@ -229,15 +230,36 @@ def test_scripted_right_arm_grasp_carries_cube_to_goal(pick_cube_env, batched):
     # Long episodes for this test: step_count stays below the fixture's episode length.
     state = state.replace(data=state.data.replace(qpos=qpos), task=state.task.replace(goal=jnp.broadcast_to(goal, (4, 3))))
     plan = [(cube + [0, 0, 0.08], 1.0, 25), (cube, 1.0, 20), (cube, -1.0, 10), (goal, -1.0, 35)]
-    grasped, success = [], []
+    grasped, success, squeeze = [], [], []
+    env0 = lambda tree: jax.tree.map(lambda x: x[0], tree)  # noqa: E731
     for target, grip, steps in plan:
         for _ in range(steps):
             action = _right_arm_ik_action(m, d, np.asarray(state.data.qpos[0]), target, grip)
             state = step(state.replace(step_count=jnp.zeros(4, jnp.int32)), jnp.broadcast_to(jnp.asarray(action, jnp.float32), (4, 16)))
-            grasped.append(bool(pick_cube_env.right_grasping(jax.tree.map(lambda x: x[0], state.data))))
+            grasped.append(bool(pick_cube_env.right_grasping(env0(state.data))))
             success.append(bool(state.success[0]))
+            pads = pick_cube_env.right.pad_geoms
+            squeeze.append(float(contact_impulse(env0(state.data), pads, pick_cube_env.cube_geom, PHYSICS_DT)))
     final_cube = np.asarray(state.data.qpos[0, 18:21])
     assert not any(grasped[:45]), "no grasp before the gripper closes"
     assert all(grasped[-30:]), grasped
     assert np.linalg.norm(final_cube - goal) < GOAL_THRESHOLD, final_cube
     assert success[-1]
+    # The privileged contact impulse: none before the gripper closes, a squeeze (N s per
+    # 10 ms step) that at least carries the cube's weight by friction while it is held.
+    weight_impulse = float(m.body_mass[pick_cube_env.cube_body]) * 9.81 * PHYSICS_DT
+    assert max(squeeze[:45]) == 0.0
+    assert min(squeeze[-30:]) > weight_impulse, squeeze[-30:]
+
+
+def test_cube_resting_on_the_table_presses_with_its_weight(pick_cube_env, batched):
+    """Decoded solver contact forces are physical: table normal impulse = m g dt at rest."""
+    reset, step = batched
+    state = reset(jax.random.split(jax.random.PRNGKey(5), 4))
+    for _ in range(4):
+        state = step(state, jnp.zeros((4, 16)))
+    data = jax.tree.map(lambda x: x[0], state.data)
+    table = pick_cube_env.model.geom_id("table")
+    impulse = float(contact_impulse(data, pick_cube_env.cube_geom, table, PHYSICS_DT))
+    weight = float(pick_cube_env.model.mj_model.body_mass[pick_cube_env.cube_body]) * 9.81
+    assert impulse == pytest.approx(weight * PHYSICS_DT, rel=0.02)

@@ -43,6 +43,10 @@ class EnvState:
     disturbance: jax.Array
     # Wrist depth images (2, D, D) in [0, 1] when the task renders them, else shape (0,).
     depth: jax.Array
+    # Proprioception history (H, proprio + action), oldest first: row t is the observation
+    # x reached by a step and the action that led to it; zeros before the episode's first
+    # steps. Shape (0,) when the task keeps none (history_length 0).
+    history: jax.Array
 
 
 @dataclass(frozen=True)

@@ -59,10 +59,19 @@ class LiftYcbEnv(PickYcbEnv):
     name = "two_robot_lift_ycb"
 
     def __init__(
-        self, episode_length: int = 50, object_ids=ROUND_OBJECT_IDS, randomization: dict | None = None, depth_size: int = 0
+        self,
+        episode_length: int = 50,
+        object_ids=ROUND_OBJECT_IDS,
+        randomization: dict | None = None,
+        depth_size: int = 0,
+        history_length: int = 0,
     ):
         super().__init__(
-            episode_length=episode_length, object_ids=object_ids, randomization=randomization, depth_size=depth_size
+            episode_length=episode_length,
+            object_ids=object_ids,
+            randomization=randomization,
+            depth_size=depth_size,
+            history_length=history_length,
         )
         base_scale = [LIFT_DIAMETER / (2 * CATALOG[i].size[0]) for i in object_ids]
         self.objects = ObjectTable(self.model, list(object_ids), base_scale=base_scale, **self._object_ranges())

@@ -109,11 +109,16 @@ class PickCubeEnv:
 
     name = "two_robot_pick_cube"
 
-    def __init__(self, episode_length: int = 100, randomization: dict | None = None, depth_size: int = 0):
+    # Leading observation entries that form the proprioceptive x of the history (None: all).
+    proprio_size: int | None = None
+
+    def __init__(
+        self, episode_length: int = 100, randomization: dict | None = None, depth_size: int = 0, history_length: int = 0
+    ):
         self.episode_length = episode_length
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF)))
-        self._setup_depth(depth_size)
+        self._setup_sensors(depth_size, history_length)
         self.left, self.right = self.model.arms
         self.cube_body = self.model.body_id("cube")
         self.cube_geom = self.model.geom_id("cube_geom")
@@ -136,9 +141,25 @@ class PickCubeEnv:
             physics_dt=PHYSICS_DT,
         )
 
-    def _setup_depth(self, depth_size: int) -> None:
-        """Wrist depth cameras of depth_size^2 pixels, or none (0): tasks that don't need them pay nothing."""
+    def _setup_sensors(self, depth_size: int, history_length: int) -> None:
+        """Wrist depth cameras of depth_size^2 pixels and a proprioception history of
+        history_length steps, or none (0): tasks that don't need them pay nothing."""
         self.depth = WristDepth(self.model, size=depth_size) if depth_size else None
+        if history_length < 0:
+            raise ValueError(f"history_length must be >= 0, got {history_length}")
+        self.history_length = history_length
+
+    def _empty_history(self, obs: jax.Array) -> jax.Array:
+        if not self.history_length:
+            return jnp.zeros((0,))
+        width = (self.proprio_size or obs.shape[-1]) + ACTION_SIZE
+        return jnp.zeros((self.history_length, width), jnp.float32)
+
+    def _push_history(self, history: jax.Array, obs: jax.Array, action: jax.Array) -> jax.Array:
+        if not self.history_length:
+            return history
+        row = jnp.concatenate([obs[: self.proprio_size or obs.shape[-1]], action]).astype(jnp.float32)
+        return jnp.concatenate([history[1:], row[None]], axis=0)
 
     def render_depth(self, task, data: mjx.Data) -> jax.Array:
         if self.depth is None:
@@ -208,6 +229,7 @@ class PickCubeEnv:
             obs_noise=obs_noise,
             disturbance=jnp.zeros(3),
             depth=self.render_depth(task, data),
+            history=self._empty_history(obs),
         )
 
     # -- observation and reward -------------------------------------------------
@@ -281,6 +303,7 @@ class PickCubeEnv:
 
     # -- step --------------------------------------------------------------------
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        action = jnp.clip(action, -1.0, 1.0)
         ctrl = action_to_ctrl(self.model, state.data.qpos, action)
         # External disturbance on the object while it is grasped (FACTS section 5).
         k_push = jax.random.fold_in(state.key, state.step_count)
@@ -316,6 +339,7 @@ class PickCubeEnv:
             episode_return=episode_return,
             disturbance=force,
             depth=self.render_depth(state.task, data),
+            history=self._push_history(state.history, obs, action),
         )
         fresh = self.reset(state.key, state.rand_beta)
         # Episode statistics of the finished episode stay readable on the done step.

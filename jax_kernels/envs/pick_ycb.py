@@ -12,7 +12,8 @@ Policy observation (68 = x 56 + g 12, report 4.3.4), index ranges:
   g [56:59] goal position                 [59:62] goal in the left TCP frame
     [62:65] goal in the right TCP frame   [65:68] goal in the object frame
 Privileged (`privileged`, 11): object id, category id, object quaternion (4),
-scale, density factor, friction, left / right gripper touching the object.
+scale, density factor, friction, left / right gripper contact impulse on the object
+(normal impulse of both finger pads over the last physics step, N s).
 Action (16): as Pick Cube.
 """
 
@@ -33,8 +34,8 @@ from jax_kernels.envs.pick_cube import (
     PickCubeEnv,
     pick_cube_reward,
 )
-from jax_kernels.envs.two_panda import TwoPandaModel, contact_touching, quat_from_yaw
-from mjx_scenes.two_panda import build_scene_xml, ycb_object_spec
+from jax_kernels.envs.two_panda import TwoPandaModel, contact_impulse, contact_touching, quat_from_yaw
+from mjx_scenes.two_panda import PHYSICS_DT, build_scene_xml, ycb_object_spec
 from mjx_scenes.ycb import CATALOG
 
 OBS_SIZE = 68
@@ -64,12 +65,13 @@ class PickYcbTask:
 
 class PickYcbEnv(PickCubeEnv):
     name = "two_robot_pick_ycb"
+    proprio_size = 56  # x of report 4.3.4; the goal block g stays out of the history
 
-    def __init__(self, episode_length: int = 50, object_ids=PICK_OBJECT_IDS, randomization: dict | None = None, depth_size: int = 0):
+    def __init__(self, episode_length: int = 50, object_ids=PICK_OBJECT_IDS, randomization: dict | None = None, depth_size: int = 0, history_length: int = 0):
         self.episode_length = episode_length
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(ycb_object_spec()))
-        self._setup_depth(depth_size)
+        self._setup_sensors(depth_size, history_length)
         self.left, self.right = self.model.arms
         self.cube_qpos = self.model.free_joint_qpos("object")
         self.objects = ObjectTable(self.model, list(object_ids), **self._object_ranges())
@@ -136,7 +138,8 @@ class PickYcbEnv(PickCubeEnv):
     def privileged(self, data, task: PickYcbTask) -> jax.Array:
         o = task.obj
         quat = data.xquat[self.object_body]
-        touch = [self.grasping(data, task, arm).astype(jnp.float32) for arm in (self.left, self.right)]
+        geom = task.obj.active_geom
+        touch = [contact_impulse(data, arm.pad_geoms, geom, PHYSICS_DT) for arm in (self.left, self.right)]
         scalars = jnp.array([o.object_id, o.category_id], jnp.float32)
         return jnp.concatenate([scalars, quat, jnp.stack([o.scale, o.density, o.friction]), jnp.stack(touch)])
 

@@ -79,11 +79,11 @@ def stack_cube_reward(cube_a, cube_b, goal, left_tcp, right_tcp, a_grasped, b_gr
 class StackCubeEnv(PickCubeEnv):
     name = "two_robot_stack_cube"
 
-    def __init__(self, episode_length: int = 100, randomization: dict | None = None, depth_size: int = 0):
+    def __init__(self, episode_length: int = 100, randomization: dict | None = None, depth_size: int = 0, history_length: int = 0):
         self.episode_length = episode_length
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(stack_cube_spec(HALF)))
-        self._setup_depth(depth_size)
+        self._setup_sensors(depth_size, history_length)
         self.left, self.right = self.model.arms
         # Cube A is "the object" of the shared machinery (noise, disturbance).
         self.cube_body = self.model.body_id("cube_a")

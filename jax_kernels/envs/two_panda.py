@@ -99,5 +99,36 @@ def contact_touching(data: mjx.Data, geom_a: int, geom_b, max_dist: float = 0.00
     return jnp.any(jnp.any(hit, axis=1) & (contact.dist < max_dist))
 
 
+def contact_normal_forces(data: mjx.Data) -> jax.Array:
+    """Normal force (N) in every contact slot, decoded from the solver's pyramidal-cone forces.
+
+    A pyramidal contact of dimension d has 2 (d - 1) facet forces whose sum is the
+    normal force (d = 1: one row). Contact dims and efc addresses are static in MJX,
+    so this is one gather.
+    """
+    contact = data._impl.contact
+    dim = np.asarray(contact.dim)
+    adr = np.asarray(contact.efc_address)
+    if dim.size == 0:
+        return jnp.zeros((0,))
+    facets = np.where(dim == 1, 1, 2 * (dim - 1))
+    cols = np.arange(int(facets.max()))
+    valid = (cols[None] < facets[:, None]) & (adr[:, None] >= 0)
+    idx = np.where(valid, adr[:, None] + cols[None], 0)
+    return jnp.sum(data._impl.efc_force[idx] * valid, axis=1)
+
+
+def contact_impulse(data: mjx.Data, geom_a, geom_b, dt: float) -> jax.Array:
+    """Normal impulse (N s) over one physics step between any geom in geom_a and any in geom_b."""
+    contact = data._impl.contact
+    geom_a = jnp.atleast_1d(jnp.asarray(geom_a))
+    geom_b = jnp.atleast_1d(jnp.asarray(geom_b))
+    g1, g2 = contact.geom[:, 0:1], contact.geom[:, 1:2]
+    in_a1, in_a2 = jnp.any(g1 == geom_a, axis=1), jnp.any(g2 == geom_a, axis=1)
+    in_b1, in_b2 = jnp.any(g1 == geom_b, axis=1), jnp.any(g2 == geom_b, axis=1)
+    hit = (in_a1 & in_b2) | (in_a2 & in_b1)
+    return dt * jnp.sum(jnp.where(hit, contact_normal_forces(data), 0.0))
+
+
 def quat_from_yaw(yaw: jax.Array) -> jax.Array:
     return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])

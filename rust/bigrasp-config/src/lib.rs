@@ -103,6 +103,9 @@ pub struct TaskConfig {
     /// Wrist depth image side in pixels.
     #[serde(default = "default_depth_size")]
     pub depth_size: u32,
+    /// Steps of (observation, action) proprioception history kept in the env state (0: none).
+    #[serde(default)]
+    pub history_length: u32,
 }
 
 fn default_depth_size() -> u32 {
@@ -280,6 +283,7 @@ impl PipelineConfig {
             check!("task.episode_length", len, |v| (1..=10_000).contains(&v), "1 to 10000");
         }
         check!("task.depth_size", self.task.depth_size, |v| (4..=256).contains(&v), "4 to 256");
+        check!("task.history_length", self.task.history_length, |v| v <= 1000, "0 to 1000");
         let p = &self.ppo;
         check!("ppo.rollout_steps", p.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
         check!("ppo.gamma", p.gamma, |v| (0.0..=1.0).contains(&v), "0 to 1");
@@ -400,6 +404,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
             episode_length: None,
             depth_cameras: false,
             depth_size: default_depth_size(),
+            history_length: 0,
         },
         ppo: PpoConfig::default(),
         train: TrainConfig::default(),
