@@ -5,8 +5,8 @@ it, looking along the hand's z axis (towards the fingertips) with a square field
 of view. A D x D image is D^2 rays; depth is the distance along the optical axis
 (z-depth), clipped to `max_depth` and divided by it, so 1 means "nothing within
 range". The casting arm's hand is excluded (the rays start inside its palm
-capsule); the fingers stay visible, as on a real wrist camera. `mjx.ray` has no
-cylinder intersection, so cylinder objects are invisible to this camera.
+capsule); the fingers stay visible, as on a real wrist camera. Rays go through
+`RayCaster`, which adds the cylinders that `mjx.ray` skips.
 """
 
 from __future__ import annotations
@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from jax_kernels.envs.raycast import RayCaster
+
 CAMERA_OFFSET = np.array([0.06, 0.0, 0.03])  # in the hand frame
 
 
@@ -23,6 +25,7 @@ class WristDepth:
     def __init__(self, model, size: int = 32, fov_deg: float = 90.0, max_depth: float = 1.0):
         self.size, self.max_depth = size, max_depth
         m = model.mj_model
+        self.caster = RayCaster(m)
         self.hand_bodies = [int(m.site_bodyid[arm.tcp_site]) for arm in model.arms]
         half = np.tan(np.deg2rad(fov_deg) / 2)
         u = np.linspace(-half, half, size)
@@ -42,7 +45,7 @@ class WristDepth:
             origin, rot = self.camera_pose(data, k)
             world = self.dirs @ rot.T
             unit = world / jnp.linalg.norm(world, axis=1, keepdims=True)
-            dist, _ = jax.vmap(lambda v: mjx.ray(mjx_model, data, origin, v, bodyexclude=body))(unit)
+            dist, _ = jax.vmap(lambda v: self.caster.cast(mjx_model, data, origin, v, bodyexclude=body))(unit)
             # Distance along the ray -> depth along the optical axis.
             z = dist * (unit @ rot[:, 2])
             z = jnp.where(dist < 0, self.max_depth, jnp.minimum(z, self.max_depth))

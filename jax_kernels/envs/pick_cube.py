@@ -23,6 +23,7 @@ from mujoco import mjx
 
 from jax_kernels.envs.base import EnvState, TaskSpec, is_finite_data, select_tree
 from jax_kernels.envs.depth import WristDepth
+from jax_kernels.envs.render import SceneCamera
 from jax_kernels.envs.randomization import Randomization, disturbance_step, sample_obs_noise
 from jax_kernels.envs.two_panda import (
     ACTION_SIZE,
@@ -165,6 +166,14 @@ class PickCubeEnv:
         if self.depth is None:
             return jnp.zeros((0,))
         return self.depth.render(self.mjx_model_for(task), data)
+
+    def scene_camera(self, width: int = 512, height: int = 512, **kwargs) -> SceneCamera:
+        """The third-person RGB camera (robots, object and goal in view; report: 512 x 512)."""
+        return SceneCamera(self.model.mj_model, width, height, **kwargs)
+
+    def render_rgb(self, camera: SceneCamera, state: EnvState) -> jax.Array:
+        """(H, W, 3) uint8 image of one env's state (vmap for a batch)."""
+        return camera.render(self.mjx_model_for(state.task), state.data)
 
     # -- reset -----------------------------------------------------------------
     def _arms_at_home(self, key: jax.Array):
