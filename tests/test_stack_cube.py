@@ -70,3 +70,42 @@ def test_stacked_state_succeeds_and_start_state_does_not(stack_env):
         assert np.all(np.isfinite(np.asarray(state.obs)))
     assert np.asarray(state.success).tolist() == [True, False]
     np.testing.assert_allclose(float(state.data.qpos[0, a + 2]), 0.06, atol=2e-3)
+
+
+def test_each_cube_draws_its_own_mass_and_friction(stack_env):
+    reset = jax.jit(jax.vmap(stack_env.reset, in_axes=(0, None)))
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    # Before the ramp: real masses, friction factor 1, no observation noise.
+    calm = reset(keys, 0.0)
+    np.testing.assert_allclose(np.asarray(calm.task.density), 1.0)
+    np.testing.assert_allclose(np.asarray(calm.task.friction), 1.0)
+    assert not np.any(np.asarray(calm.obs_noise))
+    full = reset(keys, 1.0)
+    density, friction = np.asarray(full.task.density), np.asarray(full.task.friction)
+    assert np.all((density >= 0.5) & (density <= 5.0)) and np.all((friction >= 0.5) & (friction <= 1.1))
+    assert np.all(density[:, 0] != density[:, 1])
+    # Both cubes' observed positions are noisy (24 = 18 joints + 2 x 3).
+    assert full.obs_noise.shape == (3, 24) and np.all(np.asarray(full.obs_noise[:, 21:]) != 0)
+    env0 = jax.tree.map(lambda x: x[0], full)
+    m = stack_env.mjx_model_for(env0.task)
+    base = stack_env.model.mj_model
+    for k, body in enumerate(stack_env.cube_bodies):
+        assert float(m.body_mass[body]) == pytest.approx(base.body_mass[body] * density[0, k], rel=1e-5)
+    # Cube-table pairs carry their cube's factor; the A-B pair the geometric mean.
+    pairs = [(base.pair_geom1[p], base.pair_geom2[p]) for p in range(base.npair)]
+    table = base.geom("table").id
+    seen = set()
+    for p, (g1, g2) in enumerate(pairs):
+        ratio = float(m.pair_friction[p, 0]) / base.pair_friction[p, 0]
+        if {g1, g2} == {stack_env.cube_geom, table}:
+            assert ratio == pytest.approx(friction[0, 0], rel=1e-5)
+            seen.add("A-table")
+        if {g1, g2} == {stack_env.b_geom, table}:
+            seen.add("B-table")
+            assert ratio == pytest.approx(friction[0, 1], rel=1e-5)
+        if {g1, g2} == {stack_env.cube_geom, stack_env.b_geom}:
+            assert ratio == pytest.approx(np.sqrt(friction[0, 0] * friction[0, 1]), rel=1e-5)
+            seen.add("A-B")
+    assert seen == {"A-table", "B-table", "A-B"}
+    priv = stack_env.privileged(env0.data, env0.task)
+    assert priv.shape == (14,)

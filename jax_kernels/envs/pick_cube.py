@@ -112,6 +112,8 @@ class PickCubeEnv:
 
     # Leading observation entries that form the proprioceptive x of the history (None: all).
     proprio_size: int | None = None
+    # Objects whose observed position gets per-episode noise (3 entries each after the joints).
+    noisy_objects: int = 1
 
     def __init__(
         self, episode_length: int = 100, randomization: dict | None = None, depth_size: int = 0, history_length: int = 0
@@ -216,7 +218,7 @@ class PickCubeEnv:
         obs_noise = jnp.concatenate(
             [
                 sample_obs_noise(k_joint, rand_beta, 18, self.rand.joint_noise),
-                sample_obs_noise(k_obj, rand_beta, 3, self.rand.object_noise),
+                sample_obs_noise(k_obj, rand_beta, 3 * self.noisy_objects, self.rand.object_noise),
             ]
         )
         obs = self.observe(self._noisy(data, obs_noise), task)
@@ -294,7 +296,7 @@ class PickCubeEnv:
         """The data the policy observes: joint and object positions with the episode's noise."""
         idx = jnp.concatenate([jnp.asarray(self.left.qpos), jnp.asarray(self.right.qpos)])
         qpos = data.qpos.at[idx].add(obs_noise[:18])
-        qpos = qpos.at[self.cube_qpos : self.cube_qpos + 3].add(obs_noise[18:])
+        qpos = qpos.at[self.cube_qpos : self.cube_qpos + 3].add(obs_noise[18:21])
         return data.replace(qpos=qpos)
 
     def object_body_id(self) -> int:

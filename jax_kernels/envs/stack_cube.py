@@ -14,20 +14,28 @@ Observation (76), index ranges:
   [64:67] goal position                 [67:70] A - left TCP
   [70:73] B - right TCP                 [73:76] goal - B
 Reward: FACTS section 1's staged reward (max 10, normalised by 10), see `stack_cube_reward`.
-Randomisation: observation noise and the disturbance push act on cube A.
+Randomisation (ramped like the YCB tasks): each cube draws its own density factor
+(mass and inertia scale with it; the size stays, so stacking geometry is fixed)
+and friction factor (on its pairs; the cube-cube pair gets the geometric mean);
+per-episode observation noise on both cubes' positions; the disturbance push acts
+on cube A, the one lifted onto the other.
+Privileged (`privileged`, 14): density A, B; friction A, B; quaternion A, B;
+left gripper contact impulse on A, right gripper contact impulse on B (N s).
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from jax_kernels.envs.objects import ramp
 from jax_kernels.envs.pick_cube import PickCubeEnv, reach
 from jax_kernels.envs.randomization import Randomization
-from jax_kernels.envs.two_panda import TwoPandaModel, contact_touching, quat_from_yaw
-from mjx_scenes.two_panda import build_scene_xml, stack_cube_spec
+from jax_kernels.envs.two_panda import TwoPandaModel, contact_impulse, contact_touching, quat_from_yaw
+from mjx_scenes.two_panda import PHYSICS_DT, build_scene_xml, stack_cube_spec
 
 HALF = 0.02
 OBS_SIZE = 76
@@ -42,10 +50,15 @@ STACK_Z_TOL = 0.005
 PUSH_OFFSET = jnp.array([0.0, 0.025, 0.0])
 
 
+PRIVILEGED_SIZE = 14
+
+
 @struct.dataclass
 class StackCubeTask:
     goal: jax.Array
     left_arm_init: jax.Array
+    density: jax.Array  # (2,) factors of cube A, B
+    friction: jax.Array  # (2,)
 
 
 def stack_cube_reward(cube_a, cube_b, goal, left_tcp, right_tcp, a_grasped, b_grasped, finger_open):
@@ -78,6 +91,7 @@ def stack_cube_reward(cube_a, cube_b, goal, left_tcp, right_tcp, a_grasped, b_gr
 
 class StackCubeEnv(PickCubeEnv):
     name = "two_robot_stack_cube"
+    noisy_objects = 2
 
     def __init__(self, episode_length: int = 100, randomization: dict | None = None, depth_size: int = 0, history_length: int = 0):
         self.episode_length = episode_length
@@ -92,12 +106,55 @@ class StackCubeEnv(PickCubeEnv):
         self.b_body = self.model.body_id("cube_b")
         self.b_geom = self.model.geom_id("cube_b_geom")
         self.b_qpos = self.model.free_joint_qpos("cube_b")
+        m = self.model.mj_model
+        bodies = np.array([self.cube_body, self.b_body])
+        self.cube_bodies = bodies
+        self.base_mass = jnp.asarray(m.body_mass[bodies], jnp.float32)
+        self.base_inertia = jnp.asarray(m.body_inertia[bodies], jnp.float32)
+        # Per pair: does it involve cube A / cube B (the A-B pair involves both).
+        geoms = (self.cube_geom, self.b_geom)
+        self.pair_has = jnp.asarray(
+            [[g in (m.pair_geom1[p], m.pair_geom2[p]) for g in geoms] for p in range(m.npair)], jnp.float32
+        )
+        self.base_pair_friction = jnp.asarray(m.pair_friction, jnp.float32)
         self._data_template = mjx.make_data(self.model.mjx_model)
         self.spec = self._task_spec(
             "Right arm brings the green cube to the goal, left arm stacks the blue cube on it.", OBS_SIZE
         )
 
+    def mjx_model_for(self, task: StackCubeTask) -> mjx.Model:
+        m = self.model.mjx_model
+        # log-friction factor of a pair: sum over the cubes it involves, / their count.
+        log_f = self.pair_has @ jnp.log(task.friction) / jnp.maximum(self.pair_has.sum(axis=1), 1.0)
+        return m.replace(
+            body_mass=m.body_mass.at[self.cube_bodies].set(self.base_mass * task.density),
+            body_inertia=m.body_inertia.at[self.cube_bodies].set(self.base_inertia * task.density[:, None]),
+            pair_friction=self.base_pair_friction * jnp.exp(log_f)[:, None],
+        )
+
+    def object_mass(self, task: StackCubeTask) -> jax.Array:
+        return self.base_mass[0] * task.density[0]
+
+    def _noisy(self, data, obs_noise):
+        data = super()._noisy(data, obs_noise)
+        return data.replace(qpos=data.qpos.at[self.b_qpos : self.b_qpos + 3].add(obs_noise[21:24]))
+
+    def privileged(self, data, task: StackCubeTask) -> jax.Array:
+        quats = [data.xquat[self.cube_body], data.xquat[self.b_body]]
+        impulse = jnp.stack(
+            [
+                contact_impulse(data, self.left.pad_geoms, self.cube_geom, PHYSICS_DT),
+                contact_impulse(data, self.right.pad_geoms, self.b_geom, PHYSICS_DT),
+            ]
+        )
+        return jnp.concatenate([task.density, task.friction, *quats, impulse])
+
     def _initial_data(self, key, rand_beta):
+        key, k_density, k_friction = jax.random.split(key, 3)
+        d_lo, d_hi = ramp(1.0, *self.rand.density, rand_beta)
+        f_lo, f_hi = ramp(1.0, *self.rand.friction, rand_beta)
+        density = jax.random.uniform(k_density, (2,), minval=d_lo, maxval=d_hi)
+        friction = jax.random.uniform(k_friction, (2,), minval=f_lo, maxval=f_hi)
         k_arm, k_a, k_b, k_yaw, k_goal = jax.random.split(key, 5)
         qpos, ctrl = self._arms_at_home(k_arm)
         a_xy = jax.random.uniform(k_a, (2,), minval=jnp.array([X_RANGE[0], A_Y[0]]), maxval=jnp.array([X_RANGE[1], A_Y[1]]))
@@ -109,7 +166,8 @@ class StackCubeEnv(PickCubeEnv):
         goal_x = jax.random.uniform(k_goal, (), minval=X_RANGE[0], maxval=X_RANGE[1])
         goal = jnp.array([goal_x, 0.0, 0.0])
         data = mjx.kinematics(self.model.mjx_model, self._data_template.replace(qpos=qpos, ctrl=ctrl))
-        return data, StackCubeTask(goal=goal, left_arm_init=qpos[self.left.qpos[:7]])
+        task = StackCubeTask(goal=goal, left_arm_init=qpos[self.left.qpos[:7]], density=density, friction=friction)
+        return data, task
 
     def observe(self, data, task: StackCubeTask):
         a = data.qpos[self.cube_qpos : self.cube_qpos + 7]
