@@ -35,6 +35,7 @@ def task_infos() -> list[dict]:
                 action_size=spec.action_size,
                 control_dt=spec.control_dt,
                 physics_dt=spec.physics_dt,
+                privileged_size=spec.privileged_size,
             )
         )
     return out
@@ -43,7 +44,13 @@ def task_infos() -> list[dict]:
 def _ppo_config(cfg: dict) -> PpoConfig:
     ppo = dict(cfg["ppo"])
     ppo["hidden_sizes"] = tuple(ppo.pop("hidden_sizes"))
-    return PpoConfig(num_envs=cfg["task"]["num_envs"], **ppo)
+    encoder = cfg.get("encoder") or {}
+    return PpoConfig(
+        num_envs=cfg["task"]["num_envs"],
+        encoder=bool(encoder.get("enabled", False)),
+        latent_size=int(encoder.get("latent_size", 8)),
+        **ppo,
+    )
 
 
 def _make_task(cfg: dict):
@@ -124,8 +131,8 @@ class PpoTrainer:
         self.state = jax.device_put(jax.tree.unflatten(treedef, new))
 
 
-def bench(config_json: str, iterations: int) -> dict:
-    """env-steps/s of (a) physics with random actions and (b) the full PPO iteration."""
+def bench(config_json: str, iterations: int, physics_only: bool = False) -> dict:
+    """env-steps/s of (a) physics with random actions and (b) the full PPO iteration (unless physics_only)."""
     cfg = json.loads(config_json)
     env = _make_task(cfg)
     n = int(cfg["task"]["num_envs"])
@@ -153,6 +160,20 @@ def bench(config_json: str, iterations: int) -> dict:
     jax.block_until_ready(env_state)
     physics_s = time.perf_counter() - t0
     del env_state
+    result = dict(
+        task=env.spec.name,
+        num_envs=n,
+        iterations=iterations,
+        steps_per_iteration=n * steps,
+        device=device_description(),
+        physics_env_steps_per_s=iterations * n * steps / physics_s,
+        physics_compile_s=physics_compile,
+        randomization=bool(env.rand.enabled),
+        depth_cameras=getattr(env, "depth", None) is not None,
+        jax_version=jax.__version__,
+    )
+    if physics_only:
+        return result
 
     trainer = PpoTrainer(config_json)
     t0 = time.perf_counter()
@@ -163,16 +184,4 @@ def bench(config_json: str, iterations: int) -> dict:
         trainer.state, metrics = trainer._train_iteration(trainer.state)
     jax.block_until_ready(metrics)
     ppo_s = time.perf_counter() - t0
-    return dict(
-        task=env.spec.name,
-        num_envs=n,
-        iterations=iterations,
-        steps_per_iteration=n * steps,
-        device=device_description(),
-        physics_env_steps_per_s=iterations * n * steps / physics_s,
-        ppo_env_steps_per_s=iterations * n * steps / ppo_s,
-        physics_compile_s=physics_compile,
-        ppo_compile_s=ppo_compile,
-        randomization=bool(env.rand.enabled),
-        jax_version=jax.__version__,
-    )
+    return dict(result, ppo_env_steps_per_s=iterations * n * steps / ppo_s, ppo_compile_s=ppo_compile)

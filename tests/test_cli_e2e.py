@@ -123,13 +123,17 @@ def test_inspect_and_eval_read_the_run(smoke_run):
 
 def test_tasks_lists_every_task_with_sizes():
     tasks = {t["name"]: t for t in json.loads(cli("--json", "tasks").stdout)}
-    assert sorted(tasks) == ["two_robot_lift_ycb", "two_robot_pick_cube", "two_robot_pick_ycb", "two_robot_stack_cube"]
-    sizes = {name: (t["episode_length"], t["observation_size"], t["action_size"]) for name, t in tasks.items()}
+    sizes = {
+        name: (t["episode_length"], t["observation_size"], t["action_size"], t["privileged_size"])
+        for name, t in tasks.items()
+    }
     assert sizes == {
-        "two_robot_pick_cube": (100, 61, 16),
-        "two_robot_pick_ycb": (50, 68, 16),
-        "two_robot_lift_ycb": (50, 68, 16),
-        "two_robot_stack_cube": (100, 76, 16),
+        "two_robot_pick_cube": (100, 61, 16, 0),
+        "two_robot_pick_ycb": (50, 68, 16, 11),
+        "two_robot_lift_ycb": (50, 68, 16, 11),
+        "two_robot_stack_cube": (100, 76, 16, 14),
+        "two_robot_lift_ycb_drawer": (100, 68, 16, 11),
+        "two_robot_push_box": (16, 55, 6, 18),
     }
 
 
@@ -139,7 +143,8 @@ def test_tasks_lists_every_task_with_sizes():
         ("ppo.gamma=3", "key `ppo.gamma` = 3 is out of range; allowed: 0 to 1"),
         ("ppo.learning_rat=0.1", "unknown field `learning_rat`"),
         ("task.num_envs=many", "key `task.num_envs`"),
-        ("task.name=no_such_task", "key `task.name` = \"no_such_task\" is not a known task; allowed: two_robot_lift_ycb, two_robot_pick_cube, two_robot_pick_ycb, two_robot_stack_cube"),
+        ("task.name=no_such_task", "key `task.name` = \"no_such_task\" is not a known task; allowed: two_robot_lift_ycb, two_robot_lift_ycb_drawer, two_robot_pick_cube, two_robot_pick_ycb, two_robot_push_box, two_robot_stack_cube"),
+        ("encoder.enabled=true", "key `encoder.enabled` = true, but task `two_robot_pick_cube` has no privileged vector"),
     ],
 )
 def test_bad_config_exits_2_and_creates_nothing(tmp_path, override, message):

@@ -18,6 +18,7 @@ import optax
 from flax import struct
 
 from jax_kernels.agents.networks import Critic, GaussianActor
+from jax_kernels.rma.policy import RmaActor, RmaCritic
 
 LOG_2PI = jnp.log(2.0 * jnp.pi)
 
@@ -42,6 +43,10 @@ class PpoConfig:
     hidden_sizes: tuple = (256, 256, 256)
     init_log_std: float = -0.5
     reward_scale: float = 1.0
+    # Bimanual RMA base policy (report Eq. 7): actor and critic see z = mu(e, s) from the
+    # env's privileged vector through their own encoder; trained jointly by the PPO loss.
+    encoder: bool = False
+    latent_size: int = 8
 
     @property
     def batch_size(self) -> int:
@@ -127,8 +132,29 @@ def ppo_loss(actor_params, critic_params, actor, critic, batch, cfg: PpoConfig):
 
 
 def make_ppo(env, cfg: PpoConfig):
-    actor = GaussianActor(cfg.hidden_sizes, env.spec.action_size, cfg.init_log_std)
-    critic = Critic(cfg.hidden_sizes)
+    obs_size = env.spec.observation_size
+    if cfg.encoder:
+        if not env.spec.privileged_size:
+            raise ValueError(f"task {env.spec.name} has no privileged vector for an environment encoder")
+        enc = dict(obs_size=obs_size, latent_size=cfg.latent_size, has_ids=env.spec.privileged_has_ids)
+        actor = RmaActor(hidden=cfg.hidden_sizes, action_size=env.spec.action_size, init_log_std=cfg.init_log_std, **enc)
+        critic = RmaCritic(hidden=cfg.hidden_sizes, **enc)
+        input_size = obs_size + env.spec.privileged_size
+    else:
+        actor = GaussianActor(cfg.hidden_sizes, env.spec.action_size, cfg.init_log_std)
+        critic = Critic(cfg.hidden_sizes)
+        input_size = obs_size
+
+    def policy_input(env_state):
+        """What the networks see: x and g, plus the privileged vector e, s for the encoder."""
+        if cfg.encoder:
+            return jnp.concatenate([env_state.obs, env_state.privileged], axis=-1)
+        return env_state.obs
+
+    def final_input(env_state):
+        if cfg.encoder:
+            return jnp.concatenate([env_state.final_obs, env_state.final_privileged], axis=-1)
+        return env_state.final_obs
     optimiser = optax.chain(
         optax.clip_by_global_norm(cfg.max_grad_norm),
         optax.adam(cfg.learning_rate, eps=cfg.adam_eps),
@@ -142,7 +168,7 @@ def make_ppo(env, cfg: PpoConfig):
 
     def init(key):
         k_actor, k_critic, k_env, key = jax.random.split(key, 4)
-        dummy = jnp.zeros((1, env.spec.observation_size))
+        dummy = jnp.zeros((1, input_size))
         actor_params = actor.init(k_actor, dummy)
         critic_params = critic.init(k_critic, dummy)
         opt_state = optimiser.init((actor_params, critic_params))
@@ -157,7 +183,7 @@ def make_ppo(env, cfg: PpoConfig):
         def one_step(carry, _):
             env_state, key = carry
             key, k_act = jax.random.split(key)
-            obs = env_state.obs
+            obs = policy_input(env_state)
             mean, log_std = actor.apply(state.actor_params, obs)
             action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape)
             log_prob = gaussian_log_prob(mean, log_std, action)
@@ -171,7 +197,7 @@ def make_ppo(env, cfg: PpoConfig):
                 reward=nxt.reward * cfg.reward_scale,
                 done=nxt.done.astype(jnp.float32),
                 terminated=nxt.terminated.astype(jnp.float32),
-                final_obs=nxt.final_obs,
+                final_obs=final_input(nxt),
                 success_once=nxt.success_once,
                 success=nxt.success,
                 episode_return=nxt.episode_return,
@@ -257,7 +283,7 @@ def make_ppo(env, cfg: PpoConfig):
 
         def one_step(carry, _):
             env_state, finished, once, at_end, ret, length = carry
-            mean, _ = actor.apply(actor_params, env_state.obs)
+            mean, _ = actor.apply(actor_params, policy_input(env_state))
             nxt = v_step(env_state, mean)
             first_done = nxt.done & ~finished
             once = jnp.where(first_done, nxt.success_once, once)

@@ -1,42 +1,46 @@
-"""Task registry: name -> env constructor."""
+"""Task registry: name -> (one-line description, module, env class).
+
+Env modules are imported on first use, so listing tasks builds nothing until asked.
+"""
 
 from __future__ import annotations
 
-from typing import Callable
+import importlib
 
 from jax_kernels.envs.base import EnvState, TaskSpec
 
-_REGISTRY: dict[str, tuple[str, Callable]] = {}
-
-
-def _pick_cube(**kwargs):
-    from jax_kernels.envs.pick_cube import PickCubeEnv
-
-    return PickCubeEnv(**kwargs)
-
-
-def _pick_ycb(**kwargs):
-    from jax_kernels.envs.pick_ycb import PickYcbEnv
-
-    return PickYcbEnv(**kwargs)
-
-
-_REGISTRY["two_robot_pick_ycb"] = ("Pick Cube's handover with a YCB object drawn per env.", _pick_ycb)
-def _lift_ycb(**kwargs):
-    from jax_kernels.envs.lift_ycb import LiftYcbEnv
-
-    return LiftYcbEnv(**kwargs)
-
-
-_REGISTRY["two_robot_lift_ycb"] = ("Both arms lift a round YCB object too large for one gripper.", _lift_ycb)
-def _stack_cube(**kwargs):
-    from jax_kernels.envs.stack_cube import StackCubeEnv
-
-    return StackCubeEnv(**kwargs)
-
-
-_REGISTRY["two_robot_stack_cube"] = ("Right arm places the green cube, left arm stacks the blue one on it.", _stack_cube)
-_REGISTRY["two_robot_pick_cube"] = ("Left arm pushes a cube across, right arm carries it to a goal.", _pick_cube)
+_REGISTRY: dict[str, tuple[str, str, str]] = {
+    "two_robot_pick_cube": (
+        "Left arm pushes a cube across, right arm carries it to a goal.",
+        "jax_kernels.envs.pick_cube",
+        "PickCubeEnv",
+    ),
+    "two_robot_pick_ycb": (
+        "Pick Cube's handover with a YCB object drawn per env.",
+        "jax_kernels.envs.pick_ycb",
+        "PickYcbEnv",
+    ),
+    "two_robot_lift_ycb": (
+        "Both arms lift a round YCB object too large for one gripper.",
+        "jax_kernels.envs.lift_ycb",
+        "LiftYcbEnv",
+    ),
+    "two_robot_stack_cube": (
+        "Right arm places the green cube, left arm stacks the blue one on it.",
+        "jax_kernels.envs.stack_cube",
+        "StackCubeEnv",
+    ),
+    "two_robot_lift_ycb_drawer": (
+        'Both arms lift a round YCB object onto the white drawer: "lift the round object and place it on top of the white drawer".',
+        "jax_kernels.envs.lift_drawer",
+        "LiftDrawerEnv",
+    ),
+    "two_robot_push_box": (
+        "Two Panda Sticks push a long box onto a goal rectangle (one arm alone turns it).",
+        "jax_kernels.envs.push_box",
+        "PushBoxEnv",
+    ),
+}
 
 
 def task_names() -> list[str]:
@@ -46,7 +50,8 @@ def task_names() -> list[str]:
 def make_env(name: str, **kwargs):
     if name not in _REGISTRY:
         raise KeyError(f"unknown task {name!r}; known tasks: {', '.join(task_names())}")
-    return _REGISTRY[name][1](**kwargs)
+    _, module, cls = _REGISTRY[name]
+    return getattr(importlib.import_module(module), cls)(**kwargs)
 
 
 __all__ = ["EnvState", "TaskSpec", "make_env", "task_names"]

@@ -47,6 +47,10 @@ class EnvState:
     # x reached by a step and the action that led to it; zeros before the episode's first
     # steps. Shape (0,) when the task keeps none (history_length 0).
     history: jax.Array
+    # Privileged vector (environment parameters e and privileged state s, report 4.1.2) of
+    # the current state, and of the state reached before any auto-reset; (0,) without one.
+    privileged: jax.Array
+    final_privileged: jax.Array
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,35 @@ class TaskSpec:
     action_size: int
     control_dt: float
     physics_dt: float
+    # Size of `EnvState.privileged` (e and s of report 4.1.2; 0: the task has none), and
+    # whether its first two entries are object and category ids (embedded by the encoder).
+    privileged_size: int = 0
+    privileged_has_ids: bool = False
+
+
+class ProprioHistory:
+    """The (x, a) proprioception history kept in `EnvState.history` (RMA's adapter input)."""
+
+    # Leading observation entries that form the proprioceptive x (None: all of them).
+    proprio_size: int | None = None
+    history_length: int = 0
+
+    def _setup_history(self, history_length: int) -> None:
+        if history_length < 0:
+            raise ValueError(f"history_length must be >= 0, got {history_length}")
+        self.history_length = history_length
+
+    def _empty_history(self, obs: jax.Array) -> jax.Array:
+        if not self.history_length:
+            return jnp.zeros((0,))
+        width = (self.proprio_size or obs.shape[-1]) + self.spec.action_size
+        return jnp.zeros((self.history_length, width), jnp.float32)
+
+    def _push_history(self, history: jax.Array, obs: jax.Array, action: jax.Array) -> jax.Array:
+        if not self.history_length:
+            return history
+        row = jnp.concatenate([obs[: self.proprio_size or obs.shape[-1]], action]).astype(jnp.float32)
+        return jnp.concatenate([history[1:], row[None]], axis=0)
 
 
 def select_tree(pred: jax.Array, on_true, on_false):
@@ -68,3 +101,87 @@ def select_tree(pred: jax.Array, on_true, on_false):
 
 def is_finite_data(data: mjx.Data) -> jax.Array:
     return jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+
+
+def privileged_of(env, data: mjx.Data, task) -> jax.Array:
+    return env.privileged(data, task) if env.spec.privileged_size else jnp.zeros((0,))
+
+
+def initial_state(env, data: mjx.Data, task, key, rand_beta, obs_noise) -> EnvState:
+    """A fresh episode's state; `env` supplies observe, _noisy, render_depth, _empty_history."""
+    obs = env.observe(env._noisy(data, obs_noise), task)
+    privileged = privileged_of(env, data, task)
+    zero = jnp.zeros(())
+    false = jnp.zeros((), dtype=bool)
+    return EnvState(
+        data=data,
+        obs=obs,
+        reward=zero,
+        done=false,
+        terminated=false,
+        final_obs=obs,
+        step_count=jnp.zeros((), dtype=jnp.int32),
+        success=false,
+        success_once=false,
+        episode_return=zero,
+        task=task,
+        key=key,
+        rand_beta=rand_beta,
+        obs_noise=obs_noise,
+        disturbance=jnp.zeros(3),
+        depth=env.render_depth(task, data),
+        history=env._empty_history(obs),
+        privileged=privileged,
+        final_privileged=privileged,
+    )
+
+
+def finish_step(env, state: EnvState, data: mjx.Data, action: jax.Array, force: jax.Array) -> EnvState:
+    """Everything after physics: observation, reward, counters and the auto-reset.
+
+    A diverged env keeps its last finite state for this step's outputs, then resets.
+    Counters restart on the step after a done (whose state still shows the old
+    episode), so the finished episode's statistics stay readable on the done step.
+    """
+    finite = is_finite_data(data)
+    data = select_tree(finite, data, state.data)
+    obs = env.observe(env._noisy(data, state.obs_noise), state.task)
+    reward, _, success = env.reward(data, state.task)
+    reward = jnp.where(finite, reward, 0.0)
+    privileged = privileged_of(env, data, state.task)
+    new_episode = state.done
+    step_count = jnp.where(new_episode, 0, state.step_count) + 1
+    success_once = jnp.where(new_episode, False, state.success_once) | success
+    episode_return = jnp.where(new_episode, 0.0, state.episode_return) + reward
+    done = (step_count >= env.episode_length) | ~finite
+    stepped = state.replace(
+        data=data,
+        obs=obs,
+        reward=reward,
+        done=done,
+        terminated=~finite,
+        final_obs=obs,
+        step_count=step_count,
+        success=success,
+        success_once=success_once,
+        episode_return=episode_return,
+        disturbance=force,
+        depth=env.render_depth(state.task, data),
+        history=env._push_history(state.history, obs, action),
+        privileged=privileged,
+        final_privileged=privileged,
+    )
+    fresh = env.reset(state.key, state.rand_beta)
+    reset_state = fresh.replace(
+        reward=reward,
+        done=done,
+        terminated=~finite,
+        final_obs=obs,
+        final_privileged=privileged,
+        success=success,
+        success_once=success_once,
+        episode_return=episode_return,
+        step_count=step_count,
+    )
+    out = select_tree(done, reset_state, stepped)
+    return out.replace(key=jnp.where(done, fresh.key, state.key))

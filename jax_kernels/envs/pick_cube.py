@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
-from jax_kernels.envs.base import EnvState, TaskSpec, is_finite_data, select_tree
+from jax_kernels.envs.base import EnvState, ProprioHistory, TaskSpec, finish_step, initial_state
 from jax_kernels.envs.depth import WristDepth
 from jax_kernels.envs.render import SceneCamera
 from jax_kernels.envs.randomization import Randomization, disturbance_step, sample_obs_noise
@@ -105,13 +105,11 @@ def pick_cube_reward(
     return reward / MAX_REWARD, stage, success
 
 
-class PickCubeEnv:
+class PickCubeEnv(ProprioHistory):
     """Two Robot Pick Cube on MJX; `reset` and `step` are per-env and pure."""
 
     name = "two_robot_pick_cube"
 
-    # Leading observation entries that form the proprioceptive x of the history (None: all).
-    proprio_size: int | None = None
     # Objects whose observed position gets per-episode noise (3 entries each after the joints).
     noisy_objects: int = 1
 
@@ -132,9 +130,13 @@ class PickCubeEnv:
             "Left arm pushes a cube across the table, right arm carries it to a goal (handover).", OBS_SIZE
         )
 
-    def _task_spec(self, description: str, observation_size: int) -> TaskSpec:
+    def _task_spec(
+        self, description: str, observation_size: int, privileged_size: int = 0, privileged_has_ids: bool = False
+    ) -> TaskSpec:
         """The registry entry of this task (two Pandas: shared action size and rates)."""
         return TaskSpec(
+            privileged_size=privileged_size,
+            privileged_has_ids=privileged_has_ids,
             name=self.name,
             description=description,
             episode_length=self.episode_length,
@@ -148,21 +150,7 @@ class PickCubeEnv:
         """Wrist depth cameras of depth_size^2 pixels and a proprioception history of
         history_length steps, or none (0): tasks that don't need them pay nothing."""
         self.depth = WristDepth(self.model, size=depth_size) if depth_size else None
-        if history_length < 0:
-            raise ValueError(f"history_length must be >= 0, got {history_length}")
-        self.history_length = history_length
-
-    def _empty_history(self, obs: jax.Array) -> jax.Array:
-        if not self.history_length:
-            return jnp.zeros((0,))
-        width = (self.proprio_size or obs.shape[-1]) + ACTION_SIZE
-        return jnp.zeros((self.history_length, width), jnp.float32)
-
-    def _push_history(self, history: jax.Array, obs: jax.Array, action: jax.Array) -> jax.Array:
-        if not self.history_length:
-            return history
-        row = jnp.concatenate([obs[: self.proprio_size or obs.shape[-1]], action]).astype(jnp.float32)
-        return jnp.concatenate([history[1:], row[None]], axis=0)
+        self._setup_history(history_length)
 
     def render_depth(self, task, data: mjx.Data) -> jax.Array:
         if self.depth is None:
@@ -221,27 +209,7 @@ class PickCubeEnv:
                 sample_obs_noise(k_obj, rand_beta, 3 * self.noisy_objects, self.rand.object_noise),
             ]
         )
-        obs = self.observe(self._noisy(data, obs_noise), task)
-        zero = jnp.zeros(())
-        return EnvState(
-            data=data,
-            obs=obs,
-            reward=zero,
-            done=jnp.zeros((), dtype=bool),
-            terminated=jnp.zeros((), dtype=bool),
-            final_obs=obs,
-            step_count=jnp.zeros((), dtype=jnp.int32),
-            success=jnp.zeros((), dtype=bool),
-            success_once=jnp.zeros((), dtype=bool),
-            episode_return=zero,
-            task=task,
-            key=key,
-            rand_beta=rand_beta,
-            obs_noise=obs_noise,
-            disturbance=jnp.zeros(3),
-            depth=self.render_depth(task, data),
-            history=self._empty_history(obs),
-        )
+        return initial_state(self, data, task, key, rand_beta, obs_noise)
 
     # -- observation and reward -------------------------------------------------
     def observe(self, data: mjx.Data, task: PickCubeTask) -> jax.Array:
@@ -325,44 +293,4 @@ class PickCubeEnv:
         body = self.object_body_id()
         xfrc = state.data.xfrc_applied.at[body, :3].set(force)
         data = physics_step(self.mjx_model_for(state.task), state.data.replace(xfrc_applied=xfrc), ctrl)
-        finite = is_finite_data(data)
-        # A diverged env keeps its last finite state for this step's outputs, then resets.
-        data = select_tree(finite, data, state.data)
-        obs = self.observe(self._noisy(data, state.obs_noise), state.task)
-        reward, _, success = self.reward(data, state.task)
-        reward = jnp.where(finite, reward, 0.0)
-        # Counters restart on the step after a done (whose state still shows the old episode).
-        new_episode = state.done
-        step_count = jnp.where(new_episode, 0, state.step_count) + 1
-        success_once = jnp.where(new_episode, False, state.success_once) | success
-        episode_return = jnp.where(new_episode, 0.0, state.episode_return) + reward
-        done = (step_count >= self.episode_length) | ~finite
-        stepped = state.replace(
-            data=data,
-            obs=obs,
-            reward=reward,
-            done=done,
-            terminated=~finite,
-            final_obs=obs,
-            step_count=step_count,
-            success=success,
-            success_once=success_once,
-            episode_return=episode_return,
-            disturbance=force,
-            depth=self.render_depth(state.task, data),
-            history=self._push_history(state.history, obs, action),
-        )
-        fresh = self.reset(state.key, state.rand_beta)
-        # Episode statistics of the finished episode stay readable on the done step.
-        reset_state = fresh.replace(
-            reward=reward,
-            done=done,
-            terminated=~finite,
-            final_obs=obs,
-            success=success,
-            success_once=stepped.success_once,
-            episode_return=stepped.episode_return,
-            step_count=step_count,
-        )
-        out = select_tree(done, reset_state, stepped)
-        return out.replace(key=jnp.where(done, fresh.key, state.key))
+        return finish_step(self, state, data, action, force)

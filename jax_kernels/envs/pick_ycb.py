@@ -78,7 +78,10 @@ class PickYcbEnv(PickCubeEnv):
         self.object_body = self.objects.body_id
         self._data_template = mjx.make_data(self.model.mjx_model)
         self.spec = self._task_spec(
-            "Pick Cube's handover with a YCB object, scale, density and friction drawn per env.", OBS_SIZE
+            "Pick Cube's handover with a YCB object, scale, density and friction drawn per env.",
+            OBS_SIZE,
+            PRIVILEGED_SIZE,
+            privileged_has_ids=True,
         )
 
     def _object_ranges(self) -> dict:

@@ -119,7 +119,7 @@ class StackCubeEnv(PickCubeEnv):
         self.base_pair_friction = jnp.asarray(m.pair_friction, jnp.float32)
         self._data_template = mjx.make_data(self.model.mjx_model)
         self.spec = self._task_spec(
-            "Right arm brings the green cube to the goal, left arm stacks the blue cube on it.", OBS_SIZE
+            "Right arm brings the green cube to the goal, left arm stacks the blue cube on it.", OBS_SIZE, PRIVILEGED_SIZE
         )
 
     def mjx_model_for(self, task: StackCubeTask) -> mjx.Model:

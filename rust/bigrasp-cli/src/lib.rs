@@ -94,6 +94,9 @@ struct BenchArgs {
     /// Base config to take PPO settings from (default: the documented defaults).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Time physics only (random actions) and skip the PPO loop and its compile.
+    #[arg(long)]
+    physics_only: bool,
     /// Override a config key, as for `run`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
@@ -336,13 +339,14 @@ fn cmd_tasks(cli: &Cli, backend: &dyn Backend) -> Result<i32> {
         println!("{}", serde_json::to_string(&tasks)?);
         return Ok(0);
     }
-    println!("{:<24} {:>8} {:>5} {:>6} {:>8}  description", "task", "episode", "obs", "action", "control");
+    println!("{:<26} {:>8} {:>5} {:>5} {:>6} {:>8}  description", "task", "episode", "obs", "priv", "action", "control");
     for t in tasks {
         println!(
-            "{:<24} {:>8} {:>5} {:>6} {:>6.0}Hz  {}",
+            "{:<26} {:>8} {:>5} {:>5} {:>6} {:>6.0}Hz  {}",
             t.name,
             t.episode_length,
             t.observation_size,
+            t.privileged_size,
             t.action_size,
             1.0 / t.control_dt,
             t.description
@@ -366,7 +370,7 @@ fn cmd_bench(cli: &Cli, args: &BenchArgs, backend: &dyn Backend) -> Result<i32> 
     if !cli.quiet {
         eprintln!("benchmarking {} at {} envs for {} iterations (compiling first)...", cfg.task.name, cfg.task.num_envs, args.iters);
     }
-    let result = backend.bench(&cfg.to_json(), args.iters).map_err(OrchestratorError::from)?;
+    let result = backend.bench(&cfg.to_json(), args.iters, args.physics_only).map_err(OrchestratorError::from)?;
     println!("{}", if cli.json { result.to_string() } else { serde_json::to_string_pretty(&result)? });
     Ok(0)
 }

@@ -67,6 +67,24 @@ pub struct PipelineConfig {
     pub eval: EvalConfig,
     #[serde(default)]
     pub randomization: RandomizationConfig,
+    #[serde(default)]
+    pub encoder: EncoderConfig,
+}
+
+/// The RMA environment encoder mu(e, s) (report 4.1.1, 4.3.5): when enabled, actor and
+/// critic see z = mu(privileged vector) and PPO trains it with them (Eq. 7).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EncoderConfig {
+    pub enabled: bool,
+    /// Size of the environment embedding z.
+    pub latent_size: u32,
+}
+
+impl Default for EncoderConfig {
+    fn default() -> Self {
+        Self { enabled: false, latent_size: 8 }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -320,6 +338,7 @@ impl PipelineConfig {
         check!("randomization.disturbance_probability", r.disturbance_probability, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
         check!("randomization.joint_noise", r.joint_noise, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
         check!("randomization.object_noise", r.object_noise, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
+        check!("encoder.latent_size", self.encoder.latent_size, |v| (1..=1024).contains(&v), "1 to 1024");
         let batch = self.steps_per_iteration();
         if batch % u64::from(p.num_minibatches) != 0 {
             return Err(ConfigError::Inconsistent {
@@ -410,6 +429,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
         train: TrainConfig::default(),
         eval: EvalConfig::default(),
         randomization: RandomizationConfig::default(),
+        encoder: EncoderConfig::default(),
     }
 }
 

@@ -58,6 +58,9 @@ pub struct TaskInfo {
     pub action_size: u32,
     pub control_dt: f64,
     pub physics_dt: f64,
+    /// Entries of the privileged vector (environment parameters and privileged state); 0: none.
+    #[serde(default)]
+    pub privileged_size: u32,
 }
 
 /// The kernel side of the pipeline.
@@ -67,8 +70,8 @@ pub trait Backend {
     fn tasks(&self) -> Result<Vec<TaskInfo>, KernelError>;
     fn device(&self) -> Result<String, KernelError>;
     fn new_trainer(&self, config_json: &str) -> Result<Box<dyn Trainer>, KernelError>;
-    /// env-steps/s of physics alone and of the full training iteration, as JSON.
-    fn bench(&self, config_json: &str, iterations: u32) -> Result<serde_json::Value, KernelError>;
+    /// env-steps/s of physics alone and (unless `physics_only`) of the full training iteration, as JSON.
+    fn bench(&self, config_json: &str, iterations: u32, physics_only: bool) -> Result<serde_json::Value, KernelError>;
     /// True once the user asked to stop (Ctrl-C / SIGTERM).
     fn interrupted(&self) -> bool {
         false
@@ -89,7 +92,7 @@ pub trait Trainer {
 /// Check a config against the task registry before anything touches disk.
 pub fn check_task(backend: &dyn Backend, cfg: &PipelineConfig, file: &Path) -> Result<TaskInfo, OrchestratorError> {
     let tasks = backend.tasks()?;
-    tasks.iter().find(|t| t.name == cfg.task.name).cloned().ok_or_else(|| {
+    let task = tasks.iter().find(|t| t.name == cfg.task.name).cloned().ok_or_else(|| {
         let known: Vec<&str> = tasks.iter().map(|t| t.name.as_str()).collect();
         OrchestratorError::Invalid(format!(
             "{}: key `task.name` = \"{}\" is not a known task; allowed: {}",
@@ -97,7 +100,18 @@ pub fn check_task(backend: &dyn Backend, cfg: &PipelineConfig, file: &Path) -> R
             cfg.task.name,
             known.join(", ")
         ))
-    })
+    })?;
+    if cfg.encoder.enabled && task.privileged_size == 0 {
+        let with: Vec<&str> = tasks.iter().filter(|t| t.privileged_size > 0).map(|t| t.name.as_str()).collect();
+        return Err(OrchestratorError::Invalid(format!(
+            "{}: key `encoder.enabled` = true, but task `{}` has no privileged vector for the encoder; \
+             set encoder.enabled = false or use one of: {}",
+            file.display(),
+            task.name,
+            with.join(", ")
+        )));
+    }
+    Ok(task)
 }
 
 /// Per-env arrays -> one evaluation row (means, and std of the return).

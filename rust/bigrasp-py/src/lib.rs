@@ -94,9 +94,9 @@ impl Backend for PyBackend {
         })
     }
 
-    fn bench(&self, config_json: &str, iterations: u32) -> Result<serde_json::Value, KernelError> {
+    fn bench(&self, config_json: &str, iterations: u32, physics_only: bool) -> Result<serde_json::Value, KernelError> {
         with_py(|py| {
-            let result = py.import(API)?.call_method1("bench", (config_json, iterations))?;
+            let result = py.import(API)?.call_method1("bench", (config_json, iterations, physics_only))?;
             let json = py.import("json")?.call_method1("dumps", (result,))?.extract::<String>()?;
             serde_json::from_str(&json).map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))
         })
