@@ -14,8 +14,10 @@ from jax_kernels.runtime import configure  # noqa: E402
 
 configure("cpu")
 
-# Proprioception history kept by the Pick YCB fixture (short: the real one is 50 steps).
-HISTORY_LENGTH = 5
+# Proprioception history kept by the Pick YCB fixture (the RMA adapter reads 50 steps).
+HISTORY_LENGTH = 50
+# Long enough for the history and rollout tests, short enough for cheap evaluations.
+PICK_YCB_EPISODE = 60
 
 
 @pytest.fixture(scope="session")
@@ -37,7 +39,7 @@ def batched(pick_cube_env):
 def pick_ycb_env():
     from jax_kernels.envs import make_env
 
-    return make_env("two_robot_pick_ycb", episode_length=400, history_length=HISTORY_LENGTH)
+    return make_env("two_robot_pick_ycb", episode_length=PICK_YCB_EPISODE, history_length=HISTORY_LENGTH)
 
 
 @pytest.fixture(scope="session")

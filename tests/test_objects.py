@@ -130,6 +130,6 @@ def test_proprioception_history_holds_the_last_steps_oldest_first(pick_ycb_env, 
             np.testing.assert_allclose(hist[:, -2:], np.stack(rows, axis=1), atol=1e-6)
     np.testing.assert_allclose(np.asarray(state.history), np.stack(rows[-HISTORY_LENGTH:], axis=1), atol=1e-6)
     # An auto-reset starts the next episode with an empty history.
-    done = step(state.replace(step_count=jnp.full(4, 399, jnp.int32)), jnp.zeros((4, 16)))
+    done = step(state.replace(step_count=jnp.full(4, pick_ycb_env.episode_length - 1, jnp.int32)), jnp.zeros((4, 16)))
     assert np.all(np.asarray(done.done))
     assert not np.any(np.asarray(done.history))
