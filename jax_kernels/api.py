@@ -15,6 +15,7 @@ import jax
 import numpy as np
 
 from jax_kernels.agents.ppo import PpoConfig, make_ppo
+from jax_kernels.rma.adaptation import AdaptConfig, make_adaptation
 from jax_kernels.envs import make_env, task_names
 from jax_kernels.runtime import device_description
 
@@ -71,6 +72,36 @@ def _to_numpy(tree) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in jax.device_get(tree).items()}
 
 
+def _save_leaves(state, evaluations: int, directory: str) -> None:
+    """Every leaf of a training state (params, optimiser, env states, keys) as one fsynced .npz."""
+    os.makedirs(directory, exist_ok=True)
+    leaves = jax.tree.leaves(jax.device_get(state))
+    arrays = {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}
+    arrays["evaluations"] = np.asarray(evaluations)
+    with open(os.path.join(directory, CHECKPOINT_FILE), "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _load_leaves(state, directory: str):
+    """(state with the stored leaves, evaluations); shapes and dtypes must match `state`'s."""
+    path = os.path.join(directory, CHECKPOINT_FILE)
+    leaves, treedef = jax.tree.flatten(state)
+    with np.load(path) as z:
+        stored = sorted(k for k in z.files if k.startswith("leaf_"))
+        if len(stored) != len(leaves):
+            raise ValueError(f"{path}: holds {len(stored)} arrays, this config's state has {len(leaves)}")
+        new = []
+        for k, ref in zip(stored, leaves):
+            x = z[k]
+            if x.shape != ref.shape or x.dtype != ref.dtype:
+                raise ValueError(f"{path}: {k} is {x.dtype}{x.shape}, expected {ref.dtype}{ref.shape}")
+            new.append(x)
+        evaluations = int(z["evaluations"])
+    return jax.device_put(jax.tree.unflatten(treedef, new)), evaluations
+
+
 class PpoTrainer:
     """PPO on one task: jitted iteration, jitted evaluation, msgpack checkpoints."""
 
@@ -104,31 +135,73 @@ class PpoTrainer:
         return _to_numpy(self._evaluate(self.state.actor_params, key, self.eval_envs, beta))
 
     def save_checkpoint(self, directory: str) -> None:
-        """Every leaf of the training state (params, optimiser, env states, keys) as .npz."""
-        os.makedirs(directory, exist_ok=True)
-        leaves = jax.tree.leaves(jax.device_get(self.state))
-        arrays = {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}
-        arrays["evaluations"] = np.asarray(self.evaluations)
-        with open(os.path.join(directory, CHECKPOINT_FILE), "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
+        _save_leaves(self.state, self.evaluations, directory)
 
     def load_checkpoint(self, directory: str) -> None:
-        path = os.path.join(directory, CHECKPOINT_FILE)
-        leaves, treedef = jax.tree.flatten(self.state)
-        with np.load(path) as z:
-            stored = sorted(k for k in z.files if k.startswith("leaf_"))
-            if len(stored) != len(leaves):
-                raise ValueError(f"{path}: holds {len(stored)} arrays, this config's state has {len(leaves)}")
-            new = []
-            for k, ref in zip(stored, leaves):
-                x = z[k]
-                if x.shape != ref.shape or x.dtype != ref.dtype:
-                    raise ValueError(f"{path}: {k} is {x.dtype}{x.shape}, expected {ref.dtype}{ref.shape}")
-                new.append(x)
-            self.evaluations = int(z["evaluations"])
-        self.state = jax.device_put(jax.tree.unflatten(treedef, new))
+        self.state, self.evaluations = _load_leaves(self.state, directory)
+
+
+class AdaptTrainer:
+    """RMA adaptation phase over a frozen base policy (loaded from its checkpoint directory).
+
+    `evaluate` is the deployment evaluation: the policy acts with the adapter's z_hat
+    only, refreshed every step (`success_once`, ...) and every `refresh_every` steps
+    (`async_success_once`, ...).
+    """
+
+    def __init__(self, config_json: str, base_checkpoint_dir: str):
+        cfg = json.loads(config_json)
+        base = PpoTrainer(config_json)
+        base.load_checkpoint(base_checkpoint_dir)
+        self.env = base.env
+        adapt = cfg["adaptation"]
+        self.adapt_cfg = AdaptConfig(
+            num_envs=int(cfg["task"]["num_envs"]),
+            rollout_steps=int(adapt["rollout_steps"]),
+            learning_rate=float(adapt["learning_rate"]),
+            num_minibatches=int(adapt["num_minibatches"]),
+            update_epochs=int(adapt["update_epochs"]),
+            use_depth=bool(adapt["use_depth"]),
+        )
+        self.refresh_every = int(adapt["refresh_every"])
+        self.eval_envs = int(cfg["eval"]["num_envs"])
+        actor, _, _, _, _ = make_ppo(self.env, base.ppo_cfg)
+        _, init, train_iteration, evaluate = make_adaptation(self.env, actor, base.ppo_cfg.latent_size, self.adapt_cfg)
+        policy_params = base.state.actor_params
+        self.base_iteration = base.state.iteration
+        del base
+        key = jax.random.fold_in(jax.random.PRNGKey(int(cfg["run"]["seed"])), 1)
+        self._train_key, self._eval_key = jax.random.split(key)
+        self._train_iteration = jax.jit(train_iteration, donate_argnums=0)
+        self._evaluate = jax.jit(evaluate, static_argnums=3)
+        self.state = jax.jit(init)(self._train_key, policy_params)
+        self.evaluations = 0
+
+    @property
+    def env_steps_per_iteration(self) -> int:
+        return self.adapt_cfg.batch_size
+
+    def train_iteration(self) -> dict[str, np.ndarray]:
+        self.state, metrics = self._train_iteration(self.state)
+        return _to_numpy(metrics)
+
+    def evaluate(self) -> dict[str, np.ndarray]:
+        key = jax.random.fold_in(self._eval_key, self.evaluations)
+        self.evaluations += 1
+        # Deployment at the randomisation the base policy finished with.
+        beta = self.env.rand.beta(self.base_iteration * self.adapt_cfg.batch_size)
+        s = self.state
+        sync = self._evaluate(s.adapter_vars, s.policy_params, key, self.eval_envs, beta, 1)
+        slow = self._evaluate(s.adapter_vars, s.policy_params, key, self.eval_envs, beta, self.refresh_every)
+        out = _to_numpy(sync)
+        out.update({f"async_{k}": v for k, v in _to_numpy(slow).items()})
+        return out
+
+    def save_checkpoint(self, directory: str) -> None:
+        _save_leaves(self.state, self.evaluations, directory)
+
+    def load_checkpoint(self, directory: str) -> None:
+        self.state, self.evaluations = _load_leaves(self.state, directory)
 
 
 def bench(config_json: str, iterations: int, physics_only: bool = False) -> dict:

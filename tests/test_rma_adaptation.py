@@ -19,7 +19,7 @@ def adaptation(pick_ycb_env):
     policy_params = jax.jit(ppo_init)(jax.random.PRNGKey(0)).actor_params
     cfg = AdaptConfig(num_envs=4, rollout_steps=8, learning_rate=3e-3, num_minibatches=2, update_epochs=2)
     adapter, init, train_iteration, evaluate = make_adaptation(env, actor, 8, cfg)
-    return policy_params, init, jax.jit(train_iteration), jax.jit(evaluate, static_argnums=(3, 5))
+    return policy_params, init, jax.jit(train_iteration), jax.jit(evaluate, static_argnums=3)
 
 
 def test_adapter_learns_to_predict_the_frozen_encoder(adaptation):

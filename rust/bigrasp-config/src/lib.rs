@@ -69,6 +69,46 @@ pub struct PipelineConfig {
     pub randomization: RandomizationConfig,
     #[serde(default)]
     pub encoder: EncoderConfig,
+    #[serde(default)]
+    pub adaptation: AdaptationConfig,
+}
+
+/// RMA adaptation phase (report Algorithm 2) after the base policy: the adapter learns
+/// z_hat from the proprioception history (and wrist depth) on its own rollouts, then
+/// deployment evaluations run with z_hat only, synchronous and refreshed every
+/// `refresh_every` steps.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdaptationConfig {
+    pub enabled: bool,
+    pub total_env_steps: u64,
+    /// Env steps per env per adaptation iteration.
+    pub rollout_steps: u32,
+    pub learning_rate: f64,
+    pub num_minibatches: u32,
+    pub update_epochs: u32,
+    /// Feed both wrist depth images to the adapter (needs task.depth_cameras).
+    pub use_depth: bool,
+    /// Steps between z_hat refreshes in the asynchronous deployment evaluation (report 4.1.5).
+    pub refresh_every: u32,
+    /// Adaptation iterations between deployment evaluations (0: only at the end).
+    pub eval_every: u32,
+}
+
+impl Default for AdaptationConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            total_env_steps: 2_000_000,
+            rollout_steps: 50,
+            learning_rate: 3e-4,
+            num_minibatches: 4,
+            update_epochs: 1,
+            use_depth: false,
+            refresh_every: 10,
+            eval_every: 10,
+        }
+    }
 }
 
 /// The RMA environment encoder mu(e, s) (report 4.1.1, 4.3.5): when enabled, actor and
@@ -339,6 +379,38 @@ impl PipelineConfig {
         check!("randomization.joint_noise", r.joint_noise, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
         check!("randomization.object_noise", r.object_noise, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
         check!("encoder.latent_size", self.encoder.latent_size, |v| (1..=1024).contains(&v), "1 to 1024");
+        let a = &self.adaptation;
+        check!("adaptation.total_env_steps", a.total_env_steps, |v| v >= 1, "at least 1");
+        check!("adaptation.rollout_steps", a.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
+        check!("adaptation.learning_rate", a.learning_rate, |v: f64| v > 0.0 && v <= 1.0, "greater than 0, at most 1");
+        check!("adaptation.num_minibatches", a.num_minibatches, |v| (1..=4096).contains(&v), "1 to 4096");
+        check!("adaptation.update_epochs", a.update_epochs, |v| (1..=100).contains(&v), "1 to 100");
+        check!("adaptation.refresh_every", a.refresh_every, |v| v >= 1, "at least 1");
+        if a.enabled {
+            // The adapter predicts the encoder's z: without an encoder there is nothing to adapt to.
+            if !self.encoder.enabled {
+                return Err(range("adaptation.enabled", "true".into(), "true only with encoder.enabled = true (the adapter learns the encoder's z)"));
+            }
+            // The proprioception CNN's convolutions (kernels 9, 7, 5, 3; strides 2, 2, 1, 1) need 45+ steps.
+            if self.task.history_length < 45 {
+                return Err(range(
+                    "task.history_length",
+                    self.task.history_length.to_string(),
+                    "at least 45 when adaptation.enabled = true (the report uses 50)",
+                ));
+            }
+            if a.use_depth && !self.task.depth_cameras {
+                return Err(range("adaptation.use_depth", "true".into(), "true only with task.depth_cameras = true"));
+            }
+            let batch = u64::from(self.task.num_envs) * u64::from(a.rollout_steps);
+            if batch % u64::from(a.num_minibatches) != 0 {
+                return Err(range(
+                    "adaptation.num_minibatches",
+                    a.num_minibatches.to_string(),
+                    &format!("a divisor of task.num_envs x adaptation.rollout_steps = {batch}"),
+                ));
+            }
+        }
         let batch = self.steps_per_iteration();
         if batch % u64::from(p.num_minibatches) != 0 {
             return Err(ConfigError::Inconsistent {
@@ -430,6 +502,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
         eval: EvalConfig::default(),
         randomization: RandomizationConfig::default(),
         encoder: EncoderConfig::default(),
+        adaptation: AdaptationConfig::default(),
     }
 }
 

@@ -70,6 +70,8 @@ pub trait Backend {
     fn tasks(&self) -> Result<Vec<TaskInfo>, KernelError>;
     fn device(&self) -> Result<String, KernelError>;
     fn new_trainer(&self, config_json: &str) -> Result<Box<dyn Trainer>, KernelError>;
+    /// The RMA adaptation phase on top of the base policy checkpointed in `base_checkpoint`.
+    fn new_adapter(&self, config_json: &str, base_checkpoint: &Path) -> Result<Box<dyn Trainer>, KernelError>;
     /// env-steps/s of physics alone and (unless `physics_only`) of the full training iteration, as JSON.
     fn bench(&self, config_json: &str, iterations: u32, physics_only: bool) -> Result<serde_json::Value, KernelError>;
     /// True once the user asked to stop (Ctrl-C / SIGTERM).
@@ -154,6 +156,8 @@ pub struct RunOptions {
 }
 
 /// What a finished (or interrupted) run reports, also written as `summary.json`.
+/// The top-level fields describe the base-policy phase; `adaptation` the RMA
+/// adaptation phase and its deployment evaluations, when the config enables it.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RunSummary {
     pub run_dir: PathBuf,
@@ -167,14 +171,40 @@ pub struct RunSummary {
     pub final_eval: Option<serde_json::Value>,
     pub best_success_once: Option<f64>,
     pub best_checkpoint: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adaptation: Option<PhaseSummary>,
     pub interrupted: bool,
+}
+
+/// One phase's results (the same fields as the base phase's in `RunSummary`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PhaseSummary {
+    pub iterations: u64,
+    pub env_steps: u64,
+    pub wall_time_s: f64,
+    pub env_steps_per_s: f64,
+    pub final_eval: Option<serde_json::Value>,
+    pub best_success_once: Option<f64>,
+    pub best_checkpoint: Option<String>,
 }
 
 fn row_json(row: &[(String, Value)]) -> serde_json::Value {
     serde_json::Value::Object(row.iter().map(|(k, v)| (k.clone(), v.to_json())).collect())
 }
 
-/// Train a base policy: iterations, periodic evaluation, checkpoints, summary.
+/// Where one phase writes and how often it evaluates.
+struct Phase {
+    name: &'static str,
+    metrics: PathBuf,
+    eval: PathBuf,
+    /// Checkpoint names `<prefix>best` and `<prefix>latest`.
+    checkpoint_prefix: &'static str,
+    iterations: u64,
+    eval_every: u64,
+}
+
+/// Train a base policy (and, when `[adaptation]` is enabled, its RMA adapter next):
+/// iterations, periodic evaluation, checkpoints, summary.
 pub fn run_training(
     backend: &dyn Backend,
     cfg: &PipelineConfig,
@@ -185,18 +215,80 @@ pub fn run_training(
     tracing::info!(task = %cfg.task.name, num_envs = cfg.task.num_envs, device = %device, "building kernels (first iteration compiles)");
     let build_start = Instant::now();
     let mut trainer = backend.new_trainer(&cfg.to_json())?;
-    let steps_per_iter = trainer.env_steps_per_iteration()?;
-    let iterations = cfg.num_iterations();
-    tracing::info!(iterations, steps_per_iter, built_in_s = build_start.elapsed().as_secs_f64(), "training");
+    tracing::info!(built_in_s = build_start.elapsed().as_secs_f64(), "base policy phase");
+    let base = Phase {
+        name: "base",
+        metrics: run.metrics(),
+        eval: run.eval(),
+        checkpoint_prefix: "",
+        iterations: cfg.num_iterations(),
+        eval_every: u64::from(cfg.eval.every),
+    };
+    let (base_summary, mut interrupted) = run_phase(backend, cfg, run, opts, trainer.as_mut(), &base)?;
+    drop(trainer);
 
-    let mut metrics = TableWriter::create(run.metrics());
-    let mut evals = TableWriter::create(run.eval());
+    let mut adaptation = None;
+    if cfg.adaptation.enabled && !interrupted {
+        // Report 4.1.3: the adapter learns from the base policy chosen by evaluation.
+        let base_ckpt = if base_summary.best_checkpoint.is_some() { "best" } else { "latest" };
+        tracing::info!(base_checkpoint = base_ckpt, "adaptation phase (base policy and encoder frozen)");
+        let mut adapter = backend.new_adapter(&cfg.to_json(), &run.checkpoint(base_ckpt))?;
+        let steps = adapter.env_steps_per_iteration()?.max(1);
+        let phase = Phase {
+            name: "adaptation",
+            metrics: run.root.join("adaptation_metrics.arrow"),
+            eval: run.root.join("adaptation_eval.arrow"),
+            checkpoint_prefix: "adapter_",
+            iterations: cfg.adaptation.total_env_steps.div_ceil(steps).max(1),
+            eval_every: u64::from(cfg.adaptation.eval_every),
+        };
+        let (summary, stopped) = run_phase(backend, cfg, run, opts, adapter.as_mut(), &phase)?;
+        interrupted = stopped;
+        adaptation = Some(summary);
+    }
+
+    let summary = RunSummary {
+        run_dir: run.root.clone(),
+        task: cfg.task.name.clone(),
+        device,
+        iterations: base_summary.iterations,
+        env_steps: base_summary.env_steps,
+        wall_time_s: base_summary.wall_time_s,
+        env_steps_per_s: base_summary.env_steps_per_s,
+        final_eval: base_summary.final_eval,
+        best_success_once: base_summary.best_success_once,
+        best_checkpoint: base_summary.best_checkpoint,
+        adaptation,
+        interrupted,
+    };
+    write_atomic(&run.summary(), &serde_json::to_vec_pretty(&summary).expect("summary serialises"))?;
+    Ok(summary)
+}
+
+/// One phase: `phase.iterations` fused kernel iterations with metrics rows, evaluations
+/// every `eval_every` (and at the end), the best and latest checkpoints. Returns the
+/// phase's summary and whether the user interrupted it.
+fn run_phase(
+    backend: &dyn Backend,
+    cfg: &PipelineConfig,
+    run: &RunDir,
+    opts: RunOptions,
+    trainer: &mut dyn Trainer,
+    phase: &Phase,
+) -> Result<(PhaseSummary, bool), OrchestratorError> {
+    let steps_per_iter = trainer.env_steps_per_iteration()?;
+    let iterations = phase.iterations;
+    tracing::info!(phase = phase.name, iterations, steps_per_iter, "training");
+
+    let mut metrics = TableWriter::create(phase.metrics.clone());
+    let mut evals = TableWriter::create(phase.eval.clone());
     let progress = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(iterations) };
     progress.set_style(
-        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} it  {msg}")
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {prefix} {bar:30} {pos}/{len} it  {msg}")
             .expect("static template")
             .progress_chars("=> "),
     );
+    progress.set_prefix(phase.name);
     progress.enable_steady_tick(Duration::from_millis(250));
 
     let start = Instant::now();
@@ -206,8 +298,9 @@ pub fn run_training(
     let mut last_log = Instant::now();
     let mut done_iterations = 0;
     let mut interrupted = false;
-    let eval_every = u64::from(cfg.eval.every);
     let ckpt_every = u64::from(cfg.train.checkpoint_every);
+    let best_name = format!("{}best", phase.checkpoint_prefix);
+    let latest_name = format!("{}latest", phase.checkpoint_prefix);
 
     for it in 1..=iterations {
         let t0 = Instant::now();
@@ -234,13 +327,13 @@ pub fn run_training(
         progress.set_position(it);
         progress.set_message(format!("{:.0} steps/s  train success_once {:.3}", sps, success));
         if last_log.elapsed() > Duration::from_secs(30) || it == 1 {
-            tracing::info!(iteration = it, env_steps, env_steps_per_s = sps as u64, success_once = success, "progress");
+            tracing::info!(phase = phase.name, iteration = it, env_steps, env_steps_per_s = sps as u64, success_once = success, "progress");
             last_log = Instant::now();
         }
 
         let stop = backend.interrupted();
         let last = it == iterations || stop;
-        if (eval_every > 0 && it % eval_every == 0) || last {
+        if (phase.eval_every > 0 && it % phase.eval_every == 0) || last {
             let out = trainer.evaluate()?;
             let mut row = vec![
                 ("iteration".to_string(), Value::I64(it as i64)),
@@ -250,16 +343,16 @@ pub fn run_training(
             row.extend(summarise_eval(&out));
             evals.append(&row)?;
             let s = get_f64(&row, "success_once").unwrap_or(0.0);
-            tracing::info!(iteration = it, eval_success_once = s, eval_success_at_end = get_f64(&row, "success_at_end"), "evaluation");
-            progress.println(format!("eval @ {env_steps} steps: success_once {s:.3}"));
+            tracing::info!(phase = phase.name, iteration = it, eval_success_once = s, eval_success_at_end = get_f64(&row, "success_at_end"), "evaluation");
+            progress.println(format!("{} eval @ {env_steps} steps: success_once {s:.3}", phase.name));
             if best.as_ref().is_none_or(|(b, _)| s > *b) {
-                save_checkpoint(trainer.as_mut(), run, "best", it, env_steps)?;
-                best = Some((s, "best".into()));
+                save_checkpoint(trainer, run, &best_name, it, env_steps)?;
+                best = Some((s, best_name.clone()));
             }
             final_eval = Some(row_json(&row));
         }
         if it % ckpt_every == 0 || last {
-            save_checkpoint(trainer.as_mut(), run, "latest", it, env_steps)?;
+            save_checkpoint(trainer, run, &latest_name, it, env_steps)?;
         }
         if stop {
             interrupted = true;
@@ -277,10 +370,7 @@ pub fn run_training(
     } else {
         env_steps as f64 / wall
     };
-    let summary = RunSummary {
-        run_dir: run.root.clone(),
-        task: cfg.task.name.clone(),
-        device,
+    let summary = PhaseSummary {
         iterations: done_iterations,
         env_steps,
         wall_time_s: wall,
@@ -288,10 +378,8 @@ pub fn run_training(
         final_eval,
         best_success_once: best.as_ref().map(|b| b.0),
         best_checkpoint: best.map(|b| b.1),
-        interrupted,
     };
-    write_atomic(&run.summary(), &serde_json::to_vec_pretty(&summary).expect("summary serialises"))?;
-    Ok(summary)
+    Ok((summary, interrupted))
 }
 
 fn save_checkpoint(trainer: &mut dyn Trainer, run: &RunDir, name: &str, iteration: u64, env_steps: u64) -> Result<(), OrchestratorError> {

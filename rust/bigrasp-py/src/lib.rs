@@ -94,6 +94,14 @@ impl Backend for PyBackend {
         })
     }
 
+    fn new_adapter(&self, config_json: &str, base_checkpoint: &Path) -> Result<Box<dyn Trainer>, KernelError> {
+        with_py(|py| {
+            let dir = base_checkpoint.to_string_lossy().into_owned();
+            let trainer = py.import(API)?.getattr("AdaptTrainer")?.call1((config_json, dir))?;
+            Ok(Box::new(PyTrainer { handle: trainer.unbind() }) as Box<dyn Trainer>)
+        })
+    }
+
     fn bench(&self, config_json: &str, iterations: u32, physics_only: bool) -> Result<serde_json::Value, KernelError> {
         with_py(|py| {
             let result = py.import(API)?.call_method1("bench", (config_json, iterations, physics_only))?;
