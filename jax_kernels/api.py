@@ -15,6 +15,7 @@ import jax
 import numpy as np
 
 from jax_kernels.agents.ppo import PpoConfig, make_ppo
+from jax_kernels.agents.sac import SacConfig, make_sac
 from jax_kernels.rma.adaptation import AdaptConfig, make_adaptation
 from jax_kernels.envs import make_env, task_names
 from jax_kernels.runtime import device_description
@@ -139,6 +140,53 @@ class PpoTrainer:
 
     def load_checkpoint(self, directory: str) -> None:
         self.state, self.evaluations = _load_leaves(self.state, directory)
+
+
+class SacTrainer:
+    """SAC on one task: jitted collect + updates per iteration over a device replay buffer."""
+
+    def __init__(self, config_json: str):
+        cfg = json.loads(config_json)
+        self.cfg = cfg
+        self.env = _make_task(cfg)
+        sac = dict(cfg["sac"])
+        sac["hidden_sizes"] = tuple(sac.pop("hidden_sizes"))
+        self.sac_cfg = SacConfig(num_envs=int(cfg["task"]["num_envs"]), **sac)
+        self.eval_envs = int(cfg["eval"]["num_envs"])
+        _, _, init, train_iteration, evaluate = make_sac(self.env, self.sac_cfg)
+        seed = int(cfg["run"]["seed"])
+        self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
+        # Donated: the replay buffer, env states and optimisers are updated in place.
+        self._train_iteration = jax.jit(train_iteration, donate_argnums=0)
+        self._evaluate = jax.jit(evaluate, static_argnums=2)
+        self.state = jax.jit(init)(self._train_key)
+        self.evaluations = 0
+
+    @property
+    def env_steps_per_iteration(self) -> int:
+        return self.sac_cfg.num_envs * self.sac_cfg.steps_per_iteration
+
+    def train_iteration(self) -> dict[str, np.ndarray]:
+        self.state, metrics = self._train_iteration(self.state)
+        return _to_numpy(metrics)
+
+    def evaluate(self) -> dict[str, np.ndarray]:
+        key = jax.random.fold_in(self._eval_key, self.evaluations)
+        self.evaluations += 1
+        beta = self.env.rand.beta(self.state.iteration * self.env_steps_per_iteration)
+        return _to_numpy(self._evaluate(self.state.actor_params, key, self.eval_envs, beta))
+
+    def save_checkpoint(self, directory: str) -> None:
+        _save_leaves(self.state, self.evaluations, directory)
+
+    def load_checkpoint(self, directory: str) -> None:
+        self.state, self.evaluations = _load_leaves(self.state, directory)
+
+
+def make_trainer(config_json: str):
+    """The base-policy trainer that `train.algorithm` names."""
+    algorithm = json.loads(config_json)["train"].get("algorithm", "ppo")
+    return {"ppo": PpoTrainer, "sac": SacTrainer}[algorithm](config_json)
 
 
 class AdaptTrainer:

@@ -71,6 +71,8 @@ pub struct PipelineConfig {
     pub encoder: EncoderConfig,
     #[serde(default)]
     pub adaptation: AdaptationConfig,
+    #[serde(default)]
+    pub sac: SacConfig,
 }
 
 /// RMA adaptation phase (report Algorithm 2) after the base policy: the adapter learns
@@ -226,6 +228,8 @@ impl Default for PpoConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
+    /// Base-policy learner: PPO (`[ppo]`) or SAC (`[sac]`).
+    pub algorithm: Algorithm,
     /// Training budget in env steps, rounded up to whole iterations.
     pub total_env_steps: u64,
     /// Checkpoint every this many iterations (and always after the last).
@@ -234,7 +238,52 @@ pub struct TrainConfig {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        Self { total_env_steps: 20_000_000, checkpoint_every: 10 }
+        Self { algorithm: Algorithm::Ppo, total_env_steps: 20_000_000, checkpoint_every: 10 }
+    }
+}
+
+/// The base-policy learner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    #[default]
+    Ppo,
+    Sac,
+}
+
+/// SAC (FACTS section 5, ManiSkill's baseline): twin critics with Polyak targets,
+/// auto-tuned temperature, tanh-squashed Gaussian, a replay buffer on the device.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SacConfig {
+    /// Env steps per env per iteration (one fused collect + update call).
+    pub steps_per_iteration: u32,
+    /// Replay capacity in transitions (all envs together).
+    pub buffer_size: u64,
+    pub batch_size: u32,
+    pub gamma: f64,
+    pub tau: f64,
+    pub learning_rate: f64,
+    /// Transitions collected with uniform random actions before the first update.
+    pub learning_starts: u64,
+    /// Gradient updates per collected transition.
+    pub utd_ratio: f64,
+    pub hidden_sizes: Vec<u32>,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        Self {
+            steps_per_iteration: 4,
+            buffer_size: 1_000_000,
+            batch_size: 1024,
+            gamma: 0.8,
+            tau: 0.01,
+            learning_rate: 3e-4,
+            learning_starts: 4000,
+            utd_ratio: 0.5,
+            hidden_sizes: vec![256, 256, 256],
+        }
     }
 }
 
@@ -301,7 +350,11 @@ impl Default for RandomizationConfig {
 impl PipelineConfig {
     /// Env steps one training iteration collects.
     pub fn steps_per_iteration(&self) -> u64 {
-        u64::from(self.task.num_envs) * u64::from(self.ppo.rollout_steps)
+        let per_env = match self.train.algorithm {
+            Algorithm::Ppo => self.ppo.rollout_steps,
+            Algorithm::Sac => self.sac.steps_per_iteration,
+        };
+        u64::from(self.task.num_envs) * u64::from(per_env)
     }
 
     /// Iterations needed to cover `train.total_env_steps`.
@@ -379,6 +432,25 @@ impl PipelineConfig {
         check!("randomization.joint_noise", r.joint_noise, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
         check!("randomization.object_noise", r.object_noise, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
         check!("encoder.latent_size", self.encoder.latent_size, |v| (1..=1024).contains(&v), "1 to 1024");
+        let q = &self.sac;
+        check!("sac.steps_per_iteration", q.steps_per_iteration, |v| (1..=10_000).contains(&v), "1 to 10000");
+        check!("sac.buffer_size", q.buffer_size, |v| (1..=100_000_000).contains(&v), "1 to 100000000");
+        check!("sac.batch_size", q.batch_size, |v| (1..=65_536).contains(&v), "1 to 65536");
+        check!("sac.gamma", q.gamma, |v| (0.0..=1.0).contains(&v), "0 to 1");
+        check!("sac.tau", q.tau, |v: f64| v > 0.0 && v <= 1.0, "greater than 0, at most 1");
+        check!("sac.learning_rate", q.learning_rate, |v: f64| v > 0.0 && v <= 1.0, "greater than 0, at most 1");
+        check!("sac.utd_ratio", q.utd_ratio, |v: f64| v > 0.0 && v <= 64.0, "greater than 0, at most 64");
+        check!("sac.hidden_sizes", q.hidden_sizes.len(), |n| (1..=8).contains(&n), "1 to 8 layers");
+        if q.learning_starts > q.buffer_size {
+            return Err(range("sac.learning_starts", q.learning_starts.to_string(), "at most sac.buffer_size"));
+        }
+        if self.train.algorithm == Algorithm::Sac && self.encoder.enabled {
+            return Err(range(
+                "encoder.enabled",
+                "true".into(),
+                "false with train.algorithm = \"sac\" (the encoder-conditioned bi-RMA SAC is not built yet; use ppo)",
+            ));
+        }
         let a = &self.adaptation;
         check!("adaptation.total_env_steps", a.total_env_steps, |v| v >= 1, "at least 1");
         check!("adaptation.rollout_steps", a.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
@@ -412,7 +484,7 @@ impl PipelineConfig {
             }
         }
         let batch = self.steps_per_iteration();
-        if batch % u64::from(p.num_minibatches) != 0 {
+        if self.train.algorithm == Algorithm::Ppo && batch % u64::from(p.num_minibatches) != 0 {
             return Err(ConfigError::Inconsistent {
                 file: file.to_path_buf(),
                 message: format!(
@@ -503,6 +575,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
         randomization: RandomizationConfig::default(),
         encoder: EncoderConfig::default(),
         adaptation: AdaptationConfig::default(),
+        sac: SacConfig::default(),
     }
 }
 
@@ -582,6 +655,20 @@ mod tests {
     fn minibatch_divisibility_is_checked() {
         let err = parse_str(MINIMAL, &["task.num_envs=3", "ppo.rollout_steps=5"]).unwrap_err().to_string();
         assert!(err.contains("ppo.num_minibatches"), "{err}");
+    }
+
+    #[test]
+    fn sac_iterations_and_inconsistent_combinations() {
+        let cfg = parse_str(MINIMAL, &["train.algorithm=\"sac\"", "task.num_envs=8", "sac.steps_per_iteration=5"]).unwrap();
+        assert_eq!(cfg.steps_per_iteration(), 40);
+        let err = parse_str(MINIMAL, &["train.algorithm=\"sac\"", "encoder.enabled=true"]).unwrap_err().to_string();
+        assert!(err.contains("key `encoder.enabled` = true"), "{err}");
+        let err = parse_str(MINIMAL, &["sac.buffer_size=100", "sac.learning_starts=200"]).unwrap_err().to_string();
+        assert!(err.contains("key `sac.learning_starts` = 200"), "{err}");
+        let err = parse_str(MINIMAL, &["train.algorithm=\"ddpg\""]).unwrap_err().to_string();
+        assert!(err.contains("ddpg") && err.contains("ppo") && err.contains("sac"), "{err}");
+        let err = parse_str(MINIMAL, &["adaptation.enabled=true"]).unwrap_err().to_string();
+        assert!(err.contains("key `adaptation.enabled` = true"), "{err}");
     }
 
     #[test]

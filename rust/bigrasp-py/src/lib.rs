@@ -89,7 +89,7 @@ impl Backend for PyBackend {
 
     fn new_trainer(&self, config_json: &str) -> Result<Box<dyn Trainer>, KernelError> {
         with_py(|py| {
-            let trainer = py.import(API)?.getattr("PpoTrainer")?.call1((config_json,))?;
+            let trainer = py.import(API)?.call_method1("make_trainer", (config_json,))?;
             Ok(Box::new(PyTrainer { handle: trainer.unbind() }) as Box<dyn Trainer>)
         })
     }
@@ -115,7 +115,7 @@ impl Backend for PyBackend {
     }
 }
 
-/// Opaque handle on a `jax_kernels.api.PpoTrainer`.
+/// Opaque handle on a `jax_kernels.api` trainer (PPO, SAC or the RMA adapter).
 struct PyTrainer {
     handle: Py<PyAny>,
 }

@@ -1,0 +1,29 @@
+"""SAC as the base-policy learner through the CLI (`train.algorithm = "sac"`)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pyarrow.ipc as ipc
+
+from test_cli_e2e import cli
+
+
+def test_sac_pipeline_fills_the_buffer_updates_and_evaluates(tmp_path):
+    out = tmp_path / "sac"
+    proc = cli("--quiet", "--json", "run", "pipelines/smoke_sac.toml", "--out", str(out))
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["iterations"] == 3 and summary["env_steps"] == 120
+    with ipc.open_file(out / "metrics.arrow") as f:
+        rows = f.read_all().to_pylist()
+    assert [r["buffer_size"] for r in rows] == [40, 80, 120]
+    # learning_starts = 80: updates start once the buffer holds 80 transitions.
+    assert [r["updates_applied"] > 0 for r in rows] == [False, True, True]
+    assert all(math.isfinite(r[k]) for r in rows for k in ("critic_loss", "actor_loss", "alpha", "q_mean"))
+    with ipc.open_file(out / "eval.arrow") as f:
+        (ev,) = f.read_all().to_pylist()
+    assert ev["num_envs"] == 8 and ev["episode_length"] == 20 and 0 <= ev["success_once"] <= 1
+    assert (out / "checkpoints" / "latest" / "manifest.json").is_file()
+    result = json.loads(cli("--quiet", "--json", "eval", str(out), "--checkpoint", "latest").stdout)
+    assert result["num_envs"] == 8 and math.isfinite(result["episode_return"])
