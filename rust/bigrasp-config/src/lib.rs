@@ -658,6 +658,20 @@ mod tests {
     }
 
     #[test]
+    fn every_shipped_pipeline_is_valid() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../pipelines");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                load(&path, &[]).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                n += 1;
+            }
+        }
+        assert!(n >= 9, "found {n} pipelines in {}", dir.display());
+    }
+
+    #[test]
     fn sac_iterations_and_inconsistent_combinations() {
         let cfg = parse_str(MINIMAL, &["train.algorithm=\"sac\"", "task.num_envs=8", "sac.steps_per_iteration=5"]).unwrap();
         assert_eq!(cfg.steps_per_iteration(), 40);

@@ -201,6 +201,9 @@ struct Phase {
     checkpoint_prefix: &'static str,
     iterations: u64,
     eval_every: u64,
+    /// Evaluations before this many env steps never become `best` (report 4.1.1: the
+    /// base policy is chosen among those trained on the full randomisation).
+    best_after_env_steps: u64,
 }
 
 /// Train a base policy (and, when `[adaptation]` is enabled, its RMA adapter next):
@@ -223,6 +226,7 @@ pub fn run_training(
         checkpoint_prefix: "",
         iterations: cfg.num_iterations(),
         eval_every: u64::from(cfg.eval.every),
+        best_after_env_steps: if cfg.randomization.enabled { cfg.randomization.end_step } else { 0 },
     };
     let (base_summary, mut interrupted) = run_phase(backend, cfg, run, opts, trainer.as_mut(), &base)?;
     drop(trainer);
@@ -241,6 +245,7 @@ pub fn run_training(
             checkpoint_prefix: "adapter_",
             iterations: cfg.adaptation.total_env_steps.div_ceil(steps).max(1),
             eval_every: u64::from(cfg.adaptation.eval_every),
+            best_after_env_steps: 0,
         };
         let (summary, stopped) = run_phase(backend, cfg, run, opts, adapter.as_mut(), &phase)?;
         interrupted = stopped;
@@ -345,7 +350,7 @@ fn run_phase(
             let s = get_f64(&row, "success_once").unwrap_or(0.0);
             tracing::info!(phase = phase.name, iteration = it, eval_success_once = s, eval_success_at_end = get_f64(&row, "success_at_end"), "evaluation");
             progress.println(format!("{} eval @ {env_steps} steps: success_once {s:.3}", phase.name));
-            if best.as_ref().is_none_or(|(b, _)| s > *b) {
+            if env_steps >= phase.best_after_env_steps && best.as_ref().is_none_or(|(b, _)| s > *b) {
                 save_checkpoint(trainer, run, &best_name, it, env_steps)?;
                 best = Some((s, best_name.clone()));
             }
