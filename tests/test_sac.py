@@ -317,25 +317,4 @@ def test_stored_transitions_and_reward_fn():
     np.testing.assert_allclose(d2.reward[:n2], 2.0 * d2.next_obs[:n2, 0] + d2.action[:n2, 1], rtol=1e-5)
     assert "env_reward_mean" in m2 and np.isfinite(m2["env_reward_mean"])
 
-
-# -- MJX smoke ------------------------------------------------------------------------------------
-
-
-def test_sac_smoke_pick_cube(pick_cube_env):
-    cfg = SacConfig(num_envs=4, steps_per_iteration=2, buffer_size=64, batch_size=16, learning_starts=8,
-                    hidden_sizes=(32, 32))
-    _, _, init, train_iteration, _ = make_sac(pick_cube_env, cfg)
-    step = jax.jit(train_iteration, donate_argnums=0)
-    state = jax.jit(init)(jax.random.PRNGKey(0))
-    sizes = []
-    for _ in range(3):
-        state, m = step(state)
-        m = jax.device_get(m)
-        assert all(np.isfinite(v) for v in m.values()), m
-        sizes.append(int(m["buffer_size"]))
-    assert sizes == [8, 16, 24]
-    assert float(m["updates_applied"]) == cfg.num_updates == 4
-    assert m["episodes_done"] == 4  # 6 steps per episode, 6 steps taken
-    obs = np.asarray(state.buffer.data.obs)
-    assert obs.shape == (64, pick_cube_env.spec.observation_size)
-    assert np.abs(obs[:24]).sum(axis=1).min() > 0 and np.all(obs[24:] == 0)
+# The real MJX task through the CLI is tests/test_sac_e2e.py (buffer growth, updates, evaluation).
