@@ -103,8 +103,28 @@ def _load_leaves(state, directory: str):
     return jax.device_put(jax.tree.unflatten(treedef, new)), evaluations
 
 
-class PpoTrainer:
-    """PPO on one task: jitted iteration, jitted evaluation, msgpack checkpoints."""
+class _Trainer:
+    """What every trainer shares: `state`, a jitted `_train_iteration`, `.npz` checkpoints
+    of the whole state, and one fresh evaluation key per evaluation."""
+
+    def train_iteration(self) -> dict[str, np.ndarray]:
+        self.state, metrics = self._train_iteration(self.state)
+        return _to_numpy(metrics)
+
+    def _next_eval_key(self) -> jax.Array:
+        key = jax.random.fold_in(self._eval_key, self.evaluations)
+        self.evaluations += 1
+        return key
+
+    def save_checkpoint(self, directory: str) -> None:
+        _save_leaves(self.state, self.evaluations, directory)
+
+    def load_checkpoint(self, directory: str) -> None:
+        self.state, self.evaluations = _load_leaves(self.state, directory)
+
+
+class PpoTrainer(_Trainer):
+    """PPO on one task: jitted iteration, jitted evaluation."""
 
     def __init__(self, config_json: str):
         cfg = json.loads(config_json)
@@ -125,24 +145,13 @@ class PpoTrainer:
     def env_steps_per_iteration(self) -> int:
         return self.ppo_cfg.batch_size
 
-    def train_iteration(self) -> dict[str, np.ndarray]:
-        self.state, metrics = self._train_iteration(self.state)
-        return _to_numpy(metrics)
-
     def evaluate(self) -> dict[str, np.ndarray]:
-        key = jax.random.fold_in(self._eval_key, self.evaluations)
-        self.evaluations += 1
+        key = self._next_eval_key()
         beta = self.env.rand.beta(self.state.iteration * self.ppo_cfg.batch_size)
         return _to_numpy(self._evaluate(self.state.actor_params, key, self.eval_envs, beta))
 
-    def save_checkpoint(self, directory: str) -> None:
-        _save_leaves(self.state, self.evaluations, directory)
 
-    def load_checkpoint(self, directory: str) -> None:
-        self.state, self.evaluations = _load_leaves(self.state, directory)
-
-
-class SacTrainer:
+class SacTrainer(_Trainer):
     """SAC on one task: jitted collect + updates per iteration over a device replay buffer."""
 
     def __init__(self, config_json: str):
@@ -166,21 +175,10 @@ class SacTrainer:
     def env_steps_per_iteration(self) -> int:
         return self.sac_cfg.num_envs * self.sac_cfg.steps_per_iteration
 
-    def train_iteration(self) -> dict[str, np.ndarray]:
-        self.state, metrics = self._train_iteration(self.state)
-        return _to_numpy(metrics)
-
     def evaluate(self) -> dict[str, np.ndarray]:
-        key = jax.random.fold_in(self._eval_key, self.evaluations)
-        self.evaluations += 1
+        key = self._next_eval_key()
         beta = self.env.rand.beta(self.state.iteration * self.env_steps_per_iteration)
         return _to_numpy(self._evaluate(self.state.actor_params, key, self.eval_envs, beta))
-
-    def save_checkpoint(self, directory: str) -> None:
-        _save_leaves(self.state, self.evaluations, directory)
-
-    def load_checkpoint(self, directory: str) -> None:
-        self.state, self.evaluations = _load_leaves(self.state, directory)
 
 
 def make_trainer(config_json: str):
@@ -189,7 +187,7 @@ def make_trainer(config_json: str):
     return {"ppo": PpoTrainer, "sac": SacTrainer}[algorithm](config_json)
 
 
-class AdaptTrainer:
+class AdaptTrainer(_Trainer):
     """RMA adaptation phase over a frozen base policy (loaded from its checkpoint directory).
 
     `evaluate` is the deployment evaluation: the policy acts with the adapter's z_hat
@@ -216,7 +214,8 @@ class AdaptTrainer:
         actor, _, _, _, _ = make_ppo(self.env, base.ppo_cfg)
         _, init, train_iteration, evaluate = make_adaptation(self.env, actor, base.ppo_cfg.latent_size, self.adapt_cfg)
         policy_params = base.state.actor_params
-        self.base_iteration = base.state.iteration
+        # The base policy's global env step, where its randomisation ramp ended up.
+        self.base_env_steps = base.state.iteration * base.ppo_cfg.batch_size
         del base
         key = jax.random.fold_in(jax.random.PRNGKey(int(cfg["run"]["seed"])), 1)
         self._train_key, self._eval_key = jax.random.split(key)
@@ -229,27 +228,16 @@ class AdaptTrainer:
     def env_steps_per_iteration(self) -> int:
         return self.adapt_cfg.batch_size
 
-    def train_iteration(self) -> dict[str, np.ndarray]:
-        self.state, metrics = self._train_iteration(self.state)
-        return _to_numpy(metrics)
-
     def evaluate(self) -> dict[str, np.ndarray]:
-        key = jax.random.fold_in(self._eval_key, self.evaluations)
-        self.evaluations += 1
+        key = self._next_eval_key()
         # Deployment at the randomisation the base policy finished with.
-        beta = self.env.rand.beta(self.base_iteration * self.adapt_cfg.batch_size)
+        beta = self.env.rand.beta(self.base_env_steps)
         s = self.state
         sync = self._evaluate(s.adapter_vars, s.policy_params, key, self.eval_envs, beta, 1)
         slow = self._evaluate(s.adapter_vars, s.policy_params, key, self.eval_envs, beta, self.refresh_every)
         out = _to_numpy(sync)
         out.update({f"async_{k}": v for k, v in _to_numpy(slow).items()})
         return out
-
-    def save_checkpoint(self, directory: str) -> None:
-        _save_leaves(self.state, self.evaluations, directory)
-
-    def load_checkpoint(self, directory: str) -> None:
-        self.state, self.evaluations = _load_leaves(self.state, directory)
 
 
 def bench(config_json: str, iterations: int, physics_only: bool = False) -> dict:
