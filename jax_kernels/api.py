@@ -122,6 +122,11 @@ class _Trainer:
     def load_checkpoint(self, directory: str) -> None:
         self.state, self.evaluations = _load_leaves(self.state, directory)
 
+    @property
+    def global_env_steps(self) -> int:
+        """Env steps trained so far: where this phase's randomisation ramp stands."""
+        return int(self.state.iteration) * self.env_steps_per_iteration
+
 
 class PpoTrainer(_Trainer):
     """PPO on one task: jitted iteration, jitted evaluation."""
@@ -132,7 +137,7 @@ class PpoTrainer(_Trainer):
         self.env = _make_task(cfg)
         self.ppo_cfg = _ppo_config(cfg)
         self.eval_envs = int(cfg["eval"]["num_envs"])
-        _, _, init, train_iteration, evaluate = make_ppo(self.env, self.ppo_cfg)
+        self.actor, _, init, train_iteration, evaluate = make_ppo(self.env, self.ppo_cfg)
         seed = int(cfg["run"]["seed"])
         self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
         # The state is donated: each iteration updates env and optimiser buffers in place.
@@ -160,9 +165,15 @@ class SacTrainer(_Trainer):
         self.env = _make_task(cfg)
         sac = dict(cfg["sac"])
         sac["hidden_sizes"] = tuple(sac.pop("hidden_sizes"))
-        self.sac_cfg = SacConfig(num_envs=int(cfg["task"]["num_envs"]), **sac)
+        encoder = cfg.get("encoder") or {}
+        self.sac_cfg = SacConfig(
+            num_envs=int(cfg["task"]["num_envs"]),
+            encoder=bool(encoder.get("enabled", False)),
+            latent_size=int(encoder.get("latent_size", 8)),
+            **sac,
+        )
         self.eval_envs = int(cfg["eval"]["num_envs"])
-        _, _, init, train_iteration, evaluate = make_sac(self.env, self.sac_cfg)
+        self.actor, _, init, train_iteration, evaluate = make_sac(self.env, self.sac_cfg)
         seed = int(cfg["run"]["seed"])
         self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
         # Donated: the replay buffer, env states and optimisers are updated in place.
@@ -188,7 +199,8 @@ def make_trainer(config_json: str):
 
 
 class AdaptTrainer(_Trainer):
-    """RMA adaptation phase over a frozen base policy (loaded from its checkpoint directory).
+    """RMA adaptation phase over a frozen base policy (PPO or SAC, as `train.algorithm`
+    says; loaded from its checkpoint directory).
 
     `evaluate` is the deployment evaluation: the policy acts with the adapter's z_hat
     only, refreshed every step (`success_once`, ...) and every `refresh_every` steps
@@ -197,7 +209,7 @@ class AdaptTrainer(_Trainer):
 
     def __init__(self, config_json: str, base_checkpoint_dir: str):
         cfg = json.loads(config_json)
-        base = PpoTrainer(config_json)
+        base = make_trainer(config_json)
         base.load_checkpoint(base_checkpoint_dir)
         self.env = base.env
         adapt = cfg["adaptation"]
@@ -211,11 +223,11 @@ class AdaptTrainer(_Trainer):
         )
         self.refresh_every = int(adapt["refresh_every"])
         self.eval_envs = int(cfg["eval"]["num_envs"])
-        actor, _, _, _, _ = make_ppo(self.env, base.ppo_cfg)
-        _, init, train_iteration, evaluate = make_adaptation(self.env, actor, base.ppo_cfg.latent_size, self.adapt_cfg)
+        latent_size = int(cfg["encoder"]["latent_size"])
+        _, init, train_iteration, evaluate = make_adaptation(self.env, base.actor, latent_size, self.adapt_cfg)
         policy_params = base.state.actor_params
         # The base policy's global env step, where its randomisation ramp ended up.
-        self.base_env_steps = base.state.iteration * base.ppo_cfg.batch_size
+        self.base_env_steps = base.global_env_steps
         del base
         key = jax.random.fold_in(jax.random.PRNGKey(int(cfg["run"]["seed"])), 1)
         self._train_key, self._eval_key = jax.random.split(key)

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from jax_kernels.agents.evaluation import evaluate_episodes
 from jax_kernels.agents.networks import Critic, GaussianActor
 from jax_kernels.rma.policy import RmaActor, RmaCritic
 
@@ -155,6 +156,7 @@ def make_ppo(env, cfg: PpoConfig):
         if cfg.encoder:
             return jnp.concatenate([env_state.final_obs, env_state.final_privileged], axis=-1)
         return env_state.final_obs
+
     optimiser = optax.chain(
         optax.clip_by_global_norm(cfg.max_grad_norm),
         optax.adam(cfg.learning_rate, eps=cfg.adam_eps),
@@ -279,22 +281,11 @@ def make_ppo(env, cfg: PpoConfig):
 
     def evaluate(actor_params, key, num_envs: int, rand_beta=0.0):
         """One episode per env with the deterministic (mean) policy, randomised at `rand_beta`."""
-        env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), rand_beta)
 
-        def one_step(carry, _):
-            env_state, finished, once, at_end, ret, length = carry
+        def act(env_state, carry, t):
             mean, _ = actor.apply(actor_params, policy_input(env_state))
-            nxt = v_step(env_state, mean)
-            first_done = nxt.done & ~finished
-            once = jnp.where(first_done, nxt.success_once, once)
-            at_end = jnp.where(first_done, nxt.success, at_end)
-            ret = jnp.where(first_done, nxt.episode_return, ret)
-            length = jnp.where(first_done, nxt.step_count, length)
-            return (nxt, finished | nxt.done, once, at_end, ret, length), None
+            return mean, carry
 
-        zeros_b = jnp.zeros(num_envs, bool)
-        carry = (env_state, zeros_b, zeros_b, zeros_b, jnp.zeros(num_envs), jnp.zeros(num_envs, jnp.int32))
-        (_, _, once, at_end, ret, length), _ = jax.lax.scan(one_step, carry, None, length=env.episode_length)
-        return dict(success_once=once, success_at_end=at_end, episode_return=ret, episode_length=length)
+        return evaluate_episodes(env, act, key, num_envs, rand_beta)
 
     return actor, critic, init, train_iteration, evaluate

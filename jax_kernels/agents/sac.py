@@ -16,6 +16,12 @@ temperature) as one jitted iteration over a device-resident replay buffer.
       one episode per env with the deterministic policy tanh(mean); jit it with
       `static_argnums=2`.
 
+bi-RMA SAC (`encoder=True`): actor and critics see [x, g | e, s], the observation
+followed by the env's privileged vector, through their own environment encoders
+(`rma.policy.RmaTanhActor`, `RmaTwinQ`), trained by the actor and critic losses.
+The replay buffer then stores those joint inputs (obs and next_obs each
+observation_size + privileged_size wide), so `reward_fn` sees them too.
+
 Per iteration: `num_updates = updates_per_iteration` if set, else
 `round(utd_ratio * num_envs * steps_per_iteration)`; updates run only once the
 buffer holds `learning_starts` transitions (a `lax.cond`, so iterations before that
@@ -48,8 +54,10 @@ import optax
 from flax import struct
 
 from jax_kernels.agents import replay
+from jax_kernels.agents.evaluation import evaluate_episodes
 from jax_kernels.agents.replay import ReplayBuffer, Transition
 from jax_kernels.agents.sac_networks import LOG_STD_MAX, LOG_STD_MIN, TanhGaussianActor, TwinQ
+from jax_kernels.rma.policy import RmaTanhActor, RmaTwinQ
 
 LOG_2PI = math.log(2.0 * math.pi)
 LOG_2 = math.log(2.0)
@@ -85,6 +93,9 @@ class SacConfig:
     # Global-norm gradient clip of each network's update; None: no clipping.
     max_grad_norm: float | None = None
     reward_scale: float = 1.0
+    # Bimanual RMA base policy: actor and critics condition on z = mu(e, s).
+    encoder: bool = False
+    latent_size: int = 8
 
     @property
     def transitions_per_iteration(self) -> int:
@@ -215,8 +226,30 @@ def _finite(x):
 def make_sac(env, cfg: SacConfig, reward_fn: Callable | None = None) -> SacFunctions:
     _validate(cfg)
     obs_size, act_size = env.spec.observation_size, env.spec.action_size
-    actor = TanhGaussianActor(cfg.hidden_sizes, act_size, cfg.log_std_min, cfg.log_std_max)
-    critic = TwinQ(cfg.hidden_sizes, cfg.num_critics, cfg.critic_layer_norm)
+    if cfg.encoder:
+        if not env.spec.privileged_size:
+            raise ValueError(f"task {env.spec.name} has no privileged vector for an environment encoder")
+        enc = dict(obs_size=obs_size, latent_size=cfg.latent_size, has_ids=env.spec.privileged_has_ids)
+        actor = RmaTanhActor(
+            hidden=cfg.hidden_sizes, action_size=act_size, log_std_min=cfg.log_std_min, log_std_max=cfg.log_std_max, **enc
+        )
+        critic = RmaTwinQ(hidden=cfg.hidden_sizes, num_critics=cfg.num_critics, layer_norm=cfg.critic_layer_norm, **enc)
+        input_size = obs_size + env.spec.privileged_size
+    else:
+        actor = TanhGaussianActor(cfg.hidden_sizes, act_size, cfg.log_std_min, cfg.log_std_max)
+        critic = TwinQ(cfg.hidden_sizes, cfg.num_critics, cfg.critic_layer_norm)
+        input_size = obs_size
+
+    def policy_input(env_state):
+        """What the networks see: x and g, plus the privileged vector e, s for the encoder."""
+        if cfg.encoder:
+            return jnp.concatenate([env_state.obs, env_state.privileged], axis=-1)
+        return env_state.obs
+
+    def final_input(env_state):
+        if cfg.encoder:
+            return jnp.concatenate([env_state.final_obs, env_state.final_privileged], axis=-1)
+        return env_state.final_obs
 
     def make_opt():
         adam = optax.adam(cfg.learning_rate)
@@ -240,16 +273,16 @@ def make_sac(env, cfg: SacConfig, reward_fn: Callable | None = None) -> SacFunct
 
     def init(key, reward_params=None) -> SacState:
         k_actor, k_critic, k_env, key = jax.random.split(key, 4)
-        dummy_obs = jnp.zeros((1, obs_size))
+        dummy_obs = jnp.zeros((1, input_size))
         dummy_act = jnp.zeros((1, act_size))
         actor_params = actor.init(k_actor, dummy_obs)
         critic_params = critic.init(k_critic, dummy_obs, dummy_act)
         log_alpha = jnp.asarray(math.log(cfg.init_alpha), jnp.float32)
         example = Transition(
-            obs=jnp.zeros(obs_size, jnp.float32),
+            obs=jnp.zeros(input_size, jnp.float32),
             action=jnp.zeros(act_size, jnp.float32),
             reward=jnp.zeros((), jnp.float32),
-            next_obs=jnp.zeros(obs_size, jnp.float32),
+            next_obs=jnp.zeros(input_size, jnp.float32),
             done=jnp.zeros((), jnp.float32),
             terminated=jnp.zeros((), jnp.float32),
         )
@@ -278,7 +311,7 @@ def make_sac(env, cfg: SacConfig, reward_fn: Callable | None = None) -> SacFunct
         def one_step(carry, t):
             env_state, key = carry
             key, k_policy, k_random = jax.random.split(key, 3)
-            obs = env_state.obs
+            obs = policy_input(env_state)
             mean, log_std = actor.apply(state.actor_params, obs)
             policy_action, _ = sample_tanh_gaussian(k_policy, mean, log_std)
             random_action = jax.random.uniform(k_random, policy_action.shape, minval=-1.0, maxval=1.0)
@@ -289,7 +322,7 @@ def make_sac(env, cfg: SacConfig, reward_fn: Callable | None = None) -> SacFunct
                 obs=obs,
                 action=action,
                 env_reward=nxt.reward,
-                next_obs=nxt.final_obs,
+                next_obs=final_input(nxt),
                 done=nxt.done.astype(jnp.float32),
                 terminated=nxt.terminated.astype(jnp.float32),
                 success_once=nxt.success_once,
@@ -426,22 +459,11 @@ def make_sac(env, cfg: SacConfig, reward_fn: Callable | None = None) -> SacFunct
 
     def evaluate(actor_params, key, num_envs: int, rand_beta=0.0):
         """One episode per env with the deterministic policy tanh(mean), randomised at `rand_beta`."""
-        env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), rand_beta)
 
-        def one_step(carry, _):
-            env_state, finished, once, at_end, ret, length = carry
-            mean, _ = actor.apply(actor_params, env_state.obs)
-            nxt = v_step(env_state, jnp.tanh(mean))
-            first_done = nxt.done & ~finished
-            once = jnp.where(first_done, nxt.success_once, once)
-            at_end = jnp.where(first_done, nxt.success, at_end)
-            ret = jnp.where(first_done, nxt.episode_return, ret)
-            length = jnp.where(first_done, nxt.step_count, length)
-            return (nxt, finished | nxt.done, once, at_end, ret, length), None
+        def act(env_state, carry, t):
+            mean, _ = actor.apply(actor_params, policy_input(env_state))
+            return jnp.tanh(mean), carry
 
-        zeros_b = jnp.zeros(num_envs, bool)
-        carry = (env_state, zeros_b, zeros_b, zeros_b, jnp.zeros(num_envs), jnp.zeros(num_envs, jnp.int32))
-        (_, _, once, at_end, ret, length), _ = jax.lax.scan(one_step, carry, None, length=env.episode_length)
-        return dict(success_once=once, success_at_end=at_end, episode_return=ret, episode_length=length)
+        return evaluate_episodes(env, act, key, num_envs, rand_beta)
 
     return SacFunctions(actor, critic, init, train_iteration, evaluate)

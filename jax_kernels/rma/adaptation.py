@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from jax_kernels.agents.evaluation import evaluate_episodes
 from jax_kernels.rma.networks import Adapter
 
 
@@ -50,7 +51,11 @@ class AdaptState:
 
 
 def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig):
-    """Returns (adapter, init(key, policy_params), train_iteration(state), evaluate(...))."""
+    """Returns (adapter, init(key, policy_params), train_iteration(state), evaluate(...)).
+
+    `actor` is the frozen base policy's module, PPO's `RmaActor` or SAC's `RmaTanhActor`:
+    anything with `encode(privileged)` and `deterministic_action(obs, z)` methods.
+    """
     if not env.history_length:
         raise ValueError("adaptation needs a proprioception history: build the env with history_length > 0 (e.g. 50)")
     if cfg.use_depth and env.depth is None:
@@ -66,8 +71,7 @@ def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig):
         return adapter.apply(adapter_vars, env_state.history, depth)
 
     def act(policy_params, env_state, z_hat):
-        mean, _ = actor.apply(policy_params, env_state.obs, z_hat, method=actor.policy_with_latent)
-        return mean
+        return actor.apply(policy_params, env_state.obs, z_hat, method=actor.deterministic_action)
 
     def init(key, policy_params):
         k_adapter, k_env, key = jax.random.split(key, 3)
@@ -137,23 +141,13 @@ def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig):
 
     def evaluate(adapter_vars, policy_params, key, num_envs: int, rand_beta=0.0, refresh_every: int = 1):
         """Deployment: one deterministic episode per env with z_hat only (refreshed every k steps)."""
-        env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), rand_beta)
-        z0 = predict(adapter_vars, env_state)
 
-        def one_step(carry, t):
-            env_state, z_hat, finished, once, at_end, ret, length = carry
+        def act_with_adapter(env_state, z_hat, t):
             z_hat = jnp.where(t % refresh_every == 0, predict(adapter_vars, env_state), z_hat)
-            nxt = v_step(env_state, act(policy_params, env_state, z_hat))
-            first = nxt.done & ~finished
-            once = jnp.where(first, nxt.success_once, once)
-            at_end = jnp.where(first, nxt.success, at_end)
-            ret = jnp.where(first, nxt.episode_return, ret)
-            length = jnp.where(first, nxt.step_count, length)
-            return (nxt, z_hat, finished | nxt.done, once, at_end, ret, length), None
+            return act(policy_params, env_state, z_hat), z_hat
 
-        zeros_b = jnp.zeros(num_envs, bool)
-        carry = (env_state, z0, zeros_b, zeros_b, zeros_b, jnp.zeros(num_envs), jnp.zeros(num_envs, jnp.int32))
-        (_, _, _, once, at_end, ret, length), _ = jax.lax.scan(one_step, carry, jnp.arange(env.episode_length))
-        return dict(success_once=once, success_at_end=at_end, episode_return=ret, episode_length=length)
+        return evaluate_episodes(
+            env, act_with_adapter, key, num_envs, rand_beta, init_carry=lambda s: predict(adapter_vars, s)
+        )
 
     return adapter, init, train_iteration, evaluate

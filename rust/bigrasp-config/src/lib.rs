@@ -444,13 +444,6 @@ impl PipelineConfig {
         if q.learning_starts > q.buffer_size {
             return Err(range("sac.learning_starts", q.learning_starts.to_string(), "at most sac.buffer_size"));
         }
-        if self.train.algorithm == Algorithm::Sac && self.encoder.enabled {
-            return Err(range(
-                "encoder.enabled",
-                "true".into(),
-                "false with train.algorithm = \"sac\" (the encoder-conditioned bi-RMA SAC is not built yet; use ppo)",
-            ));
-        }
         let a = &self.adaptation;
         check!("adaptation.total_env_steps", a.total_env_steps, |v| v >= 1, "at least 1");
         check!("adaptation.rollout_steps", a.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
@@ -675,8 +668,8 @@ mod tests {
     fn sac_iterations_and_inconsistent_combinations() {
         let cfg = parse_str(MINIMAL, &["train.algorithm=\"sac\"", "task.num_envs=8", "sac.steps_per_iteration=5"]).unwrap();
         assert_eq!(cfg.steps_per_iteration(), 40);
-        let err = parse_str(MINIMAL, &["train.algorithm=\"sac\"", "encoder.enabled=true"]).unwrap_err().to_string();
-        assert!(err.contains("key `encoder.enabled` = true"), "{err}");
+        // bi-RMA SAC: the encoder with SAC is a valid combination.
+        parse_str(MINIMAL, &["train.algorithm=\"sac\"", "encoder.enabled=true"]).unwrap();
         let err = parse_str(MINIMAL, &["sac.buffer_size=100", "sac.learning_starts=200"]).unwrap_err().to_string();
         assert!(err.contains("key `sac.learning_starts` = 200"), "{err}");
         let err = parse_str(MINIMAL, &["train.algorithm=\"ddpg\""]).unwrap_err().to_string();

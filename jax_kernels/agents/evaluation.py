@@ -1,0 +1,59 @@
+"""Deterministic evaluation episodes, shared by PPO, SAC and the RMA deployment.
+
+`evaluate_episodes(env, act, key, num_envs, rand_beta, carry)` resets `num_envs`
+fresh envs at randomisation `rand_beta` and runs one episode each (a `lax.scan`
+of `env.episode_length` steps, so it lives inside one jit). `act(env_state,
+carry, t) -> (action, carry)` is the policy; `carry` is whatever it keeps
+between steps (the deployment's z_hat, refreshed every k steps), or None.
+Each env's statistics are latched at its first `done`, so the auto-reset that
+follows never overwrites them.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+
+def evaluate_episodes(
+    env,
+    act: Callable[[Any, Any, jax.Array], tuple[jax.Array, Any]],
+    key: jax.Array,
+    num_envs: int,
+    rand_beta=0.0,
+    init_carry: Callable[[Any], Any] | None = None,
+) -> dict[str, jax.Array]:
+    """Per-env arrays success_once, success_at_end, episode_return, episode_length.
+
+    `init_carry(env_state)` builds the policy's carry from the reset states (None: no carry).
+    """
+    v_step = jax.vmap(env.step)
+    env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), rand_beta)
+    policy_carry = None if init_carry is None else init_carry(env_state)
+
+    def one_step(carry, t):
+        env_state, policy_carry, finished, once, at_end, ret, length = carry
+        action, policy_carry = act(env_state, policy_carry, t)
+        nxt = v_step(env_state, action)
+        first_done = nxt.done & ~finished
+        once = jnp.where(first_done, nxt.success_once, once)
+        at_end = jnp.where(first_done, nxt.success, at_end)
+        ret = jnp.where(first_done, nxt.episode_return, ret)
+        length = jnp.where(first_done, nxt.step_count, length)
+        return (nxt, policy_carry, finished | nxt.done, once, at_end, ret, length), None
+
+    zeros_b = jnp.zeros(num_envs, bool)
+    carry = (
+        env_state,
+        policy_carry,
+        zeros_b,
+        zeros_b,
+        zeros_b,
+        jnp.zeros(num_envs),
+        jnp.zeros(num_envs, jnp.int32),
+    )
+    steps = jnp.arange(env.episode_length, dtype=jnp.int32)
+    (_, _, _, once, at_end, ret, length), _ = jax.lax.scan(one_step, carry, steps)
+    return dict(success_once=once, success_at_end=at_end, episode_return=ret, episode_length=length)
