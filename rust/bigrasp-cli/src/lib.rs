@@ -240,11 +240,12 @@ fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Re
     tracing::info!(run_dir = %run.root.display(), config = %args.config.display(), "run started");
     let quiet = cli.quiet || !std::io::stderr().is_terminal();
     let summary = run_training(backend, &cfg, &run, RunOptions { quiet })?;
-    tracing::info!(run_dir = %run.root.display(), env_steps_per_s = summary.env_steps_per_s as u64, "run finished");
+    tracing::info!(run_dir = %run.root.display(), env_steps_per_s = summary.base.env_steps_per_s as u64, "run finished");
     if cli.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
         let eval = summary
+            .base
             .final_eval
             .as_ref()
             .and_then(|e| e.get("success_once"))
@@ -253,9 +254,9 @@ fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Re
         println!(
             "results in {} ({} iterations, {} env steps, {:.0} env-steps/s, final eval success_once {eval})",
             run.root.display(),
-            summary.iterations,
-            summary.env_steps,
-            summary.env_steps_per_s
+            summary.base.iterations,
+            summary.base.env_steps,
+            summary.base.env_steps_per_s
         );
     }
     Ok(if summary.interrupted { EXIT_INTERRUPTED } else { 0 })

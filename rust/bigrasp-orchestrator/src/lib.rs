@@ -156,32 +156,28 @@ pub struct RunOptions {
 }
 
 /// What a finished (or interrupted) run reports, also written as `summary.json`.
-/// The top-level fields describe the base-policy phase; `adaptation` the RMA
-/// adaptation phase and its deployment evaluations, when the config enables it.
+/// The top-level phase fields (flattened, so the JSON keeps them at the top) describe
+/// the base-policy phase; `adaptation` the RMA adaptation phase and its deployment
+/// evaluations, when the config enables it.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RunSummary {
     pub run_dir: PathBuf,
     pub task: String,
     pub device: String,
-    pub iterations: u64,
-    pub env_steps: u64,
-    pub wall_time_s: f64,
-    /// Training throughput: env steps of iterations 2.. over their time (compile, eval and checkpoints excluded).
-    pub env_steps_per_s: f64,
-    pub final_eval: Option<serde_json::Value>,
-    pub best_success_once: Option<f64>,
-    pub best_checkpoint: Option<String>,
+    #[serde(flatten)]
+    pub base: PhaseSummary,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub adaptation: Option<PhaseSummary>,
     pub interrupted: bool,
 }
 
-/// One phase's results (the same fields as the base phase's in `RunSummary`).
+/// One phase's results.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PhaseSummary {
     pub iterations: u64,
     pub env_steps: u64,
     pub wall_time_s: f64,
+    /// Training throughput: env steps of iterations 2.. over their time (compile, eval and checkpoints excluded).
     pub env_steps_per_s: f64,
     pub final_eval: Option<serde_json::Value>,
     pub best_success_once: Option<f64>,
@@ -256,13 +252,7 @@ pub fn run_training(
         run_dir: run.root.clone(),
         task: cfg.task.name.clone(),
         device,
-        iterations: base_summary.iterations,
-        env_steps: base_summary.env_steps,
-        wall_time_s: base_summary.wall_time_s,
-        env_steps_per_s: base_summary.env_steps_per_s,
-        final_eval: base_summary.final_eval,
-        best_success_once: base_summary.best_success_once,
-        best_checkpoint: base_summary.best_checkpoint,
+        base: base_summary,
         adaptation,
         interrupted,
     };
