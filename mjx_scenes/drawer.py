@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from mjx_scenes.mjcf import _fmt
 from mjx_scenes.two_panda import SceneSpec, ycb_object_spec
 
 CABINET_X = 0.27
@@ -61,10 +62,6 @@ DRAWERS = (
     Drawer("blue", (0.12, 0.3, 0.85, 1.0), 0.21),
 )
 BY_COLOUR = {d.colour: d for d in DRAWERS}
-
-
-def _fmt(values) -> str:
-    return " ".join(f"{v:.6g}" for v in values)
 
 
 def _box(name: str, half, pos, rgba) -> str:

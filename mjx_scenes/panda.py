@@ -12,7 +12,10 @@ MJX has no box-ellipsoid or box-cylinder collider.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+
+from mjx_scenes.mjcf import _fmt, _quat
 
 # Joint limits (rad) of joints 1..7.
 ARM_JOINT_RANGES = (
@@ -75,18 +78,9 @@ _LINK_SHAPES = (
 )
 
 
-def _fmt(values) -> str:
-    return " ".join(f"{v:.6g}" for v in values)
-
-
-def _quat(q) -> str:
-    n = math.sqrt(sum(c * c for c in q))
-    return _fmt(c / n for c in q)
-
-
 @dataclass(frozen=True)
-class ArmNames:
-    """Names of one arm's elements, derived from its prefix."""
+class ChainNames:
+    """Names of the 7-joint chain's elements, derived from the prefix; shared by every arm variant."""
 
     prefix: str
 
@@ -95,19 +89,29 @@ class ArmNames:
         return [f"{self.prefix}joint{i}" for i in range(1, 8)]
 
     @property
+    def arm_actuators(self) -> list[str]:
+        return [f"{self.prefix}act{i}" for i in range(1, 8)]
+
+    @property
+    def tcp_site(self) -> str:
+        return f"{self.prefix}tcp"
+
+    @property
+    def hand_body(self) -> str:
+        return f"{self.prefix}hand"
+
+
+@dataclass(frozen=True)
+class ArmNames(ChainNames):
+    """Names of one Panda's elements (chain plus the hand's fingers), derived from its prefix."""
+
+    @property
     def finger_joints(self) -> list[str]:
         return [f"{self.prefix}finger_joint1", f"{self.prefix}finger_joint2"]
 
     @property
     def actuators(self) -> list[str]:
-        return [f"{self.prefix}act{i}" for i in range(1, 8)] + [
-            f"{self.prefix}act_finger1",
-            f"{self.prefix}act_finger2",
-        ]
-
-    @property
-    def tcp_site(self) -> str:
-        return f"{self.prefix}tcp"
+        return self.arm_actuators + [f"{self.prefix}act_finger1", f"{self.prefix}act_finger2"]
 
     @property
     def hand_geom(self) -> str:
@@ -122,9 +126,51 @@ class ArmNames:
         return [f"{self.prefix}left_finger", f"{self.prefix}right_finger"]
 
 
-def arm_body_xml(prefix: str, base_pos, base_yaw: float, rgba: str = "0.9 0.9 0.92 1") -> str:
-    """MJCF `<body>` tree of one Panda at `base_pos` rotated `base_yaw` about z."""
+def panda_hand_xml(prefix: str, rgba: str) -> str:
+    """The Panda hand's contents: hand capsule, TCP site and both fingers with their pads."""
     names = ArmNames(prefix)
+    hc = HAND_CAPSULE
+    parts = [
+        f'<geom name="{names.hand_geom}" type="capsule" size="{hc["radius"]} {hc["half_length"]}" '
+        f'pos="0 0 {hc["z"]}" quat="{_quat((1, 1, 0, 0))}" mass="{HAND_MASS}" '
+        f'contype="0" conaffinity="0" rgba="{rgba}"/>',
+        f'<site name="{names.tcp_site}" pos="0 0 {TCP_OFFSET}" size="0.005" rgba="1 0 0 0.5"/>',
+    ]
+    pad_z = TCP_OFFSET - FINGER_POS[2]
+    for k, (body, joint, pad) in enumerate(zip(names.finger_bodies, names.finger_joints, names.pad_geoms)):
+        quat = "1 0 0 0" if k == 0 else "0 0 0 1"
+        parts.append(f'<body name="{body}" pos="{_fmt(FINGER_POS)}" quat="{quat}" gravcomp="1">')
+        parts.append(
+            f'<joint name="{joint}" type="slide" axis="0 1 0" range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}" '
+            f'damping="{GRIPPER_DAMPING}" armature="0.01"/>'
+        )
+        parts.append(
+            f'<geom type="box" size="0.01 0.006 0.025" pos="0 0.016 0.028" mass="{FINGER_MASS}" '
+            f'contype="0" conaffinity="0" rgba="0.3 0.3 0.3 1"/>'
+        )
+        parts.append(
+            f'<geom name="{pad}" type="capsule" size="{PAD_RADIUS} {PAD_HALF_LENGTH}" '
+            f'pos="0 {PAD_RADIUS} {pad_z}" mass="0.001" contype="0" conaffinity="0" '
+            f'friction="1.5 0.01 0.001" rgba="0.15 0.15 0.15 1"/>'
+        )
+        parts.append("</body>")
+    return "\n".join(parts)
+
+
+def arm_body_xml(
+    prefix: str,
+    base_pos,
+    base_yaw: float,
+    rgba: str = "0.9 0.9 0.92 1",
+    end_effector: Callable[[str, str], str] = panda_hand_xml,
+) -> str:
+    """MJCF `<body>` tree of one Panda at `base_pos` rotated `base_yaw` about z.
+
+    `end_effector(prefix, rgba)` supplies the contents of the `{prefix}hand` body (the
+    flange frame, nested in link7): the hand with fingers by default, the stick for the
+    Panda Stick (`panda_stick.py`). This keeps one copy of the kinematic chain.
+    """
+    names = ChainNames(prefix)
     half = base_yaw / 2
     base_quat = (math.cos(half), 0, 0, math.sin(half))
     geom = f'contype="0" conaffinity="0" rgba="{rgba}"'
@@ -146,50 +192,29 @@ def arm_body_xml(prefix: str, base_pos, base_yaw: float, rgba: str = "0.9 0.9 0.
         )
         parts.append(link_geom(j + 1))
     hand_pos, hand_quat = _HAND
-    hc = HAND_CAPSULE
-    parts.append(f'<body name="{prefix}hand" pos="{_fmt(hand_pos)}" quat="{_quat(hand_quat)}" gravcomp="1">')
-    parts.append(
-        f'<geom name="{names.hand_geom}" type="capsule" size="{hc["radius"]} {hc["half_length"]}" '
-        f'pos="0 0 {hc["z"]}" quat="{_quat((1, 1, 0, 0))}" mass="{HAND_MASS}" '
-        f'contype="0" conaffinity="0" rgba="{rgba}"/>'
-    )
-    parts.append(f'<site name="{names.tcp_site}" pos="0 0 {TCP_OFFSET}" size="0.005" rgba="1 0 0 0.5"/>')
-    pad_z = TCP_OFFSET - FINGER_POS[2]
-    for k, (body, joint, pad) in enumerate(zip(names.finger_bodies, names.finger_joints, names.pad_geoms)):
-        quat = "1 0 0 0" if k == 0 else "0 0 0 1"
-        parts.append(f'<body name="{body}" pos="{_fmt(FINGER_POS)}" quat="{quat}" gravcomp="1">')
-        parts.append(
-            f'<joint name="{joint}" type="slide" axis="0 1 0" range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}" '
-            f'damping="{GRIPPER_DAMPING}" armature="0.01"/>'
-        )
-        parts.append(
-            f'<geom type="box" size="0.01 0.006 0.025" pos="0 0.016 0.028" mass="{FINGER_MASS}" '
-            f'contype="0" conaffinity="0" rgba="0.3 0.3 0.3 1"/>'
-        )
-        parts.append(
-            f'<geom name="{pad}" type="capsule" size="{PAD_RADIUS} {PAD_HALF_LENGTH}" '
-            f'pos="0 {PAD_RADIUS} {pad_z}" mass="0.001" contype="0" conaffinity="0" '
-            f'friction="1.5 0.01 0.001" rgba="0.15 0.15 0.15 1"/>'
-        )
-        parts.append("</body>")
+    parts.append(f'<body name="{names.hand_body}" pos="{_fmt(hand_pos)}" quat="{_quat(hand_quat)}" gravcomp="1">')
+    parts.append(end_effector(prefix, rgba))
     parts.append("</body>")  # hand
     parts.extend("</body>" for _ in _CHAIN)
     parts.append("</body>")  # link0
     return "\n".join(parts)
 
 
-def arm_actuator_xml(prefix: str) -> str:
-    """Position actuators: 7 arm joints, then both fingers (driven to one shared target)."""
+def arm_actuator_xml(prefix: str, fingers: bool = True) -> str:
+    """Position actuators: 7 arm joints, then (if `fingers`) both fingers, driven to one shared target.
+
+    `fingers=False` gives the Panda Stick's actuators (no gripper), same arm gains.
+    """
     names = ArmNames(prefix)
     lines = []
     for j in range(7):
         lo, hi = ARM_JOINT_RANGES[j]
         f = ARM_FORCE_LIMIT[j]
         lines.append(
-            f'<position name="{names.actuators[j]}" joint="{names.arm_joints[j]}" kp="{ARM_KP[j]}" '
+            f'<position name="{names.arm_actuators[j]}" joint="{names.arm_joints[j]}" kp="{ARM_KP[j]}" '
             f'kv="{ARM_KV[j]}" ctrlrange="{lo} {hi}" forcerange="{-f} {f}"/>'
         )
-    for k, joint in enumerate(names.finger_joints):
+    for k, joint in enumerate(names.finger_joints if fingers else ()):
         lines.append(
             f'<position name="{names.actuators[7 + k]}" joint="{joint}" kp="{GRIPPER_KP}" kv="{GRIPPER_KV}" '
             f'ctrlrange="-0.01 0.04" forcerange="{-GRIPPER_FORCE_LIMIT} {GRIPPER_FORCE_LIMIT}"/>'

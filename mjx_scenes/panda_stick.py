@@ -27,20 +27,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from mjx_scenes.panda import (
-    _CHAIN,
-    _HAND,
-    _LINK_SHAPES,
-    ARM_DAMPING,
-    ARM_FORCE_LIMIT,
-    ARM_JOINT_RANGES,
-    ARM_KP,
-    ARM_KV,
-    ARMATURE,
-    LINK_MASSES,
-    _fmt,
-    _quat,
-)
+from mjx_scenes.mjcf import PAIR_SOLIMP, PAIR_SOLREF, scene_header_xml
+from mjx_scenes.panda import ChainNames, arm_actuator_xml, arm_body_xml
 
 STICK_RADIUS = 0.008
 STICK_LENGTH = 0.10
@@ -65,28 +53,16 @@ GOAL_HALF = (0.2, 0.04)
 
 
 @dataclass(frozen=True)
-class StickArmNames:
-    prefix: str
-
-    @property
-    def arm_joints(self) -> list[str]:
-        return [f"{self.prefix}joint{i}" for i in range(1, 8)]
+class StickArmNames(ChainNames):
+    """Names of one Panda Stick's elements: the Panda chain's, plus the stick."""
 
     @property
     def actuators(self) -> list[str]:
-        return [f"{self.prefix}act{i}" for i in range(1, 8)]
-
-    @property
-    def tcp_site(self) -> str:
-        return f"{self.prefix}tcp"
+        return self.arm_actuators
 
     @property
     def stick_geom(self) -> str:
         return f"{self.prefix}stick"
-
-    @property
-    def hand_body(self) -> str:
-        return f"{self.prefix}hand"
 
 
 LEFT = StickArmNames("l_")
@@ -97,66 +73,31 @@ RIGHT_BASE = (BASE_X, BASE_Y, 0.0)
 BASES = (LEFT_BASE, RIGHT_BASE)
 
 
-def stick_arm_body_xml(prefix: str, base_pos, base_yaw: float, rgba: str = "0.9 0.9 0.92 1") -> str:
-    """MJCF `<body>` tree of one Panda Stick at `base_pos` rotated `base_yaw` about z."""
+def stick_xml(prefix: str, rgba: str) -> str:
+    """The Panda Stick's end effector (contents of the hand body): flange disc, stick, TCP site."""
     names = StickArmNames(prefix)
-    half = base_yaw / 2
-    geom = f'contype="0" conaffinity="0" rgba="{rgba}"'
-
-    def link_geom(i: int) -> str:
-        fromto, radius = _LINK_SHAPES[i]
-        return (
-            f'<geom name="{prefix}link{i}_geom" type="capsule" fromto="{_fmt(fromto)}" '
-            f'size="{radius}" mass="{LINK_MASSES[i]}" {geom}/>'
-        )
-
-    parts = [
-        f'<body name="{prefix}link0" pos="{_fmt(base_pos)}" quat="{_quat((math.cos(half), 0, 0, math.sin(half)))}">',
-        link_geom(0),
-    ]
-    for j, (pos, quat) in enumerate(_CHAIN):
-        lo, hi = ARM_JOINT_RANGES[j]
-        parts.append(f'<body name="{prefix}link{j + 1}" pos="{_fmt(pos)}" quat="{_quat(quat)}" gravcomp="1">')
-        parts.append(
-            f'<joint name="{names.arm_joints[j]}" range="{lo} {hi}" damping="{ARM_DAMPING[j]}" '
-            f'armature="{ARMATURE}"/>'
-        )
-        parts.append(link_geom(j + 1))
-    hand_pos, hand_quat = _HAND
-    parts.append(f'<body name="{names.hand_body}" pos="{_fmt(hand_pos)}" quat="{_quat(hand_quat)}" gravcomp="1">')
-    # A small flange disc (visual) and the stick (the arm's only colliding geom, via pairs).
-    parts.append(
-        f'<geom type="cylinder" size="0.035 0.01" pos="0 0 0.01" mass="0.3" {geom}/>'
-    )
     seg_half = STICK_LENGTH / 2 - STICK_RADIUS
-    parts.append(
-        f'<geom name="{names.stick_geom}" type="capsule" size="{STICK_RADIUS} {seg_half:.6g}" '
-        f'pos="0 0 {STICK_CENTRE}" mass="{STICK_MASS}" contype="0" conaffinity="0" '
-        f'friction="0.3 0.005 0.0001" rgba="0.15 0.15 0.15 1"/>'
+    # A small flange disc (visual) and the stick (the arm's only colliding geom, via pairs).
+    return "\n".join(
+        [
+            f'<geom type="cylinder" size="0.035 0.01" pos="0 0 0.01" mass="0.3" '
+            f'contype="0" conaffinity="0" rgba="{rgba}"/>',
+            f'<geom name="{names.stick_geom}" type="capsule" size="{STICK_RADIUS} {seg_half:.6g}" '
+            f'pos="0 0 {STICK_CENTRE}" mass="{STICK_MASS}" contype="0" conaffinity="0" '
+            f'friction="0.3 0.005 0.0001" rgba="0.15 0.15 0.15 1"/>',
+            f'<site name="{names.tcp_site}" pos="0 0 {TCP_OFFSET}" size="0.005" rgba="1 0 0 0.5"/>',
+        ]
     )
-    parts.append(f'<site name="{names.tcp_site}" pos="0 0 {TCP_OFFSET}" size="0.005" rgba="1 0 0 0.5"/>')
-    parts.append("</body>")  # hand
-    parts.extend("</body>" for _ in _CHAIN)
-    parts.append("</body>")  # link0
-    return "\n".join(parts)
+
+
+def stick_arm_body_xml(prefix: str, base_pos, base_yaw: float, rgba: str = "0.9 0.9 0.92 1") -> str:
+    """MJCF `<body>` tree of one Panda Stick: the Panda chain of `panda.arm_body_xml` ending in the stick."""
+    return arm_body_xml(prefix, base_pos, base_yaw, rgba, end_effector=stick_xml)
 
 
 def stick_arm_actuator_xml(prefix: str) -> str:
-    """Position actuators on the 7 arm joints (mjx_panda gains)."""
-    names = StickArmNames(prefix)
-    lines = []
-    for j in range(7):
-        lo, hi = ARM_JOINT_RANGES[j]
-        f = ARM_FORCE_LIMIT[j]
-        lines.append(
-            f'<position name="{names.actuators[j]}" joint="{names.arm_joints[j]}" kp="{ARM_KP[j]}" '
-            f'kv="{ARM_KV[j]}" ctrlrange="{lo} {hi}" forcerange="{-f} {f}"/>'
-        )
-    return "\n".join(lines)
-
-
-PAIR_SOLREF = "0.01 1"
-PAIR_SOLIMP = "0.95 0.99 0.001"
+    """Position actuators on the 7 arm joints (mjx_panda gains; no gripper)."""
+    return arm_actuator_xml(prefix, fingers=False)
 
 
 def _pair(g1: str, g2: str, condim: int, friction: float) -> str:
@@ -198,30 +139,16 @@ def push_box_scene_xml(box_half=BOX_HALF, goal_half=GOAL_HALF, box_density: floa
     pairs.extend(_pair(name, "table", 3, BOX_FRICTION) for name in BOX_FEET)
     # Frictionless stick-table pairs keep a tip from sinking through the table and under the box.
     pairs.extend(_pair(n.stick_geom, "table", 1, 0.0) for n in ARMS)
-    return f"""<mujoco model="two_panda_stick_push_box">
-  <compiler angle="radian" autolimits="true"/>
-  <option timestep="{PHYSICS_DT}" integrator="implicitfast" solver="Newton" iterations="10"
-          ls_iterations="8" cone="pyramidal">
-    <flag eulerdamp="disable"/>
-  </option>
-  <size memory="1M"/>
-  <visual><global offwidth="512" offheight="512"/></visual>
-  <default>
-    <joint axis="0 0 1"/>
-    <geom solref="0.01 1" solimp="0.95 0.99 0.001"/>
-  </default>
-  <asset>
-    <texture name="grid" type="2d" builtin="checker" width="256" height="256" rgb1="0.35 0.3 0.25"
-             rgb2="0.4 0.35 0.3"/>
-    <material name="table" texture="grid" texrepeat="4 4"/>
-  </asset>
-  <worldbody>
-    <light pos="0 0 2.5" dir="0 0 -1" directional="true"/>
-    <camera name="third_person" pos="0 -1.3 1.0" xyaxes="1 0 0 0 0.6 0.8"/>
-    <geom name="table" type="plane" size="0 0 0.05" material="table" contype="0" conaffinity="0"/>
-    <geom name="table_top" type="box" size="0.6 0.5 0.01" pos="0 -0.15 -0.01"
-          contype="0" conaffinity="0" rgba="0.55 0.45 0.35 1"/>
-    <body name="goal" mocap="true" pos="0 0.05 0">
+    header = scene_header_xml(
+        model="two_panda_stick_push_box",
+        timestep=PHYSICS_DT,
+        iterations=10,
+        camera_pos="0 -1.3 1.0",
+        camera_xyaxes="1 0 0 0 0.6 0.8",
+        table_top_size="0.6 0.5 0.01",
+        table_top_pos="0 -0.15 -0.01",
+    )
+    return header + f"""    <body name="goal" mocap="true" pos="0 0.05 0">
       <geom name="goal_rect" type="box" size="{gx} {gy} 0.0005" pos="0 0 0.0005" contype="0" conaffinity="0"
             rgba="0.1 0.3 0.95 0.7"/>
     </body>

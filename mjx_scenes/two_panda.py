@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from mjx_scenes.mjcf import PAIR_SOLIMP, PAIR_SOLREF, scene_header_xml
 from mjx_scenes.panda import ArmNames, arm_actuator_xml, arm_body_xml
 
 PHYSICS_DT = 0.01
@@ -48,12 +49,6 @@ class SceneSpec:
     extra_pairs: list[tuple[str, str, int]] = field(default_factory=list)
 
 
-# Explicit pairs take no geom defaults: stiff contacts (5 mm penetration at most under a
-# full grip) keep grasped objects from sinking into the pads.
-PAIR_SOLREF = "0.01 1"
-PAIR_SOLIMP = "0.95 0.99 0.001"
-
-
 def _pair(g1: str, g2: str, condim: int) -> str:
     return f'<pair geom1="{g1}" geom2="{g2}" condim="{condim}" solref="{PAIR_SOLREF}" solimp="{PAIR_SOLIMP}"/>'
 
@@ -83,30 +78,16 @@ def build_scene_xml(spec: SceneSpec) -> str:
                     pairs.append(_pair(pad, g, obj.condim))
                 pairs.append(_pair(arm.hand_geom, g, obj.condim))
     pairs.extend(_pair(g1, g2, condim) for g1, g2, condim in spec.extra_pairs)
-    return f"""<mujoco model="two_panda">
-  <compiler angle="radian" autolimits="true"/>
-  <option timestep="{PHYSICS_DT}" integrator="implicitfast" solver="Newton" iterations="4"
-          ls_iterations="8" cone="pyramidal">
-    <flag eulerdamp="disable"/>
-  </option>
-  <size memory="1M"/>
-  <visual><global offwidth="512" offheight="512"/></visual>
-  <default>
-    <joint axis="0 0 1"/>
-    <geom solref="0.01 1" solimp="0.95 0.99 0.001"/>
-  </default>
-  <asset>
-    <texture name="grid" type="2d" builtin="checker" width="256" height="256" rgb1="0.35 0.3 0.25"
-             rgb2="0.4 0.35 0.3"/>
-    <material name="table" texture="grid" texrepeat="4 4"/>
-  </asset>
-  <worldbody>
-    <light pos="0 0 2.5" dir="0 0 -1" directional="true"/>
-    <camera name="third_person" pos="1.1 0 0.9" xyaxes="0 1 0 -0.6 0 0.8"/>
-    <geom name="table" type="plane" size="0 0 0.05" material="table" contype="0" conaffinity="0"/>
-    <geom name="table_top" type="box" size="0.6 0.9 0.01" pos="{TABLE_CENTRE_X} 0 -0.01"
-          contype="0" conaffinity="0" rgba="0.55 0.45 0.35 1"/>
-    {spec.sites_xml}
+    header = scene_header_xml(
+        model="two_panda",
+        timestep=PHYSICS_DT,
+        iterations=4,
+        camera_pos="1.1 0 0.9",
+        camera_xyaxes="0 1 0 -0.6 0 0.8",
+        table_top_size="0.6 0.9 0.01",
+        table_top_pos=f"{TABLE_CENTRE_X} 0 -0.01",
+    )
+    return header + f"""    {spec.sites_xml}
     {chr(10).join(bodies)}
   </worldbody>
   <contact>
