@@ -16,6 +16,7 @@ import numpy as np
 
 from jax_kernels.agents.ppo import PpoConfig, make_ppo
 from jax_kernels.agents.sac import SacConfig, make_sac
+from jax_kernels.preference.trainer import BigraspTrainer as BigraspKernels
 from jax_kernels.rma.adaptation import AdaptConfig, make_adaptation
 from jax_kernels.envs import make_env, task_names
 from jax_kernels.runtime import device_description
@@ -123,6 +124,11 @@ class _Trainer:
         self.state, self.evaluations = _load_leaves(self.state, directory)
 
     @property
+    def policy_params(self):
+        """The actor's parameters (what the adapter's deployment acts with)."""
+        return self.state.actor_params
+
+    @property
     def global_env_steps(self) -> int:
         """Env steps trained so far: where this phase's randomisation ramp stands."""
         return int(self.state.iteration) * self.env_steps_per_iteration
@@ -192,9 +198,21 @@ class SacTrainer(_Trainer):
         return _to_numpy(self._evaluate(self.state.actor_params, key, self.eval_envs, beta))
 
 
+class BigraspTrainer(BigraspKernels, _Trainer):
+    """Bi-GRASP (report Algorithm 4): SAC on PEBBLE's state entropy, then on a reward
+    ensemble learned from preference labels; the schedule and teacher live in Rust."""
+
+    def __init__(self, config_json: str):
+        BigraspKernels.__init__(self, config_json, _make_task)
+
+
 def make_trainer(config_json: str):
-    """The base-policy trainer that `train.algorithm` names."""
-    algorithm = json.loads(config_json)["train"].get("algorithm", "ppo")
+    """The base-policy trainer the config names: Bi-GRASP with `preference.enabled`, else
+    the learner of `train.algorithm`."""
+    cfg = json.loads(config_json)
+    if (cfg.get("preference") or {}).get("enabled"):
+        return BigraspTrainer(config_json)
+    algorithm = cfg["train"].get("algorithm", "ppo")
     return {"ppo": PpoTrainer, "sac": SacTrainer}[algorithm](config_json)
 
 
@@ -225,7 +243,7 @@ class AdaptTrainer(_Trainer):
         self.eval_envs = int(cfg["eval"]["num_envs"])
         latent_size = int(cfg["encoder"]["latent_size"])
         _, init, train_iteration, evaluate = make_adaptation(self.env, base.actor, latent_size, self.adapt_cfg)
-        policy_params = base.state.actor_params
+        policy_params = base.policy_params
         # The base policy's global env step, where its randomisation ramp ended up.
         self.base_env_steps = base.global_env_steps
         del base

@@ -72,3 +72,31 @@ def test_third_person_render_shows_the_cube_where_it_projects(pick_cube_env, bat
     moved = state.replace(data=mjx.kinematics(pick_cube_env.model.mjx_model, state.data.replace(qpos=state.data.qpos.at[c + 1].add(0.2))))
     assert not np.array_equal(np.asarray(render(moved)[0]), np.asarray(image))
     np.testing.assert_array_equal(np.asarray(render(state)[0]), np.asarray(image))
+
+
+def test_a_render_snapshot_reproduces_the_state_and_encodes_to_png(pick_ycb_env, ycb_batched):
+    """Preference queries render stored snapshots (qpos, mocap, task), not live states."""
+    import zlib
+
+    from jax_kernels.preference.trainer import encode_png
+
+    env = pick_ycb_env
+    reset, step = ycb_batched
+    states = reset(jax.random.split(jax.random.PRNGKey(5), 4))
+    states = step(states, jnp.full((4, env.spec.action_size), 0.5))
+    state = jax.tree.map(lambda x: x[1], states)
+    camera = env.scene_camera(24, 24, shadows=False)
+    # A stepped state's positions are one physics substep behind its qpos: refresh them.
+    state = state.replace(data=mjx.kinematics(env.mjx_model_for(state.task), state.data))
+    live = np.asarray(env.render_rgb(camera, state))
+    again = np.asarray(env.render_from_snapshot(camera, env.render_snapshot(state)))
+    assert np.abs(live.astype(int) - again.astype(int)).max() <= 1
+    png = encode_png(again)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and png[12:16] == b"IHDR"
+    # The IDAT payload decompresses to the filter byte + RGB of every row.
+    idat = png.index(b"IDAT")
+    length = int.from_bytes(png[idat - 4 : idat], "big")
+    raw = zlib.decompress(png[idat + 4 : idat + 4 + length])
+    rows = np.frombuffer(raw, np.uint8).reshape(24, 1 + 24 * 3)
+    assert np.all(rows[:, 0] == 0)
+    np.testing.assert_array_equal(rows[:, 1:].reshape(24, 24, 3), again)

@@ -1,5 +1,5 @@
-"""bi-RMA SAC (report 5.1.5): SAC's actor and critics condition on z = mu(e, s), and the
-adapter learns to predict the SAC actor's z."""
+"""bi-RMA SAC (report 5.1.5): SAC's actor and critics condition on z = mu(e, s).
+(The adapter over the SAC actor runs end to end in test_bigrasp_e2e.)"""
 
 from __future__ import annotations
 
@@ -8,14 +8,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax_kernels.agents.sac import SacConfig, make_sac
-from jax_kernels.rma.adaptation import AdaptConfig, make_adaptation
 
 
 def _max_change(before, after) -> float:
     return max(jax.tree.leaves(jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), before, after)))
 
 
-def test_sac_with_encoder_trains_both_encoders_and_the_adapter_follows(pick_ycb_env):
+def test_sac_with_encoder_trains_both_encoders_and_stores_joint_inputs(pick_ycb_env):
     env = pick_ycb_env
     obs_size, priv_size = env.spec.observation_size, env.spec.privileged_size
     cfg = SacConfig(
@@ -50,11 +49,3 @@ def test_sac_with_encoder_trains_both_encoders_and_the_adapter_follows(pick_ycb_
     z = actor.apply(state.actor_params, priv, method=actor.encode)
     action = actor.apply(state.actor_params, obs, z, method=actor.deterministic_action)
     np.testing.assert_allclose(np.asarray(action), np.tanh(np.asarray(mean)), rtol=1e-5, atol=1e-6)
-
-    # Adaptation over the frozen SAC actor: finite loss, the actor untouched.
-    adapt_cfg = AdaptConfig(num_envs=4, rollout_steps=4, learning_rate=3e-3, num_minibatches=2)
-    _, adapt_init, adapt_iteration, _ = make_adaptation(env, actor, 8, adapt_cfg)
-    adapt_state = adapt_init(jax.random.PRNGKey(1), state.actor_params)
-    adapt_state, adapt_metrics = jax.jit(adapt_iteration)(adapt_state)
-    assert np.isfinite(float(adapt_metrics["adaptation_loss"])) and float(adapt_metrics["adaptation_loss"]) > 0
-    assert _max_change(state.actor_params, adapt_state.policy_params) == 0.0

@@ -36,6 +36,12 @@ class Transition:
     next_obs: jax.Array
     done: jax.Array
     terminated: jax.Array
+    # The env's own reward when `reward` is a learned one (None otherwise): the ground
+    # truth a scripted teacher judges and learned-vs-true reward metrics compare with.
+    env_reward: Any = None
+    # Whatever the learner keeps per transition besides (a render snapshot of the state
+    # the transition starts from, for preference queries that show images); None: nothing.
+    extra: Any = None
 
 
 @struct.dataclass

@@ -135,6 +135,7 @@ class StepRecord(NamedTuple):
     success_once: jax.Array
     success: jax.Array
     episode_return: jax.Array
+    extra: Any = None
 
 
 class SacFunctions(NamedTuple):
@@ -196,6 +197,13 @@ def alpha_loss_fn(log_alpha, log_prob, target_entropy):
     return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
 
 
+def pearson(x, y):
+    """Pearson correlation of two 1-d arrays; 0 where either is constant."""
+    xc, yc = x - x.mean(), y - y.mean()
+    denom = jnp.sqrt((xc**2).sum() * (yc**2).sum())
+    return jnp.where(denom > 0, (xc * yc).sum() / jnp.maximum(denom, 1e-30), 0.0)
+
+
 def polyak(target, online, tau):
     return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
@@ -223,7 +231,11 @@ def _finite(x):
     return jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
 
 
-def make_sac(env, cfg: SacConfig, reward_fn: Callable | None = None) -> SacFunctions:
+def make_sac(
+    env, cfg: SacConfig, reward_fn: Callable | None = None, transition_extra: Callable | None = None
+) -> SacFunctions:
+    """`transition_extra(env_state) -> pytree` (batched over envs), when given, is stored
+    with every transition as `Transition.extra` (computed from the state it starts from)."""
     _validate(cfg)
     obs_size, act_size = env.spec.observation_size, env.spec.action_size
     if cfg.encoder:
@@ -271,6 +283,11 @@ def make_sac(env, cfg: SacConfig, reward_fn: Callable | None = None) -> SacFunct
             return reward_fn(obs, action, next_obs)
         return reward_fn(obs, action, next_obs, state.reward_params)
 
+    def _unbatched_extra():
+        """One transition's `extra`, zeros (the buffer's example row)."""
+        one = jax.eval_shape(lambda k: transition_extra(jax.vmap(env.reset)(jax.random.split(k, 1))), jax.random.PRNGKey(0))
+        return jax.tree.map(lambda x: jnp.zeros(x.shape[1:], x.dtype), one)
+
     def init(key, reward_params=None) -> SacState:
         k_actor, k_critic, k_env, key = jax.random.split(key, 4)
         dummy_obs = jnp.zeros((1, input_size))
@@ -285,6 +302,8 @@ def make_sac(env, cfg: SacConfig, reward_fn: Callable | None = None) -> SacFunct
             next_obs=jnp.zeros(input_size, jnp.float32),
             done=jnp.zeros((), jnp.float32),
             terminated=jnp.zeros((), jnp.float32),
+            env_reward=None if reward_fn is None else jnp.zeros((), jnp.float32),
+            extra=None if transition_extra is None else _unbatched_extra(),
         )
         return SacState(
             actor_params=actor_params,
@@ -328,6 +347,7 @@ def make_sac(env, cfg: SacConfig, reward_fn: Callable | None = None) -> SacFunct
                 success_once=nxt.success_once,
                 success=nxt.success,
                 episode_return=nxt.episode_return,
+                extra=None if transition_extra is None else transition_extra(env_state),
             )
             return (nxt, key), rec
 
@@ -418,6 +438,8 @@ def make_sac(env, cfg: SacConfig, reward_fn: Callable | None = None) -> SacFunct
                 next_obs=next_obs,
                 done=flat.done,
                 terminated=flat.terminated,
+                env_reward=None if reward_fn is None else _finite(flat.env_reward),
+                extra=flat.extra,
             ),
         )
         (actor_p, critic_p, target_p, log_alpha, a_opt, c_opt, al_opt), stats, applied = update(
@@ -441,6 +463,8 @@ def make_sac(env, cfg: SacConfig, reward_fn: Callable | None = None) -> SacFunct
         )
         if reward_fn is not None:
             metrics["env_reward_mean"] = flat.env_reward.mean()
+            # How well the stored (learned) reward tracks the env's on this fresh batch.
+            metrics["reward_correlation"] = pearson(reward, _finite(flat.env_reward))
         new_state = SacState(
             actor_params=actor_p,
             critic_params=critic_p,

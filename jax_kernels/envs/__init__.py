@@ -1,4 +1,4 @@
-"""Task registry: name -> (one-line description, module, env class).
+"""Task registry: name -> (one-line description, module, env class[, constructor kwargs]).
 
 Env modules are imported on first use, so listing tasks builds nothing until asked.
 """
@@ -9,7 +9,7 @@ import importlib
 
 from jax_kernels.envs.base import EnvState, TaskSpec
 
-_REGISTRY: dict[str, tuple[str, str, str]] = {
+_REGISTRY: dict[str, tuple] = {
     "two_robot_pick_cube": (
         "Left arm pushes a cube across, right arm carries it to a goal.",
         "jax_kernels.envs.pick_cube",
@@ -40,6 +40,12 @@ _REGISTRY: dict[str, tuple[str, str, str]] = {
         "jax_kernels.envs.push_box",
         "PushBoxEnv",
     ),
+    "two_robot_push_box_y": (
+        "Push Box with each stick moving along y only (the report's simplification, 5.6.1).",
+        "jax_kernels.envs.push_box",
+        "PushBoxEnv",
+        {"y_only": True},
+    ),
 }
 
 
@@ -50,7 +56,8 @@ def task_names() -> list[str]:
 def make_env(name: str, **kwargs):
     if name not in _REGISTRY:
         raise KeyError(f"unknown task {name!r}; known tasks: {', '.join(task_names())}")
-    _, module, cls = _REGISTRY[name]
+    _, module, cls, *fixed = _REGISTRY[name]
+    kwargs = {**(fixed[0] if fixed else {}), **kwargs}
     return getattr(importlib.import_module(module), cls)(**kwargs)
 
 

@@ -23,7 +23,7 @@ from mujoco import mjx
 
 from jax_kernels.envs.base import EnvState, ProprioHistory, TaskSpec, finish_step, initial_state
 from jax_kernels.envs.depth import WristDepth
-from jax_kernels.envs.render import SceneCamera
+from jax_kernels.envs.render import SceneCamera, SnapshotRendering
 from jax_kernels.envs.randomization import Randomization, disturbance_step, sample_obs_noise
 from jax_kernels.envs.two_panda import (
     ACTION_SIZE,
@@ -105,7 +105,7 @@ def pick_cube_reward(
     return reward / MAX_REWARD, stage, success
 
 
-class PickCubeEnv(ProprioHistory):
+class PickCubeEnv(ProprioHistory, SnapshotRendering):
     """Two Robot Pick Cube on MJX; `reset` and `step` are per-env and pure."""
 
     name = "two_robot_pick_cube"

@@ -78,6 +78,7 @@ from mujoco import mjx
 from jax_kernels.envs.base import EnvState, ProprioHistory, TaskSpec, finish_step, initial_state
 from jax_kernels.envs.objects import ramp
 from jax_kernels.envs.randomization import Randomization, disturbance_step, sample_obs_noise
+from jax_kernels.envs.render import SceneCamera, SnapshotRendering
 from jax_kernels.envs.two_panda import contact_touching, quat_from_yaw
 from mjx_scenes.panda import _CHAIN, _HAND, ARM_HOME, ARM_JOINT_RANGES
 from mjx_scenes.panda_stick import (
@@ -304,7 +305,7 @@ class StickArmIndex:
         self.stick_geom = m.geom(names.stick_geom).id
 
 
-class PushBoxEnv(ProprioHistory):
+class PushBoxEnv(ProprioHistory, SnapshotRendering):
     """Two Robot Push Box on MJX; `reset` and `step` are per-env and pure."""
 
     name = "two_robot_push_box"
@@ -357,7 +358,7 @@ class PushBoxEnv(ProprioHistory):
         if self.y_only:
             description += " Arms move along y only."
         self.spec = TaskSpec(
-            name=self.name,
+            name=self.name + ("_y" if self.y_only else ""),
             description=description,
             episode_length=episode_length,
             observation_size=OBS_SIZE,
@@ -369,6 +370,15 @@ class PushBoxEnv(ProprioHistory):
         )
 
     # -- per-env physics model -----------------------------------------------------------
+    def scene_camera(self, width: int = 512, height: int = 512, **kwargs) -> SceneCamera:
+        """The third-person RGB camera: from across the goal, the box between it and both sticks."""
+        kwargs = {"pos": (0.0, 0.75, 0.6), "lookat": (0.0, -0.12, 0.0), "fovy_deg": 50.0, **kwargs}
+        return SceneCamera(self.mj_model, width, height, **kwargs)
+
+    def render_rgb(self, camera: SceneCamera, state: EnvState) -> jax.Array:
+        """(H, W, 3) uint8 image of one env's state (vmap for a batch)."""
+        return camera.render(self.mjx_model_for(state.task), state.data)
+
     def mjx_model_for(self, task: PushBoxTask) -> mjx.Model:
         b = self.box_body
         m = self.mjx_model

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from flax import struct
 from mujoco import mjx
 
 from jax_kernels.envs.raycast import RayCaster
@@ -131,3 +132,30 @@ def _grid_normals(points: jax.Array, hit: jax.Array, dirs: jax.Array) -> jax.Arr
     # Face the camera.
     n = jnp.where(jnp.sum(n * dirs, axis=-1, keepdims=True) > 0, -n, n)
     return jnp.where(hit[..., None], n, 0.0)
+
+
+@struct.dataclass
+class RenderSnapshot:
+    """What re-rendering one env's state needs: joint positions, mocap poses (goal
+    markers) and the per-env task parameters (object identity and size). A few hundred
+    bytes per state, so a replay buffer can keep one per transition and images are
+    rendered only for the states a preference query picks."""
+
+    qpos: jax.Array
+    mocap_pos: jax.Array
+    mocap_quat: jax.Array
+    task: object
+
+
+class SnapshotRendering:
+    """Mixin for envs with `mjx_model_for(task)`, `_data_template` and `scene_camera`."""
+
+    def render_snapshot(self, state) -> RenderSnapshot:
+        d = state.data
+        return RenderSnapshot(qpos=d.qpos, mocap_pos=d.mocap_pos, mocap_quat=d.mocap_quat, task=state.task)
+
+    def render_from_snapshot(self, camera: SceneCamera, snap: RenderSnapshot) -> jax.Array:
+        """(H, W, 3) uint8 image of a snapshot (vmap for a batch); forward kinematics only."""
+        model = self.mjx_model_for(snap.task)
+        data = self._data_template.replace(qpos=snap.qpos, mocap_pos=snap.mocap_pos, mocap_quat=snap.mocap_quat)
+        return camera.render(model, mjx.kinematics(model, data))

@@ -289,6 +289,7 @@ fn fmt_value(v: &Value) -> String {
         Value::I64(x) => x.to_string(),
         Value::Bool(x) => x.to_string(),
         Value::Str(s) => s.clone(),
+        Value::Bytes(b) => format!("<{} bytes>", b.len()),
     }
 }
 

@@ -9,6 +9,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+pub use bigrasp_teacher::scripted::{Preset, ScriptedTeacherConfig, TeacherConfigError};
+
 /// Why a config could not be loaded. Every variant names the file and, where
 /// there is one, the dotted key and what would be accepted.
 #[derive(Debug, thiserror::Error)]
@@ -73,6 +75,89 @@ pub struct PipelineConfig {
     pub adaptation: AdaptationConfig,
     #[serde(default)]
     pub sac: SacConfig,
+    #[serde(default)]
+    pub preference: PreferenceConfig,
+    #[serde(default)]
+    pub scripted_teacher: ScriptedTeacherConfig,
+}
+
+/// Bi-GRASP reward learning (report 5.1-5.3, Algorithm 4) on top of the SAC base
+/// policy: PEBBLE's unsupervised state-entropy pretraining, then SAC on a learned
+/// reward ensemble that a teacher's preference labels train, the replay buffer
+/// relabelled after every reward update.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PreferenceConfig {
+    pub enabled: bool,
+    /// Who labels the query pairs; "scripted" reads `[scripted_teacher]`.
+    pub teacher: TeacherKind,
+    /// Env steps of unsupervised pretraining (SAC on the k-NN state-entropy reward).
+    pub pretrain_env_steps: u64,
+    /// k of the k-th nearest neighbour in the state-entropy reward (self excluded).
+    pub knn_k: u32,
+    /// SAC iterations between query rounds (K of Algorithm 4).
+    pub query_every: u32,
+    /// Queries per round (M of Algorithm 4).
+    pub queries_per_round: u32,
+    /// Cap on queries over the whole run.
+    pub max_queries: u32,
+    /// Env steps per segment (1: single states, as in the report).
+    pub segment_length: u32,
+    /// How query pairs are drawn from the replay buffer.
+    pub sampling: QuerySampling,
+    /// Reward-model members (ensemble size).
+    pub ensemble_size: u32,
+    pub reward_hidden_sizes: Vec<u32>,
+    pub reward_batch_size: u32,
+    pub reward_learning_rate: f64,
+    /// Passes over the labelled pairs per reward update.
+    pub reward_epochs: u32,
+    /// Labelled pairs kept on the device (oldest overwritten).
+    pub capacity: u32,
+    /// Keep training while the teacher answers, folding labels in when they arrive.
+    pub asynchronous: bool,
+}
+
+impl Default for PreferenceConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            teacher: TeacherKind::Scripted,
+            pretrain_env_steps: 9000,
+            knn_k: 5,
+            query_every: 10,
+            queries_per_round: 50,
+            max_queries: 2000,
+            segment_length: 1,
+            sampling: QuerySampling::Disagreement,
+            ensemble_size: 3,
+            reward_hidden_sizes: vec![128, 128, 128],
+            reward_batch_size: 40,
+            reward_learning_rate: 3e-4,
+            reward_epochs: 50,
+            capacity: 10_000,
+            asynchronous: false,
+        }
+    }
+}
+
+/// Who answers the preference queries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum TeacherKind {
+    /// BPref's scripted teacher on ground-truth returns (`[scripted_teacher]`).
+    #[default]
+    Scripted,
+}
+
+/// How query pairs are drawn from the replay buffer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum QuerySampling {
+    Uniform,
+    /// The pairs the reward ensemble disagrees on most, among 10x uniform candidates.
+    #[default]
+    Disagreement,
 }
 
 /// RMA adaptation phase (report Algorithm 2) after the base policy: the adapter learns
@@ -444,6 +529,37 @@ impl PipelineConfig {
         if q.learning_starts > q.buffer_size {
             return Err(range("sac.learning_starts", q.learning_starts.to_string(), "at most sac.buffer_size"));
         }
+        let f = &self.preference;
+        check!("preference.pretrain_env_steps", f.pretrain_env_steps, |v| v <= 1_000_000_000, "0 to 1000000000");
+        check!("preference.knn_k", f.knn_k, |v| (1..=100).contains(&v), "1 to 100");
+        check!("preference.query_every", f.query_every, |v| v >= 1, "at least 1");
+        check!("preference.queries_per_round", f.queries_per_round, |v| (1..=100_000).contains(&v), "1 to 100000");
+        check!("preference.segment_length", f.segment_length, |v| (1..=1000).contains(&v), "1 to 1000");
+        check!("preference.ensemble_size", f.ensemble_size, |v| (1..=16).contains(&v), "1 to 16");
+        check!("preference.reward_hidden_sizes", f.reward_hidden_sizes.len(), |n| (1..=8).contains(&n), "1 to 8 layers");
+        check!("preference.reward_batch_size", f.reward_batch_size, |v| (1..=65_536).contains(&v), "1 to 65536");
+        check!("preference.reward_learning_rate", f.reward_learning_rate, |v: f64| v > 0.0 && v <= 1.0, "greater than 0, at most 1");
+        check!("preference.reward_epochs", f.reward_epochs, |v| (1..=10_000).contains(&v), "1 to 10000");
+        check!("preference.capacity", f.capacity, |v| (1..=10_000_000).contains(&v), "1 to 10000000");
+        if let Err(e) = self.scripted_teacher.validate() {
+            let (value, allowed) = match &e {
+                TeacherConfigError::Range { value, allowed, .. } => (value.clone(), (*allowed).to_string()),
+                TeacherConfigError::UnknownPreset { name } => (format!("\"{name}\""), Preset::NAMES.join(", ")),
+            };
+            return Err(range(&format!("scripted_teacher.{}", e.key()), value, &allowed));
+        }
+        if f.enabled {
+            if self.train.algorithm != Algorithm::Sac {
+                return Err(range("preference.enabled", "true".into(), "true only with train.algorithm = \"sac\" (Bi-GRASP learns its reward off-policy)"));
+            }
+            if f.capacity < f.reward_batch_size {
+                return Err(range("preference.capacity", f.capacity.to_string(), "at least preference.reward_batch_size"));
+            }
+            let episode = self.task.episode_length.unwrap_or(u32::MAX);
+            if f.segment_length > episode {
+                return Err(range("preference.segment_length", f.segment_length.to_string(), "at most task.episode_length"));
+            }
+        }
         let a = &self.adaptation;
         check!("adaptation.total_env_steps", a.total_env_steps, |v| v >= 1, "at least 1");
         check!("adaptation.rollout_steps", a.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
@@ -569,6 +685,8 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
         encoder: EncoderConfig::default(),
         adaptation: AdaptationConfig::default(),
         sac: SacConfig::default(),
+        preference: PreferenceConfig::default(),
+        scripted_teacher: ScriptedTeacherConfig::default(),
     }
 }
 

@@ -4,6 +4,8 @@
 //! has no Python dependency. Per training iteration the orchestrator makes one
 //! backend call (a fused, jitted rollout + update) and writes one metrics row.
 
+pub mod preference;
+
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -89,6 +91,37 @@ pub trait Trainer {
     fn evaluate(&mut self) -> Result<KernelOutput, KernelError>;
     fn save_checkpoint(&mut self, dir: &Path) -> Result<(), KernelError>;
     fn load_checkpoint(&mut self, dir: &Path) -> Result<(), KernelError>;
+
+    // Preference learning (Bi-GRASP trainers only; the others say so).
+
+    /// Switch between "pretrain" (PEBBLE's state-entropy reward) and "train" (the
+    /// learned reward; resets the critics once, after pretraining).
+    fn set_phase(&mut self, phase: &str) -> Result<(), KernelError> {
+        Err(KernelError::new(format!("this trainer has no preference phases (asked for `{phase}`)")))
+    }
+    /// `count` query pairs from the replay buffer: `first_index`, `second_index`,
+    /// flattened per-step ground-truth `first_rewards` / `second_rewards`,
+    /// `segment_length`, `recent_episode_return`, `episode_length`.
+    fn sample_queries(&mut self, count: u32) -> Result<KernelOutput, KernelError> {
+        let _ = count;
+        Err(KernelError::new("this trainer does not learn from preferences"))
+    }
+    /// Labelled pairs into the kernels' preference buffer; `targets` 0 (first
+    /// preferred), 1 (second) or 0.5 (equal).
+    fn add_preferences(&mut self, first: &[i64], second: &[i64], targets: &[f64]) -> Result<(), KernelError> {
+        let _ = (first, second, targets);
+        Err(KernelError::new("this trainer does not learn from preferences"))
+    }
+    /// Train the reward ensemble on every labelled pair, then relabel the replay buffer.
+    fn train_reward(&mut self) -> Result<KernelOutput, KernelError> {
+        Err(KernelError::new("this trainer does not learn from preferences"))
+    }
+    /// PNG images (first, second) of each pair the last `sample_queries` returned,
+    /// rendered by the task's third-person camera at `width` x `height`.
+    fn query_images(&mut self, width: u32, height: u32) -> Result<Vec<(Vec<u8>, Vec<u8>)>, KernelError> {
+        let _ = (width, height);
+        Err(KernelError::new("this trainer renders no query images"))
+    }
 }
 
 /// Check a config against the task registry before anything touches disk.
@@ -168,7 +201,20 @@ pub struct RunSummary {
     pub base: PhaseSummary,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub adaptation: Option<PhaseSummary>,
+    /// Bi-GRASP's unsupervised pretraining phase.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pretraining: Option<PhaseSummary>,
+    /// Bi-GRASP's queries and the teacher's agreement with ground truth.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub preference: Option<PreferenceSummary>,
     pub interrupted: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PreferenceSummary {
+    pub queries: u64,
+    /// Fraction of the teacher's preferences that agree with the ground-truth returns.
+    pub teacher_accuracy: Option<f64>,
 }
 
 /// One phase's results.
@@ -214,7 +260,39 @@ pub fn run_training(
     tracing::info!(task = %cfg.task.name, num_envs = cfg.task.num_envs, device = %device, "building kernels (first iteration compiles)");
     let build_start = Instant::now();
     let mut trainer = backend.new_trainer(&cfg.to_json())?;
-    tracing::info!(built_in_s = build_start.elapsed().as_secs_f64(), "base policy phase");
+    tracing::info!(built_in_s = build_start.elapsed().as_secs_f64(), "kernels built");
+
+    let mut pretraining = None;
+    let mut preference_loop = None;
+    let mut interrupted = false;
+    if cfg.preference.enabled {
+        let task = backend.tasks()?.into_iter().find(|t| t.name == cfg.task.name).map_or_else(|| cfg.task.name.clone(), |t| t.description);
+        let mut prefs = preference::PreferenceLoop::new(cfg, run.root.join("preferences.arrow"), task)?;
+        let steps = trainer.env_steps_per_iteration()?.max(1);
+        let pretrain_iterations = cfg.preference.pretrain_env_steps.div_ceil(steps);
+        if pretrain_iterations > 0 {
+            tracing::info!(iterations = pretrain_iterations, "unsupervised pretraining (state-entropy reward)");
+            trainer.set_phase("pretrain")?;
+            let phase = Phase {
+                name: "pretrain",
+                metrics: run.root.join("pretrain_metrics.arrow"),
+                eval: run.root.join("pretrain_eval.arrow"),
+                checkpoint_prefix: "pretrain_",
+                iterations: pretrain_iterations,
+                eval_every: 0,
+                best_after_env_steps: u64::MAX,
+            };
+            let (summary, stopped) = run_phase(backend, cfg, run, opts, trainer.as_mut(), &phase, None)?;
+            interrupted = stopped;
+            pretraining = Some(summary);
+        }
+        if !interrupted {
+            trainer.set_phase("train")?;
+            prefs.initial_round(trainer.as_mut())?;
+        }
+        preference_loop = Some(prefs);
+    }
+    tracing::info!("base policy phase");
     let base = Phase {
         name: "base",
         metrics: run.metrics(),
@@ -224,7 +302,22 @@ pub fn run_training(
         eval_every: u64::from(cfg.eval.every),
         best_after_env_steps: if cfg.randomization.enabled { cfg.randomization.end_step } else { 0 },
     };
-    let (base_summary, mut interrupted) = run_phase(backend, cfg, run, opts, trainer.as_mut(), &base)?;
+    let base_summary = if interrupted {
+        PhaseSummary { iterations: 0, env_steps: 0, wall_time_s: 0.0, env_steps_per_s: 0.0, final_eval: None, best_success_once: None, best_checkpoint: None }
+    } else {
+        let (summary, stopped) = run_phase(backend, cfg, run, opts, trainer.as_mut(), &base, preference_loop.as_mut())?;
+        interrupted = stopped;
+        summary
+    };
+    let preference = match preference_loop.as_mut() {
+        Some(prefs) => {
+            prefs.finish(trainer.as_mut())?;
+            let accuracy = prefs.teacher_accuracy();
+            Some(PreferenceSummary { queries: prefs.queries_total(), teacher_accuracy: accuracy.is_finite().then_some(accuracy) })
+        }
+        None => None,
+    };
+    drop(preference_loop);
     drop(trainer);
 
     let mut adaptation = None;
@@ -243,7 +336,7 @@ pub fn run_training(
             eval_every: u64::from(cfg.adaptation.eval_every),
             best_after_env_steps: 0,
         };
-        let (summary, stopped) = run_phase(backend, cfg, run, opts, adapter.as_mut(), &phase)?;
+        let (summary, stopped) = run_phase(backend, cfg, run, opts, adapter.as_mut(), &phase, None)?;
         interrupted = stopped;
         adaptation = Some(summary);
     }
@@ -254,6 +347,8 @@ pub fn run_training(
         device,
         base: base_summary,
         adaptation,
+        pretraining,
+        preference,
         interrupted,
     };
     write_atomic(&run.summary(), &serde_json::to_vec_pretty(&summary).expect("summary serialises"))?;
@@ -270,6 +365,7 @@ fn run_phase(
     opts: RunOptions,
     trainer: &mut dyn Trainer,
     phase: &Phase,
+    mut preferences: Option<&mut preference::PreferenceLoop>,
 ) -> Result<(PhaseSummary, bool), OrchestratorError> {
     let steps_per_iter = trainer.env_steps_per_iteration()?;
     let iterations = phase.iterations;
@@ -315,6 +411,9 @@ fn run_phase(
             ("env_steps_per_s".to_string(), Value::F64(sps)),
         ];
         row.extend(out.iter().map(|(k, v)| (k.clone(), scalar(v))));
+        if let Some(prefs) = preferences.as_deref_mut() {
+            row.extend(prefs.after_iteration(trainer, it)?);
+        }
         metrics.append(&row)?;
         done_iterations = it;
 

@@ -146,6 +146,32 @@ impl Trainer for PyTrainer {
             Ok(())
         })
     }
+
+    fn set_phase(&mut self, phase: &str) -> Result<(), KernelError> {
+        with_py(|py| {
+            self.handle.bind(py).call_method1("set_phase", (phase,))?;
+            Ok(())
+        })
+    }
+
+    fn sample_queries(&mut self, count: u32) -> Result<KernelOutput, KernelError> {
+        with_py(|py| kernel_output(&self.handle.bind(py).call_method1("sample_queries", (count,))?))
+    }
+
+    fn add_preferences(&mut self, first: &[i64], second: &[i64], targets: &[f64]) -> Result<(), KernelError> {
+        with_py(|py| {
+            self.handle.bind(py).call_method1("add_preferences", (first.to_vec(), second.to_vec(), targets.to_vec()))?;
+            Ok(())
+        })
+    }
+
+    fn train_reward(&mut self) -> Result<KernelOutput, KernelError> {
+        with_py(|py| kernel_output(&self.handle.bind(py).call_method0("train_reward")?))
+    }
+
+    fn query_images(&mut self, width: u32, height: u32) -> Result<Vec<(Vec<u8>, Vec<u8>)>, KernelError> {
+        with_py(|py| self.handle.bind(py).call_method1("query_images", (width, height))?.extract())
+    }
 }
 
 /// Run `bigrasp-pipeline` with `argv` (program name first); returns the exit code.

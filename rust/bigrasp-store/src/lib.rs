@@ -10,7 +10,7 @@ use std::io::{BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow_array::{Array, ArrayRef, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow_array::{Array, ArrayRef, BinaryArray, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_ipc::reader::{FileReader, StreamReader};
 use arrow_ipc::writer::FileWriter;
 use arrow_schema::{ArrowError, DataType, Field, Schema, SchemaRef};
@@ -50,6 +50,8 @@ pub enum Value {
     I64(i64),
     Bool(bool),
     Str(String),
+    /// Raw bytes (e.g. PNG images), an Arrow `Binary` column.
+    Bytes(Vec<u8>),
 }
 
 impl Value {
@@ -59,6 +61,7 @@ impl Value {
             Value::I64(_) => DataType::Int64,
             Value::Bool(_) => DataType::Boolean,
             Value::Str(_) => DataType::Utf8,
+            Value::Bytes(_) => DataType::Binary,
         }
     }
 
@@ -67,7 +70,7 @@ impl Value {
             Value::F64(v) => Some(*v),
             Value::I64(v) => Some(*v as f64),
             Value::Bool(v) => Some(f64::from(u8::from(*v))),
-            Value::Str(_) => None,
+            Value::Str(_) | Value::Bytes(_) => None,
         }
     }
 
@@ -77,6 +80,7 @@ impl Value {
             Value::I64(v) => serde_json::Value::from(*v),
             Value::Bool(v) => serde_json::Value::from(*v),
             Value::Str(v) => serde_json::Value::from(v.as_str()),
+            Value::Bytes(v) => serde_json::Value::from(format!("<{} bytes>", v.len())),
         }
     }
 }
@@ -130,6 +134,7 @@ impl TableWriter {
                 Value::I64(v) => Arc::new(Int64Array::from(vec![*v])),
                 Value::Bool(v) => Arc::new(BooleanArray::from(vec![*v])),
                 Value::Str(v) => Arc::new(StringArray::from(vec![v.as_str()])),
+                Value::Bytes(v) => Arc::new(BinaryArray::from(vec![v.as_slice()])),
             });
         }
         let batch = RecordBatch::try_new(schema, columns).map_err(arrow_err(&self.path))?;
@@ -210,6 +215,8 @@ fn cell(column: &dyn Array, i: usize, path: &Path) -> Result<Value, StoreError> 
         Ok(Value::Bool(a.value(i)))
     } else if let Some(a) = any.downcast_ref::<StringArray>() {
         Ok(Value::Str(a.value(i).to_string()))
+    } else if let Some(a) = any.downcast_ref::<BinaryArray>() {
+        Ok(Value::Bytes(a.value(i).to_vec()))
     } else {
         Err(StoreError::Schema { path: path.to_path_buf(), message: format!("unsupported column type {}", column.data_type()) })
     }

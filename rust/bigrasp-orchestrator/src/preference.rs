@@ -1,0 +1,332 @@
+//! Bi-GRASP's preference loop (report Algorithm 4): every `query_every` SAC iterations
+//! the kernels draw M query pairs from the replay buffer, a teacher labels them, the
+//! labels go back to the kernels, which train the reward ensemble and relabel the
+//! whole buffer.
+//!
+//! The teacher runs on a tokio runtime. In synchronous mode (the report's) training
+//! waits for each round's labels. In asynchronous mode the round is spawned and
+//! training goes on; finished rounds are folded in after the next iteration, and a
+//! round that falls due while one is still out is deferred, never stacked.
+//! Every label record is appended to `preferences.arrow` (flushed) as it is folded in.
+
+use std::path::PathBuf;
+
+use bigrasp_config::PipelineConfig;
+use bigrasp_store::{TableWriter, Value};
+use bigrasp_teacher::scripted::{bpref_margin, ScriptedTeacher};
+use bigrasp_teacher::{Label, LabelRecord, Query, Teacher, TeacherError};
+use tokio::runtime::Runtime;
+use tokio::task::JoinHandle;
+
+use crate::{KernelError, KernelOutput, KernelValue, OrchestratorError, Trainer};
+
+type RoundResult = (Box<dyn Teacher>, Vec<Query>, Result<Vec<LabelRecord>, TeacherError>);
+
+/// The metrics columns the loop adds to every base-phase row (always all of them,
+/// so the Arrow schema stays fixed; NaN where nothing is known yet).
+pub const COLUMNS: [&str; 8] = [
+    "queries_total",
+    "labels_total",
+    "teacher_accuracy",
+    "rounds_deferred",
+    "labels_pending",
+    "reward_loss",
+    "reward_accuracy",
+    "labelled_pairs",
+];
+
+pub struct PreferenceLoop {
+    teacher: Option<Box<dyn Teacher>>,
+    runtime: Runtime,
+    pending: Option<JoinHandle<RoundResult>>,
+    store: TableWriter,
+    task: String,
+    query_every: u64,
+    per_round: u32,
+    max_queries: u32,
+    asynchronous: bool,
+    next_query_id: u64,
+    queries_total: u64,
+    labels_total: u64,
+    agreeing: u64,
+    judged: u64,
+    rounds_deferred: u64,
+    last_reward: Vec<(String, Value)>,
+}
+
+fn teacher_error(e: TeacherError) -> OrchestratorError {
+    OrchestratorError::Invalid(format!("teacher failed: {e}"))
+}
+
+fn values(out: &KernelOutput, name: &str) -> Result<Vec<f64>, KernelError> {
+    match out.iter().find(|(k, _)| k == name).map(|(_, v)| v) {
+        Some(KernelValue::PerEnv(xs)) => Ok(xs.clone()),
+        Some(KernelValue::F64(x)) => Ok(vec![*x]),
+        Some(KernelValue::I64(x)) => Ok(vec![*x as f64]),
+        _ => Err(KernelError::new(format!("sample_queries returned no `{name}`"))),
+    }
+}
+
+fn scalar(out: &KernelOutput, name: &str) -> Result<f64, KernelError> {
+    values(out, name)?.first().copied().ok_or_else(|| KernelError::new(format!("`{name}` is empty")))
+}
+
+/// The kernels' query arrays -> teacher queries with fresh ids.
+fn queries_from(out: &KernelOutput, first_id: u64, task: &str) -> Result<Vec<Query>, KernelError> {
+    let first = values(out, "first_index")?;
+    let second = values(out, "second_index")?;
+    let first_rewards = values(out, "first_rewards")?;
+    let second_rewards = values(out, "second_rewards")?;
+    let len = scalar(out, "segment_length")? as usize;
+    if len == 0 || second.len() != first.len() || first_rewards.len() != first.len() * len || second_rewards.len() != first_rewards.len() {
+        return Err(KernelError::new(format!(
+            "sample_queries returned inconsistent shapes: {} / {} pairs, {} / {} rewards for segments of {len}",
+            first.len(),
+            second.len(),
+            first_rewards.len(),
+            second_rewards.len()
+        )));
+    }
+    let seg = |xs: &[f64], i: usize| xs[i * len..(i + 1) * len].iter().map(|&r| r as f32).collect::<Vec<f32>>();
+    Ok((0..first.len())
+        .map(|i| Query::new(first_id + i as u64, first[i] as u64, second[i] as u64, seg(&first_rewards, i), seg(&second_rewards, i), task))
+        .collect())
+}
+
+/// The learner's target for a label: 0 (first preferred), 1 (second), 0.5 (equal); None: dropped.
+fn target(label: Label) -> Option<f64> {
+    match label {
+        Label::First => Some(0.0),
+        Label::Second => Some(1.0),
+        Label::Equal => Some(0.5),
+        Label::Skip => None,
+    }
+}
+
+impl PreferenceLoop {
+    pub fn new(cfg: &PipelineConfig, preferences: PathBuf, task_description: String) -> Result<Self, OrchestratorError> {
+        let teacher: Box<dyn Teacher> = match cfg.preference.teacher {
+            bigrasp_config::TeacherKind::Scripted => Box::new(
+                ScriptedTeacher::new(&cfg.scripted_teacher)
+                    .map_err(|e| OrchestratorError::Invalid(format!("[scripted_teacher]: {e}")))?,
+            ),
+        };
+        // Two workers: labelling (HTTP for the VLM teacher) progresses while Python trains.
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .thread_name("bigrasp-teacher")
+            .enable_all()
+            .build()
+            .map_err(|e| OrchestratorError::Invalid(format!("cannot start the teacher runtime: {e}")))?;
+        Ok(Self {
+            teacher: Some(teacher),
+            runtime,
+            pending: None,
+            store: TableWriter::create(preferences),
+            task: task_description,
+            query_every: u64::from(cfg.preference.query_every),
+            per_round: cfg.preference.queries_per_round,
+            max_queries: cfg.preference.max_queries,
+            asynchronous: cfg.preference.asynchronous,
+            next_query_id: 0,
+            queries_total: 0,
+            labels_total: 0,
+            agreeing: 0,
+            judged: 0,
+            rounds_deferred: 0,
+            last_reward: Vec::new(),
+        })
+    }
+
+    /// The first round, right after pretraining (PEBBLE: fit the reward on uniform
+    /// queries, relabel, then train the policy on it); always synchronous.
+    pub fn initial_round(&mut self, trainer: &mut dyn Trainer) -> Result<(), OrchestratorError> {
+        if let Some(handle) = self.start_round(trainer)? {
+            let result = self.runtime.block_on(handle).map_err(|e| OrchestratorError::Invalid(format!("teacher task panicked: {e}")))?;
+            self.fold_in(trainer, result)?;
+        }
+        Ok(())
+    }
+
+    /// After base iteration `iteration`: fold in finished labels, start a round when due.
+    /// Returns the loop's metrics columns for this iteration's row.
+    pub fn after_iteration(&mut self, trainer: &mut dyn Trainer, iteration: u64) -> Result<Vec<(String, Value)>, OrchestratorError> {
+        if self.pending.as_ref().is_some_and(|h| h.is_finished()) {
+            self.collect_pending(trainer)?;
+        }
+        if iteration % self.query_every == 0 {
+            if self.pending.is_some() {
+                self.rounds_deferred += 1;
+            } else if let Some(handle) = self.start_round(trainer)? {
+                if self.asynchronous {
+                    self.pending = Some(handle);
+                } else {
+                    let result = self.runtime.block_on(handle).map_err(|e| OrchestratorError::Invalid(format!("teacher task panicked: {e}")))?;
+                    self.fold_in(trainer, result)?;
+                }
+            }
+        }
+        Ok(self.columns())
+    }
+
+    /// Wait for a round still out (end of the phase, or before a checkpoint).
+    pub fn finish(&mut self, trainer: &mut dyn Trainer) -> Result<(), OrchestratorError> {
+        if self.pending.is_some() {
+            self.collect_pending(trainer)?;
+        }
+        self.store.finish()?;
+        Ok(())
+    }
+
+    fn collect_pending(&mut self, trainer: &mut dyn Trainer) -> Result<(), OrchestratorError> {
+        let handle = self.pending.take().expect("caller checked");
+        let result = self.runtime.block_on(handle).map_err(|e| OrchestratorError::Invalid(format!("teacher task panicked: {e}")))?;
+        self.fold_in(trainer, result)
+    }
+
+    /// Sample queries and spawn the teacher on them; None once the query cap is spent.
+    fn start_round(&mut self, trainer: &mut dyn Trainer) -> Result<Option<JoinHandle<RoundResult>>, OrchestratorError> {
+        let left = u64::from(self.max_queries).saturating_sub(self.queries_total);
+        let count = left.min(u64::from(self.per_round)) as u32;
+        if count == 0 {
+            return Ok(None);
+        }
+        let out = trainer.sample_queries(count)?;
+        let queries = queries_from(&out, self.next_query_id, &self.task)?;
+        self.next_query_id += queries.len() as u64;
+        self.queries_total += queries.len() as u64;
+        let mut teacher = self.teacher.take().expect("one round at a time");
+        let episode_return = scalar(&out, "recent_episode_return")?;
+        let episode_length = scalar(&out, "episode_length")? as usize;
+        let segment_length = queries.first().map_or(1, |q| q.segment_len());
+        if let Some(margin) = bpref_margin(&[episode_return], segment_length, episode_length).filter(|m| m.is_finite()) {
+            teacher.set_margin(margin).map_err(teacher_error)?;
+        }
+        Ok(Some(self.runtime.spawn(async move {
+            let result = teacher.label(&queries).await;
+            (teacher, queries, result)
+        })))
+    }
+
+    /// Store a round's records, hand its labels to the kernels, train the reward model.
+    fn fold_in(&mut self, trainer: &mut dyn Trainer, (teacher, queries, result): RoundResult) -> Result<(), OrchestratorError> {
+        self.teacher = Some(teacher);
+        let records = result.map_err(teacher_error)?;
+        if records.len() != queries.len() {
+            return Err(OrchestratorError::Invalid(format!("teacher answered {} of {} queries", records.len(), queries.len())));
+        }
+        let (mut first, mut second, mut labels) = (Vec::new(), Vec::new(), Vec::new());
+        for r in &records {
+            self.store.append(&record_row(r))?;
+            if let Some(agrees) = r.agrees {
+                self.judged += 1;
+                self.agreeing += u64::from(agrees);
+            }
+            if let Some(t) = target(r.label) {
+                first.push(r.first_index as i64);
+                second.push(r.second_index as i64);
+                labels.push(t);
+            }
+        }
+        self.labels_total += labels.len() as u64;
+        if !labels.is_empty() {
+            trainer.add_preferences(&first, &second, &labels)?;
+            let out = trainer.train_reward()?;
+            self.last_reward = out.iter().map(|(k, v)| (k.clone(), crate::scalar(v))).collect();
+        }
+        Ok(())
+    }
+
+    fn columns(&self) -> Vec<(String, Value)> {
+        let reward = |name: &str| self.last_reward.iter().find(|(k, _)| k == name).and_then(|(_, v)| v.as_f64()).unwrap_or(f64::NAN);
+        let accuracy = if self.judged > 0 { self.agreeing as f64 / self.judged as f64 } else { f64::NAN };
+        vec![
+            ("queries_total".into(), Value::I64(self.queries_total as i64)),
+            ("labels_total".into(), Value::I64(self.labels_total as i64)),
+            ("teacher_accuracy".into(), Value::F64(accuracy)),
+            ("rounds_deferred".into(), Value::I64(self.rounds_deferred as i64)),
+            ("labels_pending".into(), Value::Bool(self.pending.is_some())),
+            ("reward_loss".into(), Value::F64(reward("reward_loss"))),
+            ("reward_accuracy".into(), Value::F64(reward("reward_accuracy"))),
+            ("labelled_pairs".into(), Value::F64(reward("labelled_pairs"))),
+        ]
+    }
+
+    /// The teacher's agreement with ground truth so far (NaN before any preference).
+    pub fn teacher_accuracy(&self) -> f64 {
+        if self.judged > 0 {
+            self.agreeing as f64 / self.judged as f64
+        } else {
+            f64::NAN
+        }
+    }
+
+    pub fn queries_total(&self) -> u64 {
+        self.queries_total
+    }
+}
+
+fn record_row(r: &LabelRecord) -> Vec<(String, Value)> {
+    let label = match r.label {
+        Label::First => "first",
+        Label::Second => "second",
+        Label::Equal => "equal",
+        Label::Skip => "skip",
+    };
+    vec![
+        ("query_id".into(), Value::I64(r.query_id as i64)),
+        ("first_index".into(), Value::I64(r.first_index as i64)),
+        ("second_index".into(), Value::I64(r.second_index as i64)),
+        ("first_return".into(), Value::F64(r.first_return)),
+        ("second_return".into(), Value::F64(r.second_return)),
+        ("label".into(), Value::I64(i64::from(r.label.as_i8()))),
+        ("label_kind".into(), Value::Str(label.into())),
+        ("teacher".into(), Value::Str(r.teacher.clone())),
+        ("ground_truth".into(), Value::I64(i64::from(r.ground_truth.as_i8()))),
+        // -1: no verdict (skip, equal, or tied returns).
+        ("agrees".into(), Value::I64(r.agrees.map_or(-1, i64::from))),
+        ("raw_stage1".into(), Value::Str(r.raw_stage1.clone().unwrap_or_default())),
+        ("raw_stage2".into(), Value::Str(r.raw_stage2.clone().unwrap_or_default())),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn out(pairs: &[(&str, KernelValue)]) -> KernelOutput {
+        pairs.iter().map(|(k, v)| (k.to_string(), v.clone())).collect()
+    }
+
+    #[test]
+    fn queries_are_cut_into_segments_with_fresh_ids() {
+        let o = out(&[
+            ("first_index", KernelValue::PerEnv(vec![3.0, 7.0])),
+            ("second_index", KernelValue::PerEnv(vec![4.0, 9.0])),
+            ("first_rewards", KernelValue::PerEnv(vec![1.0, 2.0, 3.0, 4.0])),
+            ("second_rewards", KernelValue::PerEnv(vec![0.5, 0.5, 9.0, 9.0])),
+            ("segment_length", KernelValue::I64(2)),
+        ]);
+        let q = queries_from(&o, 10, "lift").unwrap();
+        assert_eq!(q.len(), 2);
+        assert_eq!((q[1].query_id, q[1].first_index, q[1].second_index), (11, 7, 9));
+        assert_eq!(q[1].first_rewards, vec![3.0, 4.0]);
+        assert_eq!(q[0].second_rewards, vec![0.5, 0.5]);
+        let bad = out(&[
+            ("first_index", KernelValue::PerEnv(vec![3.0])),
+            ("second_index", KernelValue::PerEnv(vec![4.0])),
+            ("first_rewards", KernelValue::PerEnv(vec![1.0])),
+            ("second_rewards", KernelValue::PerEnv(vec![1.0])),
+            ("segment_length", KernelValue::I64(2)),
+        ]);
+        assert!(queries_from(&bad, 0, "lift").unwrap_err().message.contains("inconsistent shapes"));
+    }
+
+    #[test]
+    fn labels_map_to_learner_targets() {
+        assert_eq!(target(Label::First), Some(0.0));
+        assert_eq!(target(Label::Second), Some(1.0));
+        assert_eq!(target(Label::Equal), Some(0.5));
+        assert_eq!(target(Label::Skip), None);
+    }
+}

@@ -1,0 +1,84 @@
+"""Bi-GRASP end to end through the CLI (report Algorithm 4): PEBBLE pretraining ->
+bi-RMA SAC on a learned reward with the scripted teacher's labels -> adapter ->
+deployment, in synchronous and asynchronous labelling modes."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pyarrow.ipc as ipc
+import pytest
+
+from test_cli_e2e import cli
+
+
+def _rows(path):
+    with ipc.open_file(path) as f:
+        return f.read_all().to_pylist()
+
+
+@pytest.mark.parametrize("asynchronous", [False, True])
+def test_bigrasp_pipeline_pretrains_queries_learns_a_reward_and_adapts(tmp_path, asynchronous):
+    out = tmp_path / "bigrasp"
+    args = ["--set", f"preference.asynchronous={str(asynchronous).lower()}"]
+    # The adapter's chain is the same in both modes: run it once (CI time).
+    args += ["--set", f"adaptation.enabled={str(not asynchronous).lower()}"]
+    proc = cli("--quiet", "--json", "run", "pipelines/smoke_bigrasp.toml", "--out", str(out), *args)
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["pretraining"]["iterations"] == 2 and summary["pretraining"]["env_steps"] == 64
+    assert summary["iterations"] == 4
+
+    pretrain = _rows(out / "pretrain_metrics.arrow")
+    # The state-entropy reward needs stored states: 0 on the first iteration, then not.
+    assert pretrain[0]["reward_mean"] == 0.0 and pretrain[1]["reward_mean"] != 0.0
+
+    labels = _rows(out / "preferences.arrow")
+    # The oracle labels every query and always agrees with the ground-truth returns.
+    assert summary["preference"]["queries"] == len(labels) == 24
+    assert summary["preference"]["teacher_accuracy"] == 1.0
+    assert [r["query_id"] for r in labels] == list(range(24))
+    for r in labels:
+        assert r["teacher"] == "scripted:oracle"
+        want = 1 if r["second_return"] > r["first_return"] else 0
+        assert r["label"] == want, r
+        assert r["agrees"] == (1 if r["first_return"] != r["second_return"] else -1)
+
+    rows = _rows(out / "metrics.arrow")
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4]
+    for r in rows:
+        assert r["labels_total"] <= r["queries_total"] <= 24
+        assert math.isfinite(r["reward_correlation"]) and math.isfinite(r["critic_loss"])
+    if not asynchronous:
+        # The initial round after pretraining, then one every query_every = 2 iterations.
+        assert [r["queries_total"] for r in rows] == [8, 16, 16, 24]
+        assert [r["labels_total"] for r in rows] == [8, 16, 16, 24]
+        assert not any(r["labels_pending"] for r in rows)
+    assert rows[-1]["labelled_pairs"] >= 16 and 0.0 <= rows[-1]["reward_accuracy"] <= 1.0
+
+    for name in ("pretrain_latest", "best", "latest"):
+        assert (out / "checkpoints" / name / "manifest.json").is_file(), name
+    if not asynchronous:
+        # The adapter learns the bi-RMA SAC actor's z; deployment acts with z_hat only.
+        assert summary["adaptation"]["iterations"] == 4
+        (deploy,) = _rows(out / "adaptation_eval.arrow")
+        assert math.isfinite(deploy["success_once"]) and math.isfinite(deploy["async_episode_return"])
+        assert (out / "checkpoints" / "adapter_latest" / "manifest.json").is_file()
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["train.algorithm=\"ppo\""], "key `preference.enabled` = true"),
+        (["scripted_teacher.preset=\"wise\""], "wise"),
+        (["scripted_teacher.eps_mistake=1.5"], "key `scripted_teacher.eps_mistake` = 1.5"),
+        (["preference.segment_length=40", "task.episode_length=16"], "key `preference.segment_length` = 40"),
+    ],
+)
+def test_inconsistent_bigrasp_configs_exit_2_and_create_nothing(tmp_path, overrides, message):
+    out = tmp_path / "never"
+    args = [a for o in overrides for a in ("--set", o)]
+    proc = cli("run", "pipelines/smoke_bigrasp.toml", "--out", str(out), *args, check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr, proc.stderr
+    assert not out.exists()
