@@ -270,6 +270,22 @@ class AdaptTrainer(_Trainer):
         return out
 
 
+def render_pair(config_json: str, size: int) -> tuple[bytes, bytes]:
+    """PNGs of two differently seeded start states of the config's task, a few random
+    steps in (`bigrasp-pipeline vlm-check`)."""
+    from jax_kernels.preference.trainer import encode_png
+
+    env = _make_task(json.loads(config_json))
+    camera = env.scene_camera(int(size), int(size))
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+    key = jax.random.PRNGKey(1)
+    for _ in range(3):
+        key, k = jax.random.split(key)
+        states = jax.vmap(env.step)(states, jax.random.uniform(k, (2, env.spec.action_size), minval=-1, maxval=1))
+    images = np.asarray(jax.jit(jax.vmap(lambda s: env.render_rgb(camera, s)))(states))
+    return encode_png(images[0]), encode_png(images[1])
+
+
 def bench(config_json: str, iterations: int, physics_only: bool = False) -> dict:
     """env-steps/s of (a) physics with random actions and (b) the full PPO iteration (unless physics_only)."""
     cfg = json.loads(config_json)

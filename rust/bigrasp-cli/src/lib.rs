@@ -48,6 +48,20 @@ enum Command {
     Tasks,
     /// Measure env-steps/s of physics alone and of the full PPO iteration.
     Bench(BenchArgs),
+    /// Render one image pair of the config's task, ask its `[vlm_teacher]` both stages and print the answers.
+    VlmCheck(VlmCheckArgs),
+}
+
+#[derive(Args, Debug)]
+struct VlmCheckArgs {
+    /// Pipeline config (TOML) with a `[vlm_teacher]` section, e.g. pipelines/push_box_bigrasp.toml.
+    config: PathBuf,
+    /// Override a config key, e.g. --set vlm_teacher.model="gpt-4.1" (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+    /// Write the two images sent (first.png, second.png) into this directory.
+    #[arg(long)]
+    save_images: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -201,6 +215,7 @@ fn dispatch(cli: &Cli, backend: &dyn Backend, log: &RunLog) -> Result<i32> {
         Command::Inspect(args) => cmd_inspect(cli, args),
         Command::Tasks => cmd_tasks(cli, backend),
         Command::Bench(args) => cmd_bench(cli, args, backend),
+        Command::VlmCheck(args) => cmd_vlm_check(cli, args, backend),
     }
 }
 
@@ -377,6 +392,55 @@ fn cmd_bench(cli: &Cli, args: &BenchArgs, backend: &dyn Backend) -> Result<i32> 
     Ok(0)
 }
 
+fn cmd_vlm_check(cli: &Cli, args: &VlmCheckArgs, backend: &dyn Backend) -> Result<i32> {
+    let cfg = bigrasp_config::load(&args.config, &args.overrides)?;
+    backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
+    let task = check_task(backend, &cfg, &args.config)?;
+    // A bad prompt file or a missing key variable is bad input (exit 2), before any request.
+    let teacher = bigrasp_orchestrator::preference::new_vlm_teacher(&cfg).map_err(|e| BadInput(format!("{}: {e}", args.config.display())))?;
+    let size = cfg.preference.image_size;
+    if !cli.quiet {
+        eprintln!("rendering one {size}x{size} pair of {} and asking {} at {} ...", task.name, cfg.vlm_teacher.model, cfg.vlm_teacher.base_url);
+    }
+    let (first, second) = backend.render_pair(&cfg.to_json(), size).map_err(OrchestratorError::from)?;
+    if let Some(dir) = &args.save_images {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::write(dir.join("first.png"), &first)?;
+        std::fs::write(dir.join("second.png"), &second)?;
+    }
+    let query = bigrasp_teacher::Query::new(0, 0, 1, vec![0.0], vec![0.0], task.description.clone()).with_images(first, second);
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let answers = runtime.block_on(teacher.label_detailed(std::slice::from_ref(&query))).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (record, detail) = answers.into_iter().next().context("the teacher returned no answer")?;
+    let outcome = serde_json::to_value(detail.outcome)?;
+    let report = serde_json::json!({
+        "model": cfg.vlm_teacher.model,
+        "endpoint": cfg.vlm_teacher.endpoint(),
+        "task": task.description,
+        "stage1": record.raw_stage1,
+        "stage2": record.raw_stage2,
+        "label": record.label.as_i8(),
+        "outcome": outcome,
+        "reason": detail.reason,
+        "latency_ms": detail.latency_ms,
+        "attempts": detail.attempts,
+        "cache_hit": detail.cache_hit,
+        "tokens": detail.prompt_tokens + detail.completion_tokens,
+    });
+    if cli.json {
+        println!("{report}");
+    } else {
+        println!("stage 1 answer:\n{}\n", record.raw_stage1.as_deref().unwrap_or("(none)"));
+        println!("stage 2 answer:\n{}\n", record.raw_stage2.as_deref().unwrap_or("(none)"));
+        println!("label {} ({}), {} ms, {} attempt(s){}", record.label.as_i8(), outcome.as_str().unwrap_or("?"), detail.latency_ms, detail.attempts, if detail.cache_hit { ", from the cache" } else { "" });
+        if let Some(reason) = &detail.reason {
+            println!("reason: {reason}");
+        }
+    }
+    let failed = matches!(detail.outcome, bigrasp_vlm::QueryOutcome::Failed);
+    Ok(if failed { 1 } else { 0 })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -386,7 +450,7 @@ mod tests {
         use clap::CommandFactory;
         let cmd = Cli::command();
         cmd.clone().debug_assert();
-        for sub in ["run", "eval", "inspect", "tasks", "bench"] {
+        for sub in ["run", "eval", "inspect", "tasks", "bench", "vlm-check"] {
             let help = cmd.clone().try_get_matches_from(["bigrasp-pipeline", sub, "--help"]).unwrap_err().to_string();
             assert!(help.contains("Usage: bigrasp-pipeline"), "{sub}: {help}");
         }

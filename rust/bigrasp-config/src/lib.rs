@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub use bigrasp_teacher::scripted::{Preset, ScriptedTeacherConfig, TeacherConfigError};
+pub use bigrasp_vlm::{VlmConfigError, VlmTeacherConfig};
 
 /// Why a config could not be loaded. Every variant names the file and, where
 /// there is one, the dotted key and what would be accepted.
@@ -79,6 +80,8 @@ pub struct PipelineConfig {
     pub preference: PreferenceConfig,
     #[serde(default)]
     pub scripted_teacher: ScriptedTeacherConfig,
+    #[serde(default)]
+    pub vlm_teacher: VlmTeacherConfig,
 }
 
 /// Bi-GRASP reward learning (report 5.1-5.3, Algorithm 4) on top of the SAC base
@@ -116,6 +119,8 @@ pub struct PreferenceConfig {
     pub capacity: u32,
     /// Keep training while the teacher answers, folding labels in when they arrive.
     pub asynchronous: bool,
+    /// Side of the square third-person images a looking teacher (VLM) is shown.
+    pub image_size: u32,
 }
 
 impl Default for PreferenceConfig {
@@ -137,6 +142,7 @@ impl Default for PreferenceConfig {
             reward_epochs: 50,
             capacity: 10_000,
             asynchronous: false,
+            image_size: 512,
         }
     }
 }
@@ -148,6 +154,8 @@ pub enum TeacherKind {
     /// BPref's scripted teacher on ground-truth returns (`[scripted_teacher]`).
     #[default]
     Scripted,
+    /// A vision-language model over an OpenAI-compatible endpoint (`[vlm_teacher]`).
+    Vlm,
 }
 
 /// How query pairs are drawn from the replay buffer.
@@ -548,6 +556,14 @@ impl PipelineConfig {
             };
             return Err(range(&format!("scripted_teacher.{}", e.key()), value, &allowed));
         }
+        check!("preference.image_size", f.image_size, |v| (16..=2048).contains(&v), "16 to 2048");
+        if let Err(e) = self.vlm_teacher.validate() {
+            let (value, allowed) = match &e {
+                VlmConfigError::Range { value, allowed, .. } => (value.clone(), (*allowed).to_string()),
+                VlmConfigError::Prompt { message, .. } => (self.vlm_teacher.prompt_file.display().to_string(), message.clone()),
+            };
+            return Err(range(&format!("vlm_teacher.{}", e.key()), value, &allowed));
+        }
         if f.enabled {
             if self.train.algorithm != Algorithm::Sac {
                 return Err(range("preference.enabled", "true".into(), "true only with train.algorithm = \"sac\" (Bi-GRASP learns its reward off-policy)"));
@@ -687,6 +703,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
         sac: SacConfig::default(),
         preference: PreferenceConfig::default(),
         scripted_teacher: ScriptedTeacherConfig::default(),
+        vlm_teacher: VlmTeacherConfig::default(),
     }
 }
 

@@ -34,8 +34,12 @@ pub enum OrchestratorError {
     Kernel(#[from] KernelError),
     #[error(transparent)]
     Store(#[from] StoreError),
+    /// Bad input: a config or run directory the pipeline cannot use (exit code 2).
     #[error("{0}")]
     Invalid(String),
+    /// The preference teacher failed while the run was going (its endpoint, say).
+    #[error("{0}")]
+    Teacher(String),
 }
 
 /// One array the kernels return: a scalar, or one value per env.
@@ -76,6 +80,11 @@ pub trait Backend {
     fn new_adapter(&self, config_json: &str, base_checkpoint: &Path) -> Result<Box<dyn Trainer>, KernelError>;
     /// env-steps/s of physics alone and (unless `physics_only`) of the full training iteration, as JSON.
     fn bench(&self, config_json: &str, iterations: u32, physics_only: bool) -> Result<serde_json::Value, KernelError>;
+    /// PNG images of two differently seeded start states of the config's task (`vlm-check`).
+    fn render_pair(&self, config_json: &str, size: u32) -> Result<(Vec<u8>, Vec<u8>), KernelError> {
+        let _ = (config_json, size);
+        Err(KernelError::new("this backend renders no images"))
+    }
     /// True once the user asked to stop (Ctrl-C / SIGTERM).
     fn interrupted(&self) -> bool {
         false
@@ -145,6 +154,10 @@ pub fn check_task(backend: &dyn Backend, cfg: &PipelineConfig, file: &Path) -> R
             task.name,
             with.join(", ")
         )));
+    }
+    if cfg.preference.enabled && cfg.preference.teacher == bigrasp_config::TeacherKind::Vlm {
+        // The prompt file and the API key variable, before anything touches disk.
+        preference::new_vlm_teacher(cfg).map_err(|e| OrchestratorError::Invalid(format!("{}: {e}", file.display())))?;
     }
     Ok(task)
 }

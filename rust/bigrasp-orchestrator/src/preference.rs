@@ -15,6 +15,7 @@ use bigrasp_config::PipelineConfig;
 use bigrasp_store::{TableWriter, Value};
 use bigrasp_teacher::scripted::{bpref_margin, ScriptedTeacher};
 use bigrasp_teacher::{Label, LabelRecord, Query, Teacher, TeacherError};
+use bigrasp_vlm::{QueryDetail, QueryOutcome, VlmHandle, VlmTeacher};
 use tokio::runtime::Runtime;
 use tokio::task::JoinHandle;
 
@@ -35,8 +36,25 @@ pub const COLUMNS: [&str; 8] = [
     "labelled_pairs",
 ];
 
+/// Per-iteration columns of a VLM teacher's counters (only in VLM runs).
+pub const VLM_COLUMNS: [&str; 9] = [
+    "vlm_requests",
+    "vlm_retries",
+    "vlm_cache_hits",
+    "vlm_unparsed",
+    "vlm_no_preference",
+    "vlm_failed",
+    "vlm_tokens",
+    "vlm_cost_usd",
+    "vlm_latency_ms_mean",
+];
+
 pub struct PreferenceLoop {
     teacher: Option<Box<dyn Teacher>>,
+    /// The VLM teacher's counters and per-query details (None: a scripted teacher).
+    vlm: Option<VlmHandle>,
+    /// Side of the query images, when the teacher looks at them.
+    image_size: Option<u32>,
     runtime: Runtime,
     pending: Option<JoinHandle<RoundResult>>,
     store: TableWriter,
@@ -55,7 +73,7 @@ pub struct PreferenceLoop {
 }
 
 fn teacher_error(e: TeacherError) -> OrchestratorError {
-    OrchestratorError::Invalid(format!("teacher failed: {e}"))
+    OrchestratorError::Teacher(format!("teacher failed: {e}"))
 }
 
 fn values(out: &KernelOutput, name: &str) -> Result<Vec<f64>, KernelError> {
@@ -105,11 +123,20 @@ fn target(label: Label) -> Option<f64> {
 
 impl PreferenceLoop {
     pub fn new(cfg: &PipelineConfig, preferences: PathBuf, task_description: String) -> Result<Self, OrchestratorError> {
-        let teacher: Box<dyn Teacher> = match cfg.preference.teacher {
-            bigrasp_config::TeacherKind::Scripted => Box::new(
-                ScriptedTeacher::new(&cfg.scripted_teacher)
-                    .map_err(|e| OrchestratorError::Invalid(format!("[scripted_teacher]: {e}")))?,
+        let (teacher, vlm, image_size): (Box<dyn Teacher>, _, _) = match cfg.preference.teacher {
+            bigrasp_config::TeacherKind::Scripted => (
+                Box::new(
+                    ScriptedTeacher::new(&cfg.scripted_teacher)
+                        .map_err(|e| OrchestratorError::Invalid(format!("[scripted_teacher]: {e}")))?,
+                ),
+                None,
+                None,
             ),
+            bigrasp_config::TeacherKind::Vlm => {
+                let teacher = new_vlm_teacher(cfg)?;
+                let handle = teacher.handle();
+                (Box::new(teacher), Some(handle), Some(cfg.preference.image_size))
+            }
         };
         // Two workers: labelling (HTTP for the VLM teacher) progresses while Python trains.
         let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -120,6 +147,8 @@ impl PreferenceLoop {
             .map_err(|e| OrchestratorError::Invalid(format!("cannot start the teacher runtime: {e}")))?;
         Ok(Self {
             teacher: Some(teacher),
+            vlm,
+            image_size,
             runtime,
             pending: None,
             store: TableWriter::create(preferences),
@@ -142,7 +171,7 @@ impl PreferenceLoop {
     /// queries, relabel, then train the policy on it); always synchronous.
     pub fn initial_round(&mut self, trainer: &mut dyn Trainer) -> Result<(), OrchestratorError> {
         if let Some(handle) = self.start_round(trainer)? {
-            let result = self.runtime.block_on(handle).map_err(|e| OrchestratorError::Invalid(format!("teacher task panicked: {e}")))?;
+            let result = self.runtime.block_on(handle).map_err(|e| OrchestratorError::Teacher(format!("teacher task panicked: {e}")))?;
             self.fold_in(trainer, result)?;
         }
         Ok(())
@@ -161,7 +190,7 @@ impl PreferenceLoop {
                 if self.asynchronous {
                     self.pending = Some(handle);
                 } else {
-                    let result = self.runtime.block_on(handle).map_err(|e| OrchestratorError::Invalid(format!("teacher task panicked: {e}")))?;
+                    let result = self.runtime.block_on(handle).map_err(|e| OrchestratorError::Teacher(format!("teacher task panicked: {e}")))?;
                     self.fold_in(trainer, result)?;
                 }
             }
@@ -180,7 +209,7 @@ impl PreferenceLoop {
 
     fn collect_pending(&mut self, trainer: &mut dyn Trainer) -> Result<(), OrchestratorError> {
         let handle = self.pending.take().expect("caller checked");
-        let result = self.runtime.block_on(handle).map_err(|e| OrchestratorError::Invalid(format!("teacher task panicked: {e}")))?;
+        let result = self.runtime.block_on(handle).map_err(|e| OrchestratorError::Teacher(format!("teacher task panicked: {e}")))?;
         self.fold_in(trainer, result)
     }
 
@@ -192,7 +221,14 @@ impl PreferenceLoop {
             return Ok(None);
         }
         let out = trainer.sample_queries(count)?;
-        let queries = queries_from(&out, self.next_query_id, &self.task)?;
+        let mut queries = queries_from(&out, self.next_query_id, &self.task)?;
+        if let Some(size) = self.image_size {
+            let images = trainer.query_images(size, size)?;
+            if images.len() != queries.len() {
+                return Err(OrchestratorError::Invalid(format!("query_images gave {} pairs for {} queries", images.len(), queries.len())));
+            }
+            queries = queries.into_iter().zip(images).map(|(q, (a, b))| q.with_images(a, b)).collect();
+        }
         self.next_query_id += queries.len() as u64;
         self.queries_total += queries.len() as u64;
         let mut teacher = self.teacher.take().expect("one round at a time");
@@ -213,11 +249,21 @@ impl PreferenceLoop {
         self.teacher = Some(teacher);
         let records = result.map_err(teacher_error)?;
         if records.len() != queries.len() {
-            return Err(OrchestratorError::Invalid(format!("teacher answered {} of {} queries", records.len(), queries.len())));
+            return Err(OrchestratorError::Teacher(format!("teacher answered {} of {} queries", records.len(), queries.len())));
+        }
+        let details: Vec<QueryDetail> = self.vlm.as_ref().map(VlmHandle::take_details).unwrap_or_default();
+        if self.vlm.is_some() && !records.is_empty() && details.iter().all(|d| d.outcome == QueryOutcome::Failed) {
+            let reason = details.iter().find_map(|d| d.reason.clone()).unwrap_or_else(|| "no reason given".into());
+            return Err(OrchestratorError::Teacher(format!(
+                "the VLM teacher failed on all {} queries of this round (check [vlm_teacher] and the endpoint, \
+                 e.g. with `bigrasp-pipeline vlm-check`): {reason}",
+                records.len()
+            )));
         }
         let (mut first, mut second, mut labels) = (Vec::new(), Vec::new(), Vec::new());
-        for r in &records {
-            self.store.append(&record_row(r))?;
+        for (r, q) in records.iter().zip(&queries) {
+            let detail = details.iter().find(|d| d.query_id == r.query_id);
+            self.store.append(&record_row(r, q, detail))?;
             if let Some(agrees) = r.agrees {
                 self.judged += 1;
                 self.agreeing += u64::from(agrees);
@@ -240,7 +286,7 @@ impl PreferenceLoop {
     fn columns(&self) -> Vec<(String, Value)> {
         let reward = |name: &str| self.last_reward.iter().find(|(k, _)| k == name).and_then(|(_, v)| v.as_f64()).unwrap_or(f64::NAN);
         let accuracy = if self.judged > 0 { self.agreeing as f64 / self.judged as f64 } else { f64::NAN };
-        vec![
+        let mut columns = vec![
             ("queries_total".into(), Value::I64(self.queries_total as i64)),
             ("labels_total".into(), Value::I64(self.labels_total as i64)),
             ("teacher_accuracy".into(), Value::F64(accuracy)),
@@ -249,7 +295,20 @@ impl PreferenceLoop {
             ("reward_loss".into(), Value::F64(reward("reward_loss"))),
             ("reward_accuracy".into(), Value::F64(reward("reward_accuracy"))),
             ("labelled_pairs".into(), Value::F64(reward("labelled_pairs"))),
-        ]
+        ];
+        if let Some(vlm) = &self.vlm {
+            let s = vlm.stats();
+            let counts = [s.requests, s.retries, s.cache_hits, s.unparsed, s.no_preference, s.failed, s.prompt_tokens + s.completion_tokens];
+            columns.extend(VLM_COLUMNS.iter().zip(counts).map(|(k, v)| (k.to_string(), Value::I64(v as i64))));
+            columns.push((VLM_COLUMNS[7].into(), Value::F64(s.cost_usd)));
+            columns.push((VLM_COLUMNS[8].into(), Value::F64(s.latency_ms_mean)));
+        }
+        columns
+    }
+
+    /// The VLM teacher's counters (None for a scripted teacher).
+    pub fn vlm_stats(&self) -> Option<bigrasp_vlm::VlmStats> {
+        self.vlm.as_ref().map(VlmHandle::stats)
     }
 
     /// The teacher's agreement with ground truth so far (NaN before any preference).
@@ -266,7 +325,26 @@ impl PreferenceLoop {
     }
 }
 
-fn record_row(r: &LabelRecord) -> Vec<(String, Value)> {
+/// The VLM teacher of `[vlm_teacher]`; relative paths resolve against the working directory.
+pub fn new_vlm_teacher(cfg: &PipelineConfig) -> Result<VlmTeacher, OrchestratorError> {
+    let cwd = std::env::current_dir().map_err(|e| OrchestratorError::Invalid(format!("no working directory: {e}")))?;
+    VlmTeacher::new(&cfg.vlm_teacher, &cwd).map_err(|e| OrchestratorError::Invalid(format!("[vlm_teacher]: {e}")))
+}
+
+fn outcome_name(o: QueryOutcome) -> &'static str {
+    match o {
+        QueryOutcome::Preference => "preference",
+        QueryOutcome::NoPreference => "no_preference",
+        QueryOutcome::Unparsed => "unparsed",
+        QueryOutcome::Failed => "failed",
+        QueryOutcome::BudgetExhausted => "budget_exhausted",
+        QueryOutcome::NoImages => "no_images",
+    }
+}
+
+/// One `preferences.arrow` row: the record, both images (empty for a scripted teacher)
+/// and the VLM's per-query details (defaults for a scripted teacher).
+fn record_row(r: &LabelRecord, q: &Query, detail: Option<&QueryDetail>) -> Vec<(String, Value)> {
     let label = match r.label {
         Label::First => "first",
         Label::Second => "second",
@@ -287,6 +365,14 @@ fn record_row(r: &LabelRecord) -> Vec<(String, Value)> {
         ("agrees".into(), Value::I64(r.agrees.map_or(-1, i64::from))),
         ("raw_stage1".into(), Value::Str(r.raw_stage1.clone().unwrap_or_default())),
         ("raw_stage2".into(), Value::Str(r.raw_stage2.clone().unwrap_or_default())),
+        ("first_image".into(), Value::Bytes(q.images.as_ref().map(|i| i.first.clone()).unwrap_or_default())),
+        ("second_image".into(), Value::Bytes(q.images.as_ref().map(|i| i.second.clone()).unwrap_or_default())),
+        ("outcome".into(), Value::Str(detail.map_or("scripted", |d| outcome_name(d.outcome)).into())),
+        ("reason".into(), Value::Str(detail.and_then(|d| d.reason.clone()).unwrap_or_default())),
+        ("latency_ms".into(), Value::I64(detail.map_or(0, |d| d.latency_ms as i64))),
+        ("attempts".into(), Value::I64(detail.map_or(0, |d| i64::from(d.attempts)))),
+        ("cache_hit".into(), Value::Bool(detail.is_some_and(|d| d.cache_hit))),
+        ("tokens".into(), Value::I64(detail.map_or(0, |d| (d.prompt_tokens + d.completion_tokens) as i64))),
     ]
 }
 

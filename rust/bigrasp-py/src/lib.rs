@@ -110,6 +110,10 @@ impl Backend for PyBackend {
         })
     }
 
+    fn render_pair(&self, config_json: &str, size: u32) -> Result<(Vec<u8>, Vec<u8>), KernelError> {
+        with_py(|py| py.import(API)?.call_method1("render_pair", (config_json, size))?.extract())
+    }
+
     fn interrupted(&self) -> bool {
         Python::attach(|py| py.check_signals().is_err())
     }

@@ -1,0 +1,97 @@
+"""The VLM teacher end to end on CPU against a real loopback chat-completions server:
+`vlm-check`, a Bi-GRASP run labelled by it, the key kept out of everything written,
+and a dead endpoint ending the run with a clear message."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+
+import pyarrow.ipc as ipc
+
+from test_cli_e2e import cli
+from vlm_server import VlmServer
+
+KEY_VAR = "BIGRASP_TEST_VLM_KEY"
+SECRET = "sk-test-4f9a1c2e7b6d5a3f8e0c1b2a"
+
+
+def _vlm_args(url, cache_dir):
+    return [
+        "--set", "preference.teacher=\"vlm\"",
+        "--set", f"vlm_teacher.base_url=\"{url}\"",
+        "--set", f"vlm_teacher.api_key_env=\"{KEY_VAR}\"",
+        "--set", f"vlm_teacher.cache_dir=\"{cache_dir}\"",
+        "--set", "vlm_teacher.max_retries=0",
+        "--set", "preference.image_size=32",
+        "--set", "adaptation.enabled=false",
+    ]  # fmt: skip
+
+
+def test_vlm_check_sends_both_images_and_the_task_and_prints_both_stages(tmp_path, monkeypatch):
+    monkeypatch.setenv(KEY_VAR, SECRET)
+    with VlmServer(label="1") as server:
+        args = _vlm_args(server.url, tmp_path / "cache")
+        proc = cli("--json", "vlm-check", "pipelines/smoke_bigrasp.toml", *args, "--save-images", str(tmp_path / "img"))
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["label"] == 1 and report["outcome"] == "preference", report
+    assert report["stage1"] == "Image 2 shows the goal better achieved." and report["stage2"] == "1"
+    assert len(server.requests) == 2
+    parts = server.requests[0]["messages"][-1]["content"]
+    kinds = [p["type"] for p in parts]
+    # Documented order: text, image 1, text, image 2, the question (with the task).
+    assert kinds == ["text", "image_url", "text", "image_url", "text"], kinds
+    images = [p["image_url"]["url"] for p in parts if p["type"] == "image_url"]
+    saved = [(tmp_path / "img" / n).read_bytes() for n in ("first.png", "second.png")]
+    for url, png in zip(images, saved):
+        assert url.startswith("data:image/png;base64,")
+        assert base64.b64decode(url.split(",", 1)[1]) == png and png[:4] == b"\x89PNG"
+    assert "Two Panda Sticks push a long box" in parts[-1]["text"]
+    assert server.requests[0]["temperature"] == 0
+    assert server.headers[0]["authorization"] == f"Bearer {SECRET}"
+    assert SECRET not in proc.stdout + proc.stderr
+
+
+def test_bigrasp_run_labelled_by_the_vlm_stores_images_and_texts_but_never_the_key(tmp_path, monkeypatch):
+    monkeypatch.setenv(KEY_VAR, SECRET)
+    out = tmp_path / "run"
+    with VlmServer(label="0") as server:
+        proc = cli("--json", "run", "pipelines/smoke_bigrasp.toml", "--out", str(out), *_vlm_args(server.url, tmp_path / "cache"))
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["preference"]["queries"] == 24
+    with ipc.open_file(out / "preferences.arrow") as f:
+        rows = f.read_all().to_pylist()
+    assert len(rows) == 24 and len(server.requests) == 48  # two stages per query
+    for r in rows:
+        assert r["teacher"] == "vlm:gpt-4.1-mini" and r["label"] == 0 and r["outcome"] == "preference"
+        assert r["first_image"][:4] == b"\x89PNG" and r["second_image"][:4] == b"\x89PNG"
+        assert r["raw_stage2"] == "0" and r["tokens"] == 210
+    with ipc.open_file(out / "metrics.arrow") as f:
+        last = f.read_all().to_pylist()[-1]
+    assert last["vlm_requests"] == 48 and last["vlm_tokens"] == 24 * 210 and last["vlm_failed"] == 0
+    # The key is in no file of the run, the cache, or the output.
+    for root in (out, tmp_path / "cache"):
+        for dirpath, _, files in os.walk(root):
+            for name in files:
+                assert SECRET.encode() not in open(os.path.join(dirpath, name), "rb").read(), name
+    assert SECRET not in proc.stdout + proc.stderr
+
+
+def test_a_dead_endpoint_stops_the_run_with_a_clear_message(tmp_path, monkeypatch):
+    monkeypatch.setenv(KEY_VAR, SECRET)
+    with VlmServer() as server:
+        url = server.url  # closed when the block ends: nothing listens there any more
+    out = tmp_path / "run"
+    proc = cli("run", "pipelines/smoke_bigrasp.toml", "--out", str(out), *_vlm_args(url, tmp_path / "cache"), check=False)
+    assert proc.returncode == 1, proc.stderr
+    assert "the VLM teacher failed on all 8 queries" in proc.stderr and "vlm-check" in proc.stderr
+    assert "panicked" not in proc.stderr and SECRET not in proc.stderr
+
+
+def test_a_missing_key_variable_exits_2_and_creates_nothing(tmp_path, monkeypatch):
+    monkeypatch.delenv(KEY_VAR, raising=False)
+    out = tmp_path / "never"
+    proc = cli("run", "pipelines/smoke_bigrasp.toml", "--out", str(out), *_vlm_args("http://127.0.0.1:9/v1", tmp_path), check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert KEY_VAR in proc.stderr and not out.exists()
