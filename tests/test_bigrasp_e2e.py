@@ -1,6 +1,7 @@
 """Bi-GRASP end to end through the CLI (report Algorithm 4): PEBBLE pretraining ->
 bi-RMA SAC on a learned reward with the scripted teacher's labels -> adapter ->
-deployment, in synchronous and asynchronous labelling modes."""
+deployment, labels waited for (synchronous). The asynchronous mode runs in
+test_vlm_e2e, with the VLM teacher on a loopback server."""
 
 from __future__ import annotations
 
@@ -18,13 +19,9 @@ def _rows(path):
         return f.read_all().to_pylist()
 
 
-@pytest.mark.parametrize("asynchronous", [False, True])
-def test_bigrasp_pipeline_pretrains_queries_learns_a_reward_and_adapts(tmp_path, asynchronous):
+def test_bigrasp_pipeline_pretrains_queries_learns_a_reward_and_adapts(tmp_path):
     out = tmp_path / "bigrasp"
-    args = ["--set", f"preference.asynchronous={str(asynchronous).lower()}"]
-    # The adapter's chain is the same in both modes: run it once (CI time).
-    args += ["--set", f"adaptation.enabled={str(not asynchronous).lower()}"]
-    proc = cli("--quiet", "--json", "run", "pipelines/smoke_bigrasp.toml", "--out", str(out), *args)
+    proc = cli("--quiet", "--json", "run", "pipelines/smoke_bigrasp.toml", "--out", str(out))
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["pretraining"]["iterations"] == 2 and summary["pretraining"]["env_steps"] == 64
     assert summary["iterations"] == 4
@@ -49,21 +46,19 @@ def test_bigrasp_pipeline_pretrains_queries_learns_a_reward_and_adapts(tmp_path,
     for r in rows:
         assert r["labels_total"] <= r["queries_total"] <= 24
         assert math.isfinite(r["reward_correlation"]) and math.isfinite(r["critic_loss"])
-    if not asynchronous:
-        # The initial round after pretraining, then one every query_every = 2 iterations.
-        assert [r["queries_total"] for r in rows] == [8, 16, 16, 24]
-        assert [r["labels_total"] for r in rows] == [8, 16, 16, 24]
-        assert not any(r["labels_pending"] for r in rows)
+    # The initial round after pretraining, then one every query_every = 2 iterations.
+    assert [r["queries_total"] for r in rows] == [8, 16, 16, 24]
+    assert [r["labels_total"] for r in rows] == [8, 16, 16, 24]
+    assert not any(r["labels_pending"] for r in rows)
     assert rows[-1]["labelled_pairs"] >= 16 and 0.0 <= rows[-1]["reward_accuracy"] <= 1.0
 
     for name in ("pretrain_latest", "best", "latest"):
         assert (out / "checkpoints" / name / "manifest.json").is_file(), name
-    if not asynchronous:
-        # The adapter learns the bi-RMA SAC actor's z; deployment acts with z_hat only.
-        assert summary["adaptation"]["iterations"] == 4
-        (deploy,) = _rows(out / "adaptation_eval.arrow")
-        assert math.isfinite(deploy["success_once"]) and math.isfinite(deploy["async_episode_return"])
-        assert (out / "checkpoints" / "adapter_latest" / "manifest.json").is_file()
+    # The adapter learns the bi-RMA SAC actor's z; deployment acts with z_hat only.
+    assert summary["adaptation"]["iterations"] == 4
+    (deploy,) = _rows(out / "adaptation_eval.arrow")
+    assert math.isfinite(deploy["success_once"]) and math.isfinite(deploy["async_episode_return"])
+    assert (out / "checkpoints" / "adapter_latest" / "manifest.json").is_file()
 
 
 @pytest.mark.parametrize(

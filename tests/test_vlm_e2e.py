@@ -53,23 +53,33 @@ def test_vlm_check_sends_both_images_and_the_task_and_prints_both_stages(tmp_pat
     assert SECRET not in proc.stdout + proc.stderr
 
 
-def test_bigrasp_run_labelled_by_the_vlm_stores_images_and_texts_but_never_the_key(tmp_path, monkeypatch):
+def test_async_bigrasp_run_labelled_by_the_vlm_stores_images_and_texts_but_never_the_key(tmp_path, monkeypatch):
     monkeypatch.setenv(KEY_VAR, SECRET)
     out = tmp_path / "run"
     with VlmServer(label="0") as server:
-        proc = cli("--json", "run", "pipelines/smoke_bigrasp.toml", "--out", str(out), *_vlm_args(server.url, tmp_path / "cache"))
+        args = [*_vlm_args(server.url, tmp_path / "cache"), "--set", "preference.asynchronous=true"]
+        proc = cli("--json", "run", "pipelines/smoke_bigrasp.toml", "--out", str(out), *args)
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert summary["preference"]["queries"] == 24
+    queries = summary["preference"]["queries"]
     with ipc.open_file(out / "preferences.arrow") as f:
         rows = f.read_all().to_pylist()
-    assert len(rows) == 24 and len(server.requests) == 48  # two stages per query
+    # Every query asked is answered and stored once; two requests (stages) each.
+    assert len(rows) == queries and len(server.requests) == 2 * queries
+    assert [r["query_id"] for r in rows] == list(range(queries))
     for r in rows:
         assert r["teacher"] == "vlm:gpt-4.1-mini" and r["label"] == 0 and r["outcome"] == "preference"
         assert r["first_image"][:4] == b"\x89PNG" and r["second_image"][:4] == b"\x89PNG"
         assert r["raw_stage2"] == "0" and r["tokens"] == 210
     with ipc.open_file(out / "metrics.arrow") as f:
-        last = f.read_all().to_pylist()[-1]
-    assert last["vlm_requests"] == 48 and last["vlm_tokens"] == 24 * 210 and last["vlm_failed"] == 0
+        metrics = f.read_all().to_pylist()
+    # Asynchronous: a round is folded in after a later iteration, so the labels trail
+    # the queries while one is out; the last round is collected at the end of the phase.
+    assert all(m["labels_total"] <= m["queries_total"] for m in metrics)
+    assert any(m["labels_pending"] for m in metrics)
+    # Rounds of 8 fall due after pretraining and at iterations 2 and 4; one that falls
+    # due while another is out is deferred, not stacked.
+    assert queries == 8 * (3 - metrics[-1]["rounds_deferred"]) and queries >= 16
+    assert metrics[-1]["vlm_failed"] == 0
     # The key is in no file of the run, the cache, or the output.
     for root in (out, tmp_path / "cache"):
         for dirpath, _, files in os.walk(root):
