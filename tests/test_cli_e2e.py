@@ -134,6 +134,7 @@ def test_tasks_lists_every_task_with_sizes():
         "two_robot_stack_cube": (100, 76, 16, 14),
         "two_robot_lift_ycb_drawer": (100, 68, 16, 11),
         "two_robot_push_box": (16, 55, 6, 18),
+        "two_robot_push_box_y": (16, 55, 6, 18),
     }
 
 
@@ -143,7 +144,7 @@ def test_tasks_lists_every_task_with_sizes():
         ("ppo.gamma=3", "key `ppo.gamma` = 3 is out of range; allowed: 0 to 1"),
         ("ppo.learning_rat=0.1", "unknown field `learning_rat`"),
         ("task.num_envs=many", "key `task.num_envs`"),
-        ("task.name=no_such_task", "key `task.name` = \"no_such_task\" is not a known task; allowed: two_robot_lift_ycb, two_robot_lift_ycb_drawer, two_robot_pick_cube, two_robot_pick_ycb, two_robot_push_box, two_robot_stack_cube"),
+        ("task.name=no_such_task", "key `task.name` = \"no_such_task\" is not a known task; allowed: two_robot_lift_ycb, two_robot_lift_ycb_drawer, two_robot_pick_cube, two_robot_pick_ycb, two_robot_push_box, two_robot_push_box_y, two_robot_stack_cube"),
         ("encoder.enabled=true", "key `encoder.enabled` = true, but task `two_robot_pick_cube` has no privileged vector"),
     ],
 )

@@ -63,6 +63,8 @@ def encode_png(rgb: np.ndarray) -> bytes:
 
     header = struct_.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+# Rounds an unanswered (skipped) pair's segments are kept for a late label.
+ASK_ROUNDS_KEPT = 8
 # Rows per chunk for the whole-buffer passes (kNN, normalisation, relabel): bounds memory.
 CHUNK = 4096
 
@@ -261,7 +263,8 @@ class BigraspTrainer:
         self.recent_episode_return = float("nan")
         # Sampled segments awaiting labels, by (first slot, second slot): the buffer may
         # overwrite those slots before an asynchronous teacher answers.
-        self._asked: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        # (first slot, second slot) -> [(round, seg_a, seg_b), ...], oldest first.
+        self._asked: dict[tuple[int, int], list] = {}
         self._renderers: dict = {}
         self._last_snapshots = None
 
@@ -318,8 +321,12 @@ class BigraspTrainer:
         valid = np.asarray(q["valid"], bool)
         keep = valid & (np.cumsum(valid) <= count)
         first, second = np.asarray(q["idx_a"])[keep, 0], np.asarray(q["idx_b"])[keep, 0]
-        for i, (a, b) in enumerate(zip(first.tolist(), second.tolist())):
-            self._asked[(a, b)] = (np.asarray(q["seg_a"])[keep][i], np.asarray(q["seg_b"])[keep][i])
+        # Pairs never answered (skipped) are forgotten after a few rounds.
+        for pair in [p for p, entries in self._asked.items() if entries[0][0] < self.rounds - ASK_ROUNDS_KEPT]:
+            del self._asked[pair]
+        seg_a, seg_b = np.asarray(q["seg_a"])[keep], np.asarray(q["seg_b"])[keep]
+        for i, pair in enumerate(zip(first.tolist(), second.tolist())):
+            self._asked.setdefault(pair, []).append((self.rounds, seg_a[i], seg_b[i]))
         if self.images:
             # Snapshots of the pairs just asked, in order, for `query_images`.
             self._last_snapshots = jax.tree.map(lambda x: np.asarray(x)[keep], (q["snap_a"], q["snap_b"]))
@@ -343,11 +350,14 @@ class BigraspTrainer:
             raise ValueError(f"{len(first)} labels in one call; at most queries_per_round = {self.round_size}")
         seg_a, seg_b, labels = [], [], []
         for a, b, t in zip(first, second, targets):
-            pair = self._asked.pop((int(a), int(b)), None)
-            if pair is None:
+            entries = self._asked.get((int(a), int(b)))
+            if not entries:
                 raise ValueError(f"pair ({a}, {b}) was never asked (or already labelled)")
-            seg_a.append(pair[0])
-            seg_b.append(pair[1])
+            _, seg_first, seg_second = entries.pop(0)
+            if not entries:
+                del self._asked[(int(a), int(b))]
+            seg_a.append(seg_first)
+            seg_b.append(seg_second)
             labels.append({0.0: 0, 1.0: 1, 0.5: -1}[float(t)])
         # Pad to the round size with an invalid label (-2: not stored).
         pad = self.round_size - len(labels)
