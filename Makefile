@@ -24,8 +24,11 @@ run: build
 test-rust:
 	cargo test --release --workspace --exclude bigrasp-py
 
+# The suite is bound by single-threaded XLA compiles: one worker per core, whole files
+# per worker (session fixtures stay shared within a file's tests).
+PYTEST_WORKERS ?= $(shell nproc 2>/dev/null || echo 2)
 test-python: build
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile --durations=15
 
 test: build test-rust test-python
 
