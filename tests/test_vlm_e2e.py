@@ -58,6 +58,7 @@ def test_async_bigrasp_run_labelled_by_the_vlm_stores_images_and_texts_but_never
     out = tmp_path / "run"
     with VlmServer(label="0") as server:
         args = [*_vlm_args(server.url, tmp_path / "cache"), "--set", "preference.asynchronous=true"]
+        args += ["--set", "vlm_teacher.privileged_hint=true"]
         proc = cli("--json", "run", "pipelines/smoke_bigrasp.toml", "--out", str(out), *args)
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     queries = summary["preference"]["queries"]
@@ -66,6 +67,10 @@ def test_async_bigrasp_run_labelled_by_the_vlm_stores_images_and_texts_but_never
     # Every query asked is answered and stored once; two requests (stages) each.
     assert len(rows) == queries and len(server.requests) == 2 * queries
     assert [r["query_id"] for r in rows] == list(range(queries))
+    # The privileged hint (report 6.2): simulator facts of both shown states in stage 1.
+    stage1 = [b["messages"][-1]["content"][-1]["text"] for b in server.requests if isinstance(b["messages"][-1]["content"], list)]
+    assert len(stage1) == queries
+    assert all("Privileged information from the simulator" in t and t.count("m above the table") == 2 for t in stage1)
     for r in rows:
         assert r["teacher"] == "vlm:gpt-4.1-mini" and r["label"] == 0 and r["outcome"] == "preference"
         assert r["first_image"][:4] == b"\x89PNG" and r["second_image"][:4] == b"\x89PNG"

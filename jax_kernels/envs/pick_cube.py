@@ -157,6 +157,10 @@ class PickCubeEnv(ProprioHistory, SnapshotRendering):
             return jnp.zeros((0,))
         return self.depth.render(self.mjx_model_for(task), data)
 
+    @property
+    def object_qpos_index(self) -> int:
+        return self.cube_qpos
+
     def scene_camera(self, width: int = 512, height: int = 512, **kwargs) -> SceneCamera:
         """The third-person RGB camera (robots, object and goal in view; report: 512 x 512)."""
         return SceneCamera(self.model.mj_model, width, height, **kwargs)

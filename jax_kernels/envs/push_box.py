@@ -370,6 +370,10 @@ class PushBoxEnv(ProprioHistory, SnapshotRendering):
         )
 
     # -- per-env physics model -----------------------------------------------------------
+    @property
+    def object_qpos_index(self) -> int:
+        return self.box_qpos
+
     def scene_camera(self, width: int = 512, height: int = 512, **kwargs) -> SceneCamera:
         """The third-person RGB camera: from across the goal, the box between it and both sticks."""
         kwargs = {"pos": (0.0, 0.75, 0.6), "lookat": (0.0, -0.12, 0.0), "fovy_deg": 50.0, **kwargs}

@@ -148,11 +148,19 @@ class RenderSnapshot:
 
 
 class SnapshotRendering:
-    """Mixin for envs with `mjx_model_for(task)`, `_data_template` and `scene_camera`."""
+    """Mixin for envs with `mjx_model_for(task)`, `_data_template`, `scene_camera`, a task
+    with a `goal` and `object_qpos_index` (where the manipulated object's position starts)."""
 
     def render_snapshot(self, state) -> RenderSnapshot:
         d = state.data
         return RenderSnapshot(qpos=d.qpos, mocap_pos=d.mocap_pos, mocap_quat=d.mocap_quat, task=state.task)
+
+    def snapshot_facts(self, snap: RenderSnapshot) -> jax.Array:
+        """[height of the object's centre above the table, its distance to the goal] in m:
+        the simulator facts a VLM's privileged hint states (report 6.2)."""
+        i = self.object_qpos_index
+        pos = snap.qpos[i : i + 3]
+        return jnp.stack([pos[2], jnp.linalg.norm(pos - snap.task.goal)])
 
     def render_from_snapshot(self, camera: SceneCamera, snap: RenderSnapshot) -> jax.Array:
         """(H, W, 3) uint8 image of a snapshot (vmap for a batch); forward kinematics only."""

@@ -207,7 +207,7 @@ class BigraspTrainer:
             else:
                 q = queries.uniform_queries(key, buf, count, **geo)
             rewards = buf.data.env_reward
-            return dict(
+            out = dict(
                 idx_a=q.idx_a,
                 idx_b=q.idx_b,
                 valid=q.valid,
@@ -219,6 +219,10 @@ class BigraspTrainer:
                 snap_a=None if not images else jax.tree.map(lambda x: x[q.idx_a[:, -1]], buf.data.extra),
                 snap_b=None if not images else jax.tree.map(lambda x: x[q.idx_b[:, -1]], buf.data.extra),
             )
+            if images:
+                facts = jax.vmap(self.env.snapshot_facts)
+                out["facts_a"], out["facts_b"] = facts(out["snap_a"]), facts(out["snap_b"])
+            return out
 
         def add(state: BigraspState, seg_a, seg_b, labels):
             return state.replace(preferences=add_preferences(state.preferences, seg_a, seg_b, labels))
@@ -338,6 +342,15 @@ class BigraspTrainer:
             segment_length=np.asarray(self.segment_length, np.int64),
             recent_episode_return=np.asarray(self.recent_episode_return, np.float64),
             episode_length=np.asarray(self.env.episode_length, np.int64),
+            **(
+                {}
+                if not self.images
+                else {
+                    # Per pair: the shown states' object height and goal distance (m), flattened.
+                    "first_facts": np.asarray(q["facts_a"])[keep].reshape(-1).astype(np.float64),
+                    "second_facts": np.asarray(q["facts_b"])[keep].reshape(-1).astype(np.float64),
+                }
+            ),
         )
 
     def add_preferences(self, first, second, targets) -> None:

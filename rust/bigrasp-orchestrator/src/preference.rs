@@ -55,6 +55,8 @@ pub struct PreferenceLoop {
     vlm: Option<VlmHandle>,
     /// Side of the query images, when the teacher looks at them.
     image_size: Option<u32>,
+    /// Append simulator facts to each VLM prompt (report 6.2).
+    privileged_hint: bool,
     runtime: Runtime,
     pending: Option<JoinHandle<RoundResult>>,
     store: TableWriter,
@@ -111,6 +113,17 @@ fn queries_from(out: &KernelOutput, first_id: u64, task: &str) -> Result<Vec<Que
         .collect())
 }
 
+/// The privileged hint of each pair from the kernels' `first_facts` / `second_facts`
+/// (per shown state: object height above the table and distance to the goal, m).
+fn hints_from(out: &KernelOutput) -> Result<Vec<String>, KernelError> {
+    let (a, b) = (values(out, "first_facts")?, values(out, "second_facts")?);
+    if a.len() != b.len() || a.len() % 2 != 0 {
+        return Err(KernelError::new(format!("sample_queries returned {} / {} facts", a.len(), b.len())));
+    }
+    let state = |f: &[f64]| format!("object centre {:.3} m above the table, {:.3} m from the goal", f[0], f[1]);
+    Ok(a.chunks(2).zip(b.chunks(2)).map(|(fa, fb)| format!("in Image 1 the {}; in Image 2 the {}.", state(fa), state(fb))).collect())
+}
+
 /// The learner's target for a label: 0 (first preferred), 1 (second), 0.5 (equal); None: dropped.
 fn target(label: Label) -> Option<f64> {
     match label {
@@ -149,6 +162,7 @@ impl PreferenceLoop {
             teacher: Some(teacher),
             vlm,
             image_size,
+            privileged_hint: cfg.vlm_teacher.privileged_hint,
             runtime,
             pending: None,
             store: TableWriter::create(preferences),
@@ -228,6 +242,11 @@ impl PreferenceLoop {
                 return Err(OrchestratorError::Invalid(format!("query_images gave {} pairs for {} queries", images.len(), queries.len())));
             }
             queries = queries.into_iter().zip(images).map(|(q, (a, b))| q.with_images(a, b)).collect();
+        }
+        if let (true, Some(vlm)) = (self.privileged_hint, &self.vlm) {
+            for (query, hint) in queries.iter().zip(hints_from(&out)?) {
+                vlm.add_hint(query.query_id, hint);
+            }
         }
         self.next_query_id += queries.len() as u64;
         self.queries_total += queries.len() as u64;
