@@ -19,7 +19,7 @@ from flax import struct
 
 from jax_kernels.agents.evaluation import evaluate_episodes
 from jax_kernels.agents.networks import Critic, GaussianActor
-from jax_kernels.rma.policy import RmaActor, RmaCritic
+from jax_kernels.rma.policy import network_input, RmaActor, RmaCritic
 
 LOG_2PI = jnp.log(2.0 * jnp.pi)
 
@@ -147,15 +147,10 @@ def make_ppo(env, cfg: PpoConfig):
         input_size = obs_size
 
     def policy_input(env_state):
-        """What the networks see: x and g, plus the privileged vector e, s for the encoder."""
-        if cfg.encoder:
-            return jnp.concatenate([env_state.obs, env_state.privileged], axis=-1)
-        return env_state.obs
+        return network_input(env_state, cfg.encoder)
 
     def final_input(env_state):
-        if cfg.encoder:
-            return jnp.concatenate([env_state.final_obs, env_state.final_privileged], axis=-1)
-        return env_state.final_obs
+        return network_input(env_state, cfg.encoder, final=True)
 
     optimiser = optax.chain(
         optax.clip_by_global_norm(cfg.max_grad_norm),

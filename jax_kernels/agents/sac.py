@@ -57,7 +57,7 @@ from jax_kernels.agents import replay
 from jax_kernels.agents.evaluation import evaluate_episodes
 from jax_kernels.agents.replay import ReplayBuffer, Transition
 from jax_kernels.agents.sac_networks import LOG_STD_MAX, LOG_STD_MIN, TanhGaussianActor, TwinQ
-from jax_kernels.rma.policy import RmaTanhActor, RmaTwinQ
+from jax_kernels.rma.policy import network_input, RmaTanhActor, RmaTwinQ
 
 LOG_2PI = math.log(2.0 * math.pi)
 LOG_2 = math.log(2.0)
@@ -96,6 +96,19 @@ class SacConfig:
     # Bimanual RMA base policy: actor and critics condition on z = mu(e, s).
     encoder: bool = False
     latent_size: int = 8
+
+    @classmethod
+    def from_pipeline(cls, cfg: dict) -> "SacConfig":
+        """From the resolved pipeline config (Rust's JSON): `[sac]`, `task.num_envs`, `[encoder]`."""
+        sac = dict(cfg["sac"])
+        sac["hidden_sizes"] = tuple(sac.pop("hidden_sizes"))
+        encoder = cfg.get("encoder") or {}
+        return cls(
+            num_envs=int(cfg["task"]["num_envs"]),
+            encoder=bool(encoder.get("enabled", False)),
+            latent_size=int(encoder.get("latent_size", 8)),
+            **sac,
+        )
 
     @property
     def transitions_per_iteration(self) -> int:
@@ -253,15 +266,10 @@ def make_sac(
         input_size = obs_size
 
     def policy_input(env_state):
-        """What the networks see: x and g, plus the privileged vector e, s for the encoder."""
-        if cfg.encoder:
-            return jnp.concatenate([env_state.obs, env_state.privileged], axis=-1)
-        return env_state.obs
+        return network_input(env_state, cfg.encoder)
 
     def final_input(env_state):
-        if cfg.encoder:
-            return jnp.concatenate([env_state.final_obs, env_state.final_privileged], axis=-1)
-        return env_state.final_obs
+        return network_input(env_state, cfg.encoder, final=True)
 
     def make_opt():
         adam = optax.adam(cfg.learning_rate)

@@ -21,17 +21,20 @@ from jax_kernels.agents.sac_networks import LOG_STD_MAX, LOG_STD_MIN, TanhGaussi
 from jax_kernels.rma.networks import EnvEncoder
 
 
-class RmaActor(nn.Module):
-    obs_size: int
-    hidden: Sequence[int]
-    action_size: int
-    init_log_std: float = -0.5
-    latent_size: int = 8
-    has_ids: bool = True
+def network_input(env_state, with_privileged: bool, final: bool = False):
+    """What the base networks see: [x, g], plus the privileged [e, s] when an encoder reads
+    it; `final`: of the state an episode ended in (for bootstrapping)."""
+    obs = env_state.final_obs if final else env_state.obs
+    if not with_privileged:
+        return obs
+    return jnp.concatenate([obs, env_state.final_privileged if final else env_state.privileged], axis=-1)
 
-    def setup(self):
-        self.encoder = EnvEncoder(latent_size=self.latent_size, has_ids=self.has_ids)
-        self.policy = GaussianActor(self.hidden, self.action_size, self.init_log_std)
+
+class _EncodedPolicy:
+    """Shared by both RMA actors: split [x, g | e, s], encode z = mu(e, s), act on [x, g, z].
+
+    Subclasses define `encoder` and `policy` in `setup`.
+    """
 
     def __call__(self, inputs):
         obs, privileged = inputs[..., : self.obs_size], inputs[..., self.obs_size :]
@@ -42,6 +45,19 @@ class RmaActor(nn.Module):
 
     def policy_with_latent(self, obs, z):
         return self.policy(jnp.concatenate([obs, z], axis=-1))
+
+
+class RmaActor(_EncodedPolicy, nn.Module):
+    obs_size: int
+    hidden: Sequence[int]
+    action_size: int
+    init_log_std: float = -0.5
+    latent_size: int = 8
+    has_ids: bool = True
+
+    def setup(self):
+        self.encoder = EnvEncoder(latent_size=self.latent_size, has_ids=self.has_ids)
+        self.policy = GaussianActor(self.hidden, self.action_size, self.init_log_std)
 
     def deterministic_action(self, obs, z):
         return self.policy_with_latent(obs, z)[0]
@@ -60,7 +76,7 @@ class RmaCritic(nn.Module):
         return Critic(self.hidden, name="value")(jnp.concatenate([obs, z], axis=-1))
 
 
-class RmaTanhActor(nn.Module):
+class RmaTanhActor(_EncodedPolicy, nn.Module):
     """SAC's tanh-squashed Gaussian actor on [x, g, mu(e, s)]: returns (mean, log_std) pre-squash."""
 
     obs_size: int
@@ -74,16 +90,6 @@ class RmaTanhActor(nn.Module):
     def setup(self):
         self.encoder = EnvEncoder(latent_size=self.latent_size, has_ids=self.has_ids)
         self.policy = TanhGaussianActor(self.hidden, self.action_size, self.log_std_min, self.log_std_max)
-
-    def __call__(self, inputs):
-        obs, privileged = inputs[..., : self.obs_size], inputs[..., self.obs_size :]
-        return self.policy_with_latent(obs, self.encode(privileged))
-
-    def encode(self, privileged):
-        return self.encoder(privileged)
-
-    def policy_with_latent(self, obs, z):
-        return self.policy(jnp.concatenate([obs, z], axis=-1))
 
     def deterministic_action(self, obs, z):
         return jnp.tanh(self.policy_with_latent(obs, z)[0])
