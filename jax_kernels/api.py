@@ -169,15 +169,7 @@ class SacTrainer(_Trainer):
         cfg = json.loads(config_json)
         self.cfg = cfg
         self.env = _make_task(cfg)
-        sac = dict(cfg["sac"])
-        sac["hidden_sizes"] = tuple(sac.pop("hidden_sizes"))
-        encoder = cfg.get("encoder") or {}
-        self.sac_cfg = SacConfig(
-            num_envs=int(cfg["task"]["num_envs"]),
-            encoder=bool(encoder.get("enabled", False)),
-            latent_size=int(encoder.get("latent_size", 8)),
-            **sac,
-        )
+        self.sac_cfg = SacConfig.from_pipeline(cfg)
         self.eval_envs = int(cfg["eval"]["num_envs"])
         self.actor, _, init, train_iteration, evaluate = make_sac(self.env, self.sac_cfg)
         seed = int(cfg["run"]["seed"])

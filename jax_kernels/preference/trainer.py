@@ -93,15 +93,7 @@ class BigraspTrainer:
         pref = cfg["preference"]
         self.env = make_task(cfg)
         self.obs_size = self.env.spec.observation_size
-        sac = dict(cfg["sac"])
-        sac["hidden_sizes"] = tuple(sac.pop("hidden_sizes"))
-        encoder = cfg.get("encoder") or {}
-        self.sac_cfg = SacConfig(
-            num_envs=int(cfg["task"]["num_envs"]),
-            encoder=bool(encoder.get("enabled", False)),
-            latent_size=int(encoder.get("latent_size", 8)),
-            **sac,
-        )
+        self.sac_cfg = SacConfig.from_pipeline(cfg)
         self.eval_envs = int(cfg["eval"]["num_envs"])
         self.segment_length = int(pref["segment_length"])
         self.sampling = pref["sampling"]
