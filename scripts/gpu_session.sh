@@ -5,7 +5,8 @@
 # Trains the given pipelines concurrently (each killed after LEARN_SECONDS; run
 # directories land in $OUT/runs as they are written, so a cut run still comes back),
 # then benchmarks physics of every task at 4096 envs until BENCH_SECONDS more have
-# passed (nothing else on the GPU by then, so the numbers are clean).
+# passed (nothing else on the GPU by then, so the numbers are clean). LEARN_SECONDS 0:
+# no time limit; BENCH_SECONDS 0: no benchmark. Exit status: the first failed run's.
 set -uo pipefail
 learn=${1:?LEARN_SECONDS}; bench=${2:?BENCH_SECONDS}; shift 2
 source .device/setup.sh || exit 1
@@ -20,12 +21,15 @@ for spec in "$@"; do
   cfg=${spec%%::*}
   extra=()
   [[ "$spec" == *::* ]] && read -r -a extra <<<"${spec#*::}"
-  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout --signal=INT "$learn" \
+  limit=(); [ "$learn" -gt 0 ] && limit=(timeout --signal=INT "$learn")
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac "${limit[@]}" \
     bigrasp-pipeline --quiet run "$cfg" --out "$out/$(basename "$cfg" .toml)-$i" "${extra[@]}" \
     >"$out/stdout-$i.log" 2>&1 &
   pids+=($!)
   i=$((i + 1))
 done
-for p in "${pids[@]}"; do wait "$p"; done
-tail -n 3 "$out"/stdout-*.log
-BENCH_DEADLINE=$bench bash bench/gpu_tasks.sh 4096
+rc=0
+for p in "${pids[@]}"; do wait "$p"; s=$?; [ "$rc" -ne 0 ] || rc=$s; done
+[ "$n" -gt 0 ] && tail -n 5 "$out"/stdout-*.log
+[ "$bench" -gt 0 ] && BENCH_DEADLINE=$bench bash bench/gpu_tasks.sh 4096
+exit $rc
