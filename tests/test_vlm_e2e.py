@@ -66,7 +66,8 @@ def test_async_bigrasp_run_labelled_by_the_vlm_stores_images_and_texts_but_never
         rows = f.read_all().to_pylist()
     # Every query asked is answered and stored once; two requests (stages) each.
     assert len(rows) == queries and len(server.requests) == 2 * queries
-    assert [r["query_id"] for r in rows] == list(range(queries))
+    # Rows are written as answers arrive (concurrent requests: any order within a round).
+    assert sorted(r["query_id"] for r in rows) == list(range(queries))
     # The privileged hint (report 6.2): simulator facts of both shown states in stage 1.
     stage1 = [b["messages"][-1]["content"][-1]["text"] for b in server.requests if isinstance(b["messages"][-1]["content"], list)]
     assert len(stage1) == queries

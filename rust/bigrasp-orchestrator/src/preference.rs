@@ -7,21 +7,38 @@
 //! waits for each round's labels. In asynchronous mode the round is spawned and
 //! training goes on; finished rounds are folded in after the next iteration, and a
 //! round that falls due while one is still out is deferred, never stacked.
-//! Every label record is appended to `preferences.arrow` (flushed) as it is folded in.
+//! Every answer is appended to `preferences.arrow` (flushed) the moment the teacher
+//! gives it, from the teacher's task, so a killed run keeps every label it paid for.
 
 use std::path::PathBuf;
+use std::sync::{Arc, Mutex, MutexGuard};
 
 use bigrasp_config::PipelineConfig;
 use bigrasp_store::{TableWriter, Value};
 use bigrasp_teacher::scripted::{bpref_margin, ScriptedTeacher};
 use bigrasp_teacher::{Label, LabelRecord, Query, Teacher, TeacherError};
+use bigrasp_store::StoreError;
 use bigrasp_vlm::{QueryDetail, QueryOutcome, VlmHandle, VlmTeacher};
 use tokio::runtime::Runtime;
 use tokio::task::JoinHandle;
 
 use crate::{KernelError, KernelOutput, KernelValue, OrchestratorError, Trainer};
 
-type RoundResult = (Box<dyn Teacher>, Vec<Query>, Result<Vec<LabelRecord>, TeacherError>);
+type RoundResult = (Box<dyn Teacher>, Vec<Query>, Result<Vec<LabelRecord>, TeacherError>, RoundLog);
+
+/// What the teacher's task learned while storing one round's answers.
+#[derive(Default)]
+struct RoundLog {
+    /// VLM answers whose query failed (HTTP, parse of the response, caps).
+    failed: usize,
+    first_failure: Option<String>,
+    store_error: Option<StoreError>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panic in the teacher's task must not hide the rows it already wrote.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 /// The metrics columns the loop adds to every base-phase row (always all of them,
 /// so the Arrow schema stays fixed; NaN where nothing is known yet).
@@ -59,7 +76,8 @@ pub struct PreferenceLoop {
     privileged_hint: bool,
     runtime: Runtime,
     pending: Option<JoinHandle<RoundResult>>,
-    store: TableWriter,
+    /// Shared with the teacher's task, which appends each answer as it arrives.
+    store: Arc<Mutex<TableWriter>>,
     task: String,
     query_every: u64,
     per_round: u32,
@@ -165,7 +183,7 @@ impl PreferenceLoop {
             privileged_hint: cfg.vlm_teacher.privileged_hint,
             runtime,
             pending: None,
-            store: TableWriter::create(preferences),
+            store: Arc::new(Mutex::new(TableWriter::create(preferences))),
             task: task_description,
             query_every: u64::from(cfg.preference.query_every),
             per_round: cfg.preference.queries_per_round,
@@ -217,7 +235,7 @@ impl PreferenceLoop {
         if self.pending.is_some() {
             self.collect_pending(trainer)?;
         }
-        self.store.finish()?;
+        lock(&self.store).finish()?;
         Ok(())
     }
 
@@ -257,22 +275,39 @@ impl PreferenceLoop {
         if let Some(margin) = bpref_margin(&[episode_return], segment_length, episode_length).filter(|m| m.is_finite()) {
             teacher.set_margin(margin).map_err(teacher_error)?;
         }
+        let (store, vlm) = (Arc::clone(&self.store), self.vlm.clone());
         Ok(Some(self.runtime.spawn(async move {
-            let result = teacher.label(&queries).await;
-            (teacher, queries, result)
+            let log = Mutex::new(RoundLog::default());
+            let on_answer = |r: &LabelRecord| {
+                let detail = vlm.as_ref().and_then(|v| v.take_detail(r.query_id));
+                let mut log = lock(&log);
+                if let Some(d) = detail.as_ref().filter(|d| d.outcome == QueryOutcome::Failed) {
+                    log.failed += 1;
+                    log.first_failure = log.first_failure.take().or_else(|| d.reason.clone());
+                }
+                let Some(q) = queries.iter().find(|q| q.query_id == r.query_id) else { return };
+                if log.store_error.is_none() {
+                    log.store_error = lock(&store).append(&record_row(r, q, detail.as_ref())).err();
+                }
+            };
+            let result = teacher.label_streaming(&queries, &on_answer).await;
+            let log = log.into_inner().unwrap_or_else(|e| e.into_inner());
+            (teacher, queries, result, log)
         })))
     }
 
-    /// Store a round's records, hand its labels to the kernels, train the reward model.
-    fn fold_in(&mut self, trainer: &mut dyn Trainer, (teacher, queries, result): RoundResult) -> Result<(), OrchestratorError> {
+    /// Count a round's stored records, hand its labels to the kernels, train the reward model.
+    fn fold_in(&mut self, trainer: &mut dyn Trainer, (teacher, queries, result, log): RoundResult) -> Result<(), OrchestratorError> {
         self.teacher = Some(teacher);
+        if let Some(e) = log.store_error {
+            return Err(e.into());
+        }
         let records = result.map_err(teacher_error)?;
         if records.len() != queries.len() {
             return Err(OrchestratorError::Teacher(format!("teacher answered {} of {} queries", records.len(), queries.len())));
         }
-        let details: Vec<QueryDetail> = self.vlm.as_ref().map(VlmHandle::take_details).unwrap_or_default();
-        if self.vlm.is_some() && !records.is_empty() && details.iter().all(|d| d.outcome == QueryOutcome::Failed) {
-            let reason = details.iter().find_map(|d| d.reason.clone()).unwrap_or_else(|| "no reason given".into());
+        if self.vlm.is_some() && !records.is_empty() && log.failed == records.len() {
+            let reason = log.first_failure.unwrap_or_else(|| "no reason given".into());
             return Err(OrchestratorError::Teacher(format!(
                 "the VLM teacher failed on all {} queries of this round (check [vlm_teacher] and the endpoint, \
                  e.g. with `bigrasp-pipeline vlm-check`): {reason}",
@@ -280,9 +315,7 @@ impl PreferenceLoop {
             )));
         }
         let (mut first, mut second, mut labels) = (Vec::new(), Vec::new(), Vec::new());
-        for (r, q) in records.iter().zip(&queries) {
-            let detail = details.iter().find(|d| d.query_id == r.query_id);
-            self.store.append(&record_row(r, q, detail))?;
+        for r in &records {
             if let Some(agrees) = r.agrees {
                 self.judged += 1;
                 self.agreeing += u64::from(agrees);
@@ -304,11 +337,10 @@ impl PreferenceLoop {
 
     fn columns(&self) -> Vec<(String, Value)> {
         let reward = |name: &str| self.last_reward.iter().find(|(k, _)| k == name).and_then(|(_, v)| v.as_f64()).unwrap_or(f64::NAN);
-        let accuracy = if self.judged > 0 { self.agreeing as f64 / self.judged as f64 } else { f64::NAN };
         let mut columns = vec![
             ("queries_total".into(), Value::I64(self.queries_total as i64)),
             ("labels_total".into(), Value::I64(self.labels_total as i64)),
-            ("teacher_accuracy".into(), Value::F64(accuracy)),
+            ("teacher_accuracy".into(), Value::F64(self.teacher_accuracy())),
             ("rounds_deferred".into(), Value::I64(self.rounds_deferred as i64)),
             ("labels_pending".into(), Value::Bool(self.pending.is_some())),
             ("reward_loss".into(), Value::F64(reward("reward_loss"))),

@@ -299,4 +299,18 @@ pub trait Teacher: Send {
 
     /// Label a batch of queries.
     fn label<'a>(&'a mut self, queries: &'a [Query]) -> LabelFuture<'a>;
+
+    /// [`Teacher::label`], also handing each record to `on_answer` as soon as it is
+    /// known (in any order), so a caller can store answers that cost money before the
+    /// whole batch is done. The default calls it once the batch is labelled.
+    fn label_streaming<'a>(&'a mut self, queries: &'a [Query], on_answer: &'a OnAnswer<'a>) -> LabelFuture<'a> {
+        Box::pin(async move {
+            let records = self.label(queries).await?;
+            records.iter().for_each(on_answer);
+            Ok(records)
+        })
+    }
 }
+
+/// The callback of [`Teacher::label_streaming`].
+pub type OnAnswer<'a> = dyn Fn(&LabelRecord) + Send + Sync + 'a;

@@ -7,7 +7,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use base64::Engine as _;
-use bigrasp_teacher::{Label, LabelFuture, LabelRecord, Query, Teacher, TeacherError};
+use bigrasp_teacher::{Label, LabelFuture, LabelRecord, OnAnswer, Query, Teacher, TeacherError};
 use reqwest::header::{HeaderMap, HeaderValue, AUTHORIZATION, CONTENT_TYPE};
 use serde_json::{json, Value};
 use tokio::sync::Semaphore;
@@ -629,9 +629,11 @@ impl Shared {
         self.finish(q, label, (Some(s1.content), Some(s2.content)), d, start)
     }
 
+    /// Label `queries` concurrently; `on_each` sees every answer as it completes.
     async fn label_detailed(
         &self,
         queries: &[Query],
+        on_each: &(dyn Fn(&LabelRecord, &QueryDetail) + Send + Sync),
     ) -> Result<Vec<(LabelRecord, QueryDetail)>, TeacherError> {
         for q in queries {
             q.validate()?;
@@ -647,7 +649,11 @@ impl Shared {
                 })
                 .collect()
         };
-        let jobs = queries.iter().zip(facts).map(|(q, f)| self.label_one(q, f));
+        let jobs = queries.iter().zip(facts).map(|(q, f)| async move {
+            let (record, detail) = self.label_one(q, f).await;
+            on_each(&record, &detail);
+            (record, detail)
+        });
         Ok(futures_util::future::join_all(jobs).await)
     }
 }
@@ -739,7 +745,7 @@ impl VlmTeacher {
         &self,
         queries: &[Query],
     ) -> Result<Vec<(LabelRecord, QueryDetail)>, TeacherError> {
-        self.shared.label_detailed(queries).await
+        self.shared.label_detailed(queries, &|_, _| {}).await
     }
 
     pub fn stats(&self) -> VlmStats {
@@ -770,9 +776,19 @@ impl VlmHandle {
     }
 
     /// The details of the queries labelled through [`Teacher::label`] since the
-    /// last call, in labelling order.
+    /// last call, by query id (they are kept as answers arrive, in any order).
     pub fn take_details(&self) -> Vec<QueryDetail> {
-        std::mem::take(&mut *lock(&self.shared.details))
+        let mut details = std::mem::take(&mut *lock(&self.shared.details));
+        details.sort_by_key(|d| d.query_id);
+        details
+    }
+
+    /// The detail of one query labelled through [`Teacher::label_streaming`] or
+    /// [`Teacher::label`] and not taken yet (an `on_answer` callback takes its own).
+    pub fn take_detail(&self, query_id: u64) -> Option<QueryDetail> {
+        let mut details = lock(&self.shared.details);
+        let at = details.iter().position(|d| d.query_id == query_id)?;
+        Some(details.remove(at))
     }
 
     /// Privileged hints (report 6.2), keyed by `Query::query_id`: replaces the
@@ -795,11 +811,20 @@ impl Teacher for VlmTeacher {
     }
 
     fn label<'a>(&'a mut self, queries: &'a [Query]) -> LabelFuture<'a> {
+        self.label_streaming(queries, &|_| {})
+    }
+
+    /// Each answer's detail is kept (for [`VlmHandle::take_detail`]) before
+    /// `on_answer` sees its record.
+    fn label_streaming<'a>(&'a mut self, queries: &'a [Query], on_answer: &'a OnAnswer<'a>) -> LabelFuture<'a> {
         Box::pin(async move {
-            let pairs = self.shared.label_detailed(queries).await?;
-            let (records, details): (Vec<_>, Vec<_>) = pairs.into_iter().unzip();
-            lock(&self.shared.details).extend(details);
-            Ok(records)
+            let shared = &self.shared;
+            let on_each = |record: &LabelRecord, detail: &QueryDetail| {
+                lock(&shared.details).push(detail.clone());
+                on_answer(record);
+            };
+            let pairs = shared.label_detailed(queries, &on_each).await?;
+            Ok(pairs.into_iter().map(|(record, _)| record).collect())
         })
     }
 }

@@ -768,3 +768,30 @@ async fn boxed_teacher_runs_in_a_spawned_task() {
     );
     assert_eq!(handle.take_details().len(), 40);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn streaming_hands_each_answer_over_before_the_batch_ends() {
+    init_env();
+    let server = Server::start().await;
+    let dir = tempfile::tempdir().unwrap();
+    let mut teacher = VlmTeacher::new(&config(&server, dir.path()), Path::new("/")).unwrap();
+    let handle = teacher.handle();
+    // The fast query answers at once; the slow one times out three times (0.5 s each).
+    let queries = vec![query(0, "ok0"), query(1, "slowall")];
+    let start = Instant::now();
+    let seen = std::sync::Mutex::new(Vec::new());
+    let on_answer = |r: &bigrasp_teacher::LabelRecord| {
+        let detail = handle.take_detail(r.query_id).expect("detail kept before the callback");
+        seen.lock().unwrap().push((r.query_id, detail.outcome, start.elapsed()));
+    };
+    let records = teacher.label_streaming(&queries, &on_answer).await.unwrap();
+    let batch = start.elapsed();
+    let seen = seen.into_inner().unwrap();
+    assert_eq!(records.iter().map(|r| r.query_id).collect::<Vec<_>>(), vec![0, 1], "records in query order");
+    assert_eq!(seen.len(), 2, "one callback per answer: {seen:?}");
+    assert_eq!((seen[0].0, seen[0].1), (0, QueryOutcome::Preference), "the fast answer comes first");
+    assert_eq!((seen[1].0, seen[1].1), (1, QueryOutcome::Failed));
+    assert!(batch >= Duration::from_millis(1400), "the slow query took {batch:?}");
+    assert!(seen[0].2 + Duration::from_millis(1000) < batch, "fast answer at {:?}, batch done at {batch:?}", seen[0].2);
+    assert!(handle.take_details().is_empty(), "the callback took every detail");
+}
