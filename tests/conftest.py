@@ -52,3 +52,26 @@ def ycb_batched(pick_ycb_env):
     import jax
 
     return jax.jit(jax.vmap(pick_ycb_env.reset)), jax.jit(jax.vmap(pick_ycb_env.step))
+
+
+@pytest.fixture(scope="session")
+def smoke_bigrasp_run(tmp_path_factory):
+    """One finished `pipelines/smoke_bigrasp.toml` run (pretraining, base, preferences,
+    adaptation) shared by every test that reads a run directory: made once per test
+    session, across xdist workers (an flock on their common temp root)."""
+    import fcntl
+    import json
+
+    from test_cli_e2e import cli
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent
+    out = root / "smoke_bigrasp_run"
+    with open(root / "smoke_bigrasp_run.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (out / "summary.json").is_file():
+            proc = cli("--quiet", "--json", "run", "pipelines/smoke_bigrasp.toml", "--out", str(out))
+            (root / "smoke_bigrasp_run.stdout").write_text(proc.stdout)
+    summary = json.loads((root / "smoke_bigrasp_run.stdout").read_text().strip().splitlines()[-1])
+    return out, summary

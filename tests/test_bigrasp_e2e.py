@@ -5,7 +5,6 @@ test_vlm_e2e, with the VLM teacher on a loopback server."""
 
 from __future__ import annotations
 
-import json
 import math
 
 import pyarrow.ipc as ipc
@@ -19,10 +18,8 @@ def _rows(path):
         return f.read_all().to_pylist()
 
 
-def test_bigrasp_pipeline_pretrains_queries_learns_a_reward_and_adapts(tmp_path):
-    out = tmp_path / "bigrasp"
-    proc = cli("--quiet", "--json", "run", "pipelines/smoke_bigrasp.toml", "--out", str(out))
-    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+def test_bigrasp_pipeline_pretrains_queries_learns_a_reward_and_adapts(smoke_bigrasp_run):
+    out, summary = smoke_bigrasp_run
     assert summary["pretraining"]["iterations"] == 2 and summary["pretraining"]["env_steps"] == 64
     assert summary["iterations"] == 4
 
