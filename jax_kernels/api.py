@@ -12,6 +12,7 @@ import os
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jax_kernels.agents.ppo import PpoConfig, make_ppo
@@ -74,12 +75,13 @@ def _to_numpy(tree) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in jax.device_get(tree).items()}
 
 
-def _save_leaves(state, evaluations: int, directory: str) -> None:
-    """Every leaf of a training state (params, optimiser, env states, keys) as one fsynced .npz."""
+def _save_leaves(state, counters: dict[str, float], directory: str) -> None:
+    """Every leaf of a training state (params, optimiser, env states, keys, replay buffer)
+    and the trainer's host-side counters, as one fsynced .npz."""
     os.makedirs(directory, exist_ok=True)
     leaves = jax.tree.leaves(jax.device_get(state))
     arrays = {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}
-    arrays["evaluations"] = np.asarray(evaluations)
+    arrays.update({f"counter_{k}": np.asarray(v) for k, v in counters.items()})
     with open(os.path.join(directory, CHECKPOINT_FILE), "wb") as f:
         np.savez(f, **arrays)
         f.flush()
@@ -87,7 +89,7 @@ def _save_leaves(state, evaluations: int, directory: str) -> None:
 
 
 def _load_leaves(state, directory: str):
-    """(state with the stored leaves, evaluations); shapes and dtypes must match `state`'s."""
+    """(state with the stored leaves, counters); shapes and dtypes must match `state`'s."""
     path = os.path.join(directory, CHECKPOINT_FILE)
     leaves, treedef = jax.tree.flatten(state)
     with np.load(path) as z:
@@ -100,8 +102,10 @@ def _load_leaves(state, directory: str):
             if x.shape != ref.shape or x.dtype != ref.dtype:
                 raise ValueError(f"{path}: {k} is {x.dtype}{x.shape}, expected {ref.dtype}{ref.shape}")
             new.append(x)
-        evaluations = int(z["evaluations"])
-    return jax.device_put(jax.tree.unflatten(treedef, new)), evaluations
+        counters = {k[len("counter_") :]: z[k].item() for k in z.files if k.startswith("counter_")}
+        if "evaluations" in z.files:  # checkpoints before host counters had a prefix
+            counters["evaluations"] = int(z["evaluations"])
+    return jax.device_put(jax.tree.unflatten(treedef, new)), counters
 
 
 class _Trainer:
@@ -117,11 +121,27 @@ class _Trainer:
         self.evaluations += 1
         return key
 
+    def poison_parameters(self) -> None:
+        """Fault injection (`train.inject_nonfinite_at`): the policy's parameters become NaN."""
+        nan = lambda tree: jax.tree.map(lambda x: x * jnp.nan, tree)  # noqa: E731
+        if hasattr(self.state, "actor_params"):
+            self.state = self.state.replace(actor_params=nan(self.state.actor_params))
+        elif hasattr(self.state, "sac"):
+            self.state = self.state.replace(sac=self.state.sac.replace(actor_params=nan(self.state.sac.actor_params)))
+        else:
+            self.state = self.state.replace(adapter_vars=nan(self.state.adapter_vars))
+
+    # Host-side attributes a resumed trainer needs besides `state` (all numbers).
+    _counters = ("evaluations",)
+
     def save_checkpoint(self, directory: str) -> None:
-        _save_leaves(self.state, self.evaluations, directory)
+        _save_leaves(self.state, {k: getattr(self, k) for k in self._counters}, directory)
 
     def load_checkpoint(self, directory: str) -> None:
-        self.state, self.evaluations = _load_leaves(self.state, directory)
+        self.state, counters = _load_leaves(self.state, directory)
+        for k in self._counters:
+            if k in counters:
+                setattr(self, k, type(getattr(self, k))(counters[k]))
 
     @property
     def policy_params(self):
@@ -194,6 +214,8 @@ class BigraspTrainer(BigraspKernels, _Trainer):
     """Bi-GRASP (report Algorithm 4): SAC on PEBBLE's state entropy, then on a reward
     ensemble learned from preference labels; the schedule and teacher live in Rust."""
 
+    _counters = ("evaluations", "rounds", "recent_episode_return")
+
     def __init__(self, config_json: str):
         BigraspKernels.__init__(self, config_json, _make_task)
 
@@ -234,7 +256,9 @@ class AdaptTrainer(_Trainer):
         self.refresh_every = int(adapt["refresh_every"])
         self.eval_envs = int(cfg["eval"]["num_envs"])
         latent_size = int(cfg["encoder"]["latent_size"])
-        _, init, train_iteration, evaluate = make_adaptation(self.env, base.actor, latent_size, self.adapt_cfg)
+        # The adapter and the frozen policy's module, kept for deployment rollouts (`export`).
+        self.actor = base.actor
+        self.adapter, init, train_iteration, evaluate = make_adaptation(self.env, base.actor, latent_size, self.adapt_cfg)
         policy_params = base.policy_params
         # The base policy's global env step, where its randomisation ramp ended up.
         self.base_env_steps = base.global_env_steps

@@ -10,6 +10,27 @@ import io
 import os
 
 _configured = False
+_stop_requested = False
+
+
+def install_stop_handlers() -> None:
+    """SIGINT and SIGTERM ask a run to stop: the orchestrator finishes the current
+    iteration, checkpoints and exits with code 130. A second SIGINT aborts at once.
+    (Only the CLI calls this, from the main thread.)"""
+    import signal
+
+    def ask_to_stop(signum, _frame):
+        global _stop_requested
+        if _stop_requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        _stop_requested = True
+
+    signal.signal(signal.SIGINT, ask_to_stop)
+    signal.signal(signal.SIGTERM, ask_to_stop)
+
+
+def stop_requested() -> bool:
+    return _stop_requested
 
 
 def configure(platform: str = "auto", compilation_cache_dir: str | None = None) -> None:

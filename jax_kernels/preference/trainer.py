@@ -358,7 +358,9 @@ class BigraspTrainer:
             entries = self._asked.get((int(a), int(b)))
             if not entries:
                 raise ValueError(f"pair ({a}, {b}) was never asked (or already labelled)")
-            _, seg_first, seg_second = entries.pop(0)
+            # The newest ask of the pair: at most one round is out at a time, and an older
+            # entry is one that was skipped (its slots may hold other states by now).
+            _, seg_first, seg_second = entries.pop()
             if not entries:
                 del self._asked[(int(a), int(b))]
             seg_a.append(seg_first)

@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
 use bigrasp_config::{ConfigError, PipelineConfig};
-use bigrasp_orchestrator::{check_task, evaluate_checkpoint, run_training, Backend, OrchestratorError, RunOptions};
+use bigrasp_orchestrator::{check_task, evaluate_checkpoint, run_pipeline, Backend, OrchestratorError, RunOptions};
 use bigrasp_store::{read_table, RunDir, Value};
 use clap::{Args, Parser, Subcommand};
 
@@ -50,6 +50,65 @@ enum Command {
     Bench(BenchArgs),
     /// Render one image pair of the config's task, ask its `[vlm_teacher]` both stages and print the answers.
     VlmCheck(VlmCheckArgs),
+    /// Plot one or several runs (seeds: mean ± std) into PNGs and a report.md; optionally an episode GIF.
+    Report(ReportArgs),
+    /// Write a run's metrics, evaluations, preferences or checkpoint rollouts as one Arrow IPC or Parquet file.
+    Export(ExportArgs),
+}
+
+#[derive(Args, Debug)]
+struct ExportArgs {
+    /// Run directory made by `run`.
+    run_dir: PathBuf,
+    /// What to export: `metrics` / `eval` (every phase's table, with run_id and phase columns), `preferences` (the answered queries), `trajectories` (roll out --checkpoint).
+    #[arg(long, value_parser = ["trajectories", "preferences", "metrics", "eval"])]
+    what: String,
+    /// File format: `arrow` (Arrow IPC file) or `parquet` (Snappy-compressed).
+    #[arg(long, default_value = "arrow", value_parser = ["arrow", "parquet"])]
+    format: String,
+    /// Output file to create (must not exist).
+    #[arg(long)]
+    out: PathBuf,
+    /// Value of the run_id column (default: the run directory's name).
+    #[arg(long)]
+    run_id: Option<String>,
+    /// Trajectories: the checkpoint to roll out, any phase's (best, latest, adapter_best, adapter_latest, pretrain_latest, ...).
+    #[arg(long, default_value = "best")]
+    checkpoint: String,
+    /// Trajectories: parallel envs (default: the run's eval.num_envs).
+    #[arg(long)]
+    envs: Option<u32>,
+    /// Trajectories: env steps per env (default: one episode of the task).
+    #[arg(long)]
+    steps: Option<u32>,
+    /// Trajectories: the envs reset with keys jax.random.split(PRNGKey(seed), envs).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Trajectories: env steps per record batch (default: about 65536 rows a batch, 4096 with --depth).
+    #[arg(long)]
+    chunk_steps: Option<u32>,
+    /// Trajectories: add both wrist depth images of every step (needs task.depth_cameras = true).
+    #[arg(long)]
+    depth: bool,
+}
+
+#[derive(Args, Debug)]
+struct ReportArgs {
+    /// Run directories made by `run`; several (seeds of one config) are drawn as mean ± std across the runs.
+    #[arg(required = true, value_name = "RUN_DIR")]
+    run_dirs: Vec<PathBuf>,
+    /// Directory for report.md, the PNGs and episode.gif (created if needed); default <first RUN_DIR>/report.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Render one evaluation episode of this many envs with the first run's base policy into episode.gif (0: no video).
+    #[arg(long, default_value_t = 0)]
+    video: u32,
+    /// Side in pixels of each env's square image in episode.gif (16 to 512).
+    #[arg(long, default_value_t = 96)]
+    video_size: u32,
+    /// Base checkpoint the video acts with: `best` (falls back to `latest` when the run has none) or `latest`.
+    #[arg(long, default_value = "best", value_parser = ["best", "latest"])]
+    checkpoint: String,
 }
 
 #[derive(Args, Debug)]
@@ -67,13 +126,18 @@ struct VlmCheckArgs {
 #[derive(Args, Debug)]
 struct RunArgs {
     /// Pipeline config (TOML), e.g. pipelines/smoke.toml.
-    config: PathBuf,
+    #[arg(required_unless_present = "resume")]
+    config: Option<PathBuf>,
     /// Run directory to create (must not exist or be empty); default runs/<run.name>-<UTC time>.
     #[arg(long)]
     out: Option<PathBuf>,
     /// Override a config key, e.g. --set task.num_envs=4096 --set ppo.learning_rate=1e-4 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
+    /// Go on with a stopped or killed run from its last complete checkpoint, with the
+    /// config saved in it (tables are cut back to that checkpoint first).
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "out", "overrides"])]
+    resume: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -216,6 +280,8 @@ fn dispatch(cli: &Cli, backend: &dyn Backend, log: &RunLog) -> Result<i32> {
         Command::Tasks => cmd_tasks(cli, backend),
         Command::Bench(args) => cmd_bench(cli, args, backend),
         Command::VlmCheck(args) => cmd_vlm_check(cli, args, backend),
+        Command::Report(args) => cmd_report(cli, args, backend),
+        Command::Export(args) => cmd_export(cli, args, backend),
     }
 }
 
@@ -241,20 +307,46 @@ fn utc_stamp() -> String {
 }
 
 fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Result<i32> {
-    // Everything is validated before the run directory exists.
-    let cfg = bigrasp_config::load(&args.config, &args.overrides)?;
-    backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
-    check_task(backend, &cfg, &args.config)?;
-    let root = args.out.clone().unwrap_or_else(|| default_run_dir(&cfg.run.name));
-    let run = RunDir::create(&root).map_err(|e| BadInput(e.to_string()))?;
-    bigrasp_store::write_atomic(&run.config(), cfg.to_toml().as_bytes())?;
-    let file = std::fs::File::create(run.log()).with_context(|| format!("creating {}", run.log().display()))?;
-    if let Ok(mut slot) = log.0.lock() {
-        *slot = Some(file);
-    }
-    tracing::info!(run_dir = %run.root.display(), config = %args.config.display(), "run started");
+    let (cfg, run) = match (&args.resume, &args.config) {
+        (Some(dir), _) => {
+            let run = open_run(dir)?;
+            let cfg = load_run_config(&run, &[])?;
+            backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
+            check_task(backend, &cfg, &run.config())?;
+            if let Some(done) = finished_summary(&run)? {
+                println!("{} already finished; nothing to resume", run.root.display());
+                if cli.json {
+                    println!("{done}");
+                }
+                return Ok(0);
+            }
+            let file = std::fs::OpenOptions::new().append(true).create(true).open(run.log());
+            let file = file.with_context(|| format!("opening {}", run.log().display()))?;
+            if let Ok(mut slot) = log.0.lock() {
+                *slot = Some(file);
+            }
+            tracing::info!(run_dir = %run.root.display(), "run resumed");
+            (cfg, run)
+        }
+        (None, Some(config)) => {
+            // Everything is validated before the run directory exists.
+            let cfg = bigrasp_config::load(config, &args.overrides)?;
+            backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
+            check_task(backend, &cfg, config)?;
+            let root = args.out.clone().unwrap_or_else(|| default_run_dir(&cfg.run.name));
+            let run = RunDir::create(&root).map_err(|e| BadInput(e.to_string()))?;
+            bigrasp_store::write_atomic(&run.config(), cfg.to_toml().as_bytes())?;
+            let file = std::fs::File::create(run.log()).with_context(|| format!("creating {}", run.log().display()))?;
+            if let Ok(mut slot) = log.0.lock() {
+                *slot = Some(file);
+            }
+            tracing::info!(run_dir = %run.root.display(), config = %config.display(), "run started");
+            (cfg, run)
+        }
+        (None, None) => return Err(BadInput("give a pipeline config or --resume RUN_DIR".into()).into()),
+    };
     let quiet = cli.quiet || !std::io::stderr().is_terminal();
-    let summary = run_training(backend, &cfg, &run, RunOptions { quiet })?;
+    let summary = run_pipeline(backend, &cfg, &run, RunOptions::new(quiet), args.resume.is_some())?;
     tracing::info!(run_dir = %run.root.display(), env_steps_per_s = summary.base.env_steps_per_s as u64, "run finished");
     if cli.json {
         println!("{}", serde_json::to_string(&summary)?);
@@ -275,6 +367,14 @@ fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Re
         );
     }
     Ok(if summary.interrupted { EXIT_INTERRUPTED } else { 0 })
+}
+
+/// The summary of a run that finished (not interrupted), if it did.
+fn finished_summary(run: &RunDir) -> Result<Option<serde_json::Value>> {
+    let Ok(bytes) = std::fs::read(run.summary()) else { return Ok(None) };
+    let summary: serde_json::Value = serde_json::from_slice(&bytes).with_context(|| format!("reading {}", run.summary().display()))?;
+    let interrupted = summary.get("interrupted").and_then(serde_json::Value::as_bool).unwrap_or(true);
+    Ok((!interrupted).then_some(summary))
 }
 
 fn load_run_config(run: &RunDir, overrides: &[String]) -> Result<PipelineConfig> {
@@ -441,6 +541,84 @@ fn cmd_vlm_check(cli: &Cli, args: &VlmCheckArgs, backend: &dyn Backend) -> Resul
     Ok(if failed { 1 } else { 0 })
 }
 
+fn cmd_report(cli: &Cli, args: &ReportArgs, backend: &dyn Backend) -> Result<i32> {
+    let bad = |e: bigrasp_report::ReportError| if e.is_bad_input() { anyhow::Error::new(BadInput(e.to_string())) } else { e.into() };
+    // Every run directory and table is checked before anything is rendered or written.
+    for dir in &args.run_dirs {
+        bigrasp_report::RunData::load(dir).map_err(bad)?;
+    }
+    let first = args.run_dirs.first().context("give at least one run directory")?;
+    let out = args.out.clone().unwrap_or_else(|| first.join("report"));
+    let mut opts = bigrasp_report::ReportOptions::default();
+    if args.video > 0 {
+        if args.video > 64 || !(16..=512).contains(&args.video_size) {
+            let msg = format!("--video {} --video-size {}: at most 64 envs of 16 to 512 px", args.video, args.video_size);
+            return Err(BadInput(msg).into());
+        }
+        let run = open_run(first)?;
+        let cfg = load_run_config(&run, &[])?;
+        let (name, dir) = bigrasp_report::pick_checkpoint(&run.root, &args.checkpoint)
+            .ok_or_else(|| BadInput(format!("{}: no complete base checkpoint (best or latest) to render --video with", run.root.display())))?;
+        backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
+        if !cli.quiet {
+            eprintln!("rendering one episode of {} envs with checkpoint `{name}` at {} px (compiling first)...", args.video, args.video_size);
+        }
+        let frames = backend.render_episode(&cfg.to_json(), &dir, args.video, args.video_size).map_err(OrchestratorError::from)?;
+        std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+        let gif = out.join(bigrasp_report::GIF_NAME);
+        let (width, height) = bigrasp_report::write_gif(&gif, &frames, args.video, args.video_size, bigrasp_report::video::FRAME_DELAY_CS)?;
+        opts.video = Some(bigrasp_report::VideoEmbed {
+            file: bigrasp_report::GIF_NAME.into(),
+            run_dir: run.root.clone(),
+            checkpoint: name,
+            num_envs: args.video,
+            size: args.video_size,
+            frames: frames.len(),
+            width,
+            height,
+        });
+    }
+    let summary = bigrasp_report::write_report(&args.run_dirs, &out, &opts).map_err(bad)?;
+    if cli.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        let video = if summary.video.is_some() { format!(", {}", bigrasp_report::GIF_NAME) } else { String::new() };
+        println!("report in {} ({} plots, {} skipped{video})", summary.report.display(), summary.plots.len(), summary.skipped.len());
+    }
+    Ok(0)
+}
+
+fn cmd_export(cli: &Cli, args: &ExportArgs, backend: &dyn Backend) -> Result<i32> {
+    use bigrasp_export::ExportError;
+    let run = open_run(&args.run_dir)?;
+    let cfg = load_run_config(&run, &[])?;
+    let opts = bigrasp_export::ExportOptions {
+        what: args.what.parse().map_err(BadInput)?,
+        format: args.format.parse().map_err(BadInput)?,
+        out: args.out.clone(),
+        run_id: args.run_id.clone(),
+        checkpoint: args.checkpoint.clone(),
+        envs: args.envs,
+        steps: args.steps,
+        seed: args.seed,
+        chunk_steps: args.chunk_steps,
+        depth: args.depth,
+    };
+    let summary = bigrasp_export::export(backend, &cfg, &run, &opts).map_err(|e| match e {
+        ExportError::BadInput(m) => anyhow::Error::new(BadInput(m)),
+        ExportError::Kernel(k) => OrchestratorError::Kernel(k).into(),
+        other => other.into(),
+    })?;
+    if cli.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else if summary.interrupted {
+        println!("interrupted: nothing written to {}", summary.out.display());
+    } else {
+        println!("{} rows ({} batches) of {} written to {}", summary.rows, summary.batches, args.what, summary.out.display());
+    }
+    Ok(if summary.interrupted { EXIT_INTERRUPTED } else { 0 })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -450,7 +628,7 @@ mod tests {
         use clap::CommandFactory;
         let cmd = Cli::command();
         cmd.clone().debug_assert();
-        for sub in ["run", "eval", "inspect", "tasks", "bench", "vlm-check"] {
+        for sub in ["run", "eval", "inspect", "tasks", "bench", "vlm-check", "export", "report"] {
             let help = cmd.clone().try_get_matches_from(["bigrasp-pipeline", sub, "--help"]).unwrap_err().to_string();
             assert!(help.contains("Usage: bigrasp-pipeline"), "{sub}: {help}");
         }

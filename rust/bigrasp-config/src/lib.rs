@@ -327,12 +327,39 @@ pub struct TrainConfig {
     pub total_env_steps: u64,
     /// Checkpoint every this many iterations (and always after the last).
     pub checkpoint_every: u32,
+    /// A NaN or Inf in an iteration's losses: `rollback` to the last checkpoint and go
+    /// on with the learning rates scaled by `rollback_lr_factor`, or `stop` with an error.
+    pub on_nonfinite: NonFinitePolicy,
+    /// Rollbacks before the run stops with an error.
+    pub max_rollbacks: u32,
+    /// Each rollback multiplies `ppo`, `sac` and `adaptation` learning rates by this.
+    pub rollback_lr_factor: f64,
+    /// Fault injection for tests: poison the policy parameters with NaN after this
+    /// iteration of the first phase that reaches it (0: never). Not for real runs.
+    pub inject_nonfinite_at: u64,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        Self { algorithm: Algorithm::Ppo, total_env_steps: 20_000_000, checkpoint_every: 10 }
+        Self {
+            algorithm: Algorithm::Ppo,
+            total_env_steps: 20_000_000,
+            checkpoint_every: 10,
+            on_nonfinite: NonFinitePolicy::Rollback,
+            max_rollbacks: 3,
+            rollback_lr_factor: 0.5,
+            inject_nonfinite_at: 0,
+        }
     }
+}
+
+/// What a run does when its losses go non-finite.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum NonFinitePolicy {
+    #[default]
+    Rollback,
+    Stop,
 }
 
 /// The base-policy learner.
@@ -455,6 +482,16 @@ impl PipelineConfig {
         self.train.total_env_steps.div_ceil(self.steps_per_iteration()).max(1)
     }
 
+    /// This config with the `ppo`, `sac` and `adaptation` learning rates times `factor`
+    /// (a rollback after non-finite losses).
+    pub fn with_learning_rates_scaled(&self, factor: f64) -> Self {
+        let mut cfg = self.clone();
+        cfg.ppo.learning_rate *= factor;
+        cfg.sac.learning_rate *= factor;
+        cfg.adaptation.learning_rate *= factor;
+        cfg
+    }
+
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("a validated config always serialises")
     }
@@ -509,6 +546,7 @@ impl PipelineConfig {
         check!("ppo.reward_scale", p.reward_scale, |v: f64| v > 0.0 && v.is_finite(), "greater than 0");
         check!("train.total_env_steps", self.train.total_env_steps, |v| v >= 1, "at least 1");
         check!("train.checkpoint_every", self.train.checkpoint_every, |v| v >= 1, "at least 1");
+        check!("train.rollback_lr_factor", self.train.rollback_lr_factor, |v: f64| v > 0.0 && v < 1.0, "greater than 0, less than 1");
         check!("eval.num_envs", self.eval.num_envs, |v| (1..=65_536).contains(&v), "1 to 65536");
         let r = &self.randomization;
         if r.end_step <= r.start_step {

@@ -4,6 +4,7 @@
 //! has no Python dependency. Per training iteration the orchestrator makes one
 //! backend call (a fused, jitted rollout + update) and writes one metrics row.
 
+pub mod export;
 pub mod preference;
 
 use std::path::{Path, PathBuf};
@@ -40,6 +41,12 @@ pub enum OrchestratorError {
     /// The preference teacher failed while the run was going (its endpoint, say).
     #[error("{0}")]
     Teacher(String),
+    /// A loss went NaN or Inf (the run rolls back to its last checkpoint, per config).
+    #[error("{phase} iteration {iteration}: `{metric}` is {value}")]
+    NonFinite { phase: String, iteration: u64, metric: String, value: f64 },
+    /// Non-finite losses that rollbacks did not cure (or `train.on_nonfinite = "stop"`).
+    #[error("{0}")]
+    Diverged(String),
 }
 
 /// One array the kernels return: a scalar, or one value per env.
@@ -89,6 +96,21 @@ pub trait Backend {
     fn interrupted(&self) -> bool {
         false
     }
+    /// `export --what trajectories`: roll out a checkpoint's deterministic policy and stream
+    /// one row per env step, a chunk at a time. `request_json` holds the resolved `config`,
+    /// the `checkpoint` directory and its `phase` (and `base_checkpoint` for an adapter),
+    /// `num_envs`, `steps` (0: one episode), `seed`, `chunk_steps` (0: automatic), `depth`.
+    fn export_trajectories(&self, request_json: &str) -> Result<Box<dyn export::RowStream>, KernelError> {
+        let _ = request_json;
+        Err(KernelError::new("this backend exports no trajectories"))
+    }
+    /// `report --video`: one deterministic evaluation episode of `num_envs` fresh envs acting
+    /// with the base checkpoint in `checkpoint`, seen by the task's third-person camera at
+    /// `size` x `size`. One entry per frame: the raw RGB bytes of an (N, H, W, 3) uint8 array.
+    fn render_episode(&self, config_json: &str, checkpoint: &Path, num_envs: u32, size: u32) -> Result<Vec<Vec<u8>>, KernelError> {
+        let _ = (config_json, checkpoint, num_envs, size);
+        Err(KernelError::new("this backend renders no episodes"))
+    }
 }
 
 /// A live training state held by the kernels (an opaque handle here).
@@ -130,6 +152,10 @@ pub trait Trainer {
     fn query_images(&mut self, width: u32, height: u32) -> Result<Vec<(Vec<u8>, Vec<u8>)>, KernelError> {
         let _ = (width, height);
         Err(KernelError::new("this trainer renders no query images"))
+    }
+    /// Fault injection (`train.inject_nonfinite_at`): set the policy parameters to NaN.
+    fn poison_parameters(&mut self) -> Result<(), KernelError> {
+        Err(KernelError::new("this trainer cannot poison its parameters"))
     }
 }
 
@@ -195,10 +221,82 @@ fn get_f64(row: &[(String, Value)], key: &str) -> Option<f64> {
     row.iter().find(|(k, _)| k == key).and_then(|(_, v)| v.as_f64())
 }
 
+fn get_i64(row: &[(String, Value)], key: &str) -> Option<i64> {
+    row.iter().find(|(k, _)| k == key).and_then(|(_, v)| if let Value::I64(i) = v { Some(*i) } else { None })
+}
+
 /// How `run` reports progress.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct RunOptions {
     pub quiet: bool,
+    /// `train.inject_nonfinite_at` while it has not fired yet.
+    inject_nonfinite_at: Option<u64>,
+}
+
+impl RunOptions {
+    pub fn new(quiet: bool) -> Self {
+        Self { quiet, inject_nonfinite_at: None }
+    }
+}
+
+/// The kernel metrics that must stay finite: losses and what they are made of.
+fn watched_metric(name: &str) -> bool {
+    name.contains("loss") || matches!(name, "approx_kl" | "entropy" | "alpha" | "action_std" | "q_mean")
+}
+
+/// [`run_training`], rolling back to the last checkpoint with smaller learning rates
+/// when a loss goes non-finite (`train.on_nonfinite`, up to `train.max_rollbacks`
+/// times). Each rollback rewrites the run's `config.toml` with the scaled learning
+/// rates, so a later `--resume` goes on with them.
+pub fn run_pipeline(
+    backend: &dyn Backend,
+    cfg: &PipelineConfig,
+    run: &RunDir,
+    opts: RunOptions,
+    resume: bool,
+) -> Result<RunSummary, OrchestratorError> {
+    let mut cfg = cfg.clone();
+    let mut opts = RunOptions { inject_nonfinite_at: (cfg.train.inject_nonfinite_at > 0).then_some(cfg.train.inject_nonfinite_at), ..opts };
+    let mut resume = resume;
+    let mut rollbacks = 0;
+    loop {
+        match run_training(backend, &cfg, run, opts, resume) {
+            Err(OrchestratorError::NonFinite { phase, iteration, metric, value })
+                if cfg.train.on_nonfinite == bigrasp_config::NonFinitePolicy::Rollback && rollbacks < cfg.train.max_rollbacks =>
+            {
+                rollbacks += 1;
+                cfg = cfg.with_learning_rates_scaled(cfg.train.rollback_lr_factor);
+                tracing::warn!(
+                    phase = %phase, iteration, metric = %metric, value, rollback = rollbacks,
+                    ppo_learning_rate = cfg.ppo.learning_rate, sac_learning_rate = cfg.sac.learning_rate,
+                    "non-finite loss: rolling back to the last checkpoint with smaller learning rates"
+                );
+                write_atomic(&run.config(), cfg.to_toml().as_bytes())?;
+                opts.inject_nonfinite_at = None;
+                resume = true;
+            }
+            Err(OrchestratorError::NonFinite { phase, iteration, metric, value }) => {
+                let policy = match cfg.train.on_nonfinite {
+                    bigrasp_config::NonFinitePolicy::Rollback => "rollback",
+                    bigrasp_config::NonFinitePolicy::Stop => "stop",
+                };
+                return Err(OrchestratorError::Diverged(format!(
+                    "{phase} iteration {iteration}: `{metric}` is {value} after {rollbacks} rollback(s) \
+                     (train.on_nonfinite = \"{policy}\", train.max_rollbacks = {}); the last good checkpoint is kept: \
+                     lower the learning rates and `run --resume`, or check the task's physics",
+                    cfg.train.max_rollbacks
+                )));
+            }
+            Ok(mut summary) => {
+                summary.rollbacks = rollbacks;
+                if rollbacks > 0 {
+                    write_atomic(&run.summary(), &serde_json::to_vec_pretty(&summary).expect("summary serialises"))?;
+                }
+                return Ok(summary);
+            }
+            Err(e) => return Err(e),
+        }
+    }
 }
 
 /// What a finished (or interrupted) run reports, also written as `summary.json`.
@@ -221,6 +319,9 @@ pub struct RunSummary {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub preference: Option<PreferenceSummary>,
     pub interrupted: bool,
+    /// Rollbacks after non-finite losses (`train.on_nonfinite`).
+    #[serde(default)]
+    pub rollbacks: u32,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -243,6 +344,93 @@ pub struct PhaseSummary {
     pub best_checkpoint: Option<String>,
 }
 
+impl PhaseSummary {
+    fn empty() -> Self {
+        Self { iterations: 0, env_steps: 0, wall_time_s: 0.0, env_steps_per_s: 0.0, final_eval: None, best_success_once: None, best_checkpoint: None }
+    }
+}
+
+/// What the orchestrator needs to go on from a checkpoint, written as its
+/// `manifest.json` (last, so its presence marks the checkpoint complete).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CheckpointManifest {
+    pub format: u32,
+    /// "pretrain", "base" or "adaptation".
+    pub phase: String,
+    pub iteration: u64,
+    pub env_steps: u64,
+    /// The phase's best evaluation so far (success_once, checkpoint name).
+    #[serde(default)]
+    pub best: Option<(f64, String)>,
+    /// The phase's final evaluation row so far.
+    #[serde(default)]
+    pub last_eval: Option<serde_json::Value>,
+    /// Wall time of the phase so far and the part of it spent in timed iterations.
+    #[serde(default)]
+    pub wall_time_s: f64,
+    #[serde(default)]
+    pub train_time_s: f64,
+    /// Iterations timed into `train_time_s` (a process's first one compiles and is not).
+    #[serde(default)]
+    pub timed_iterations: u64,
+    /// The preference loop's counters and teacher state (Bi-GRASP base phase).
+    #[serde(default)]
+    pub preference: Option<preference::PreferenceState>,
+}
+
+pub const MANIFEST_FORMAT: u32 = 2;
+
+impl CheckpointManifest {
+    /// The manifest of a run's complete checkpoint `name`, if there is one.
+    pub fn read(run: &RunDir, name: &str) -> Result<Option<Self>, OrchestratorError> {
+        let path = run.checkpoint(name).join(bigrasp_store::CHECKPOINT_MANIFEST);
+        if !path.is_file() {
+            return Ok(None);
+        }
+        let bytes = std::fs::read(&path).map_err(|e| OrchestratorError::Invalid(format!("{}: {e}", path.display())))?;
+        let manifest: Self = serde_json::from_slice(&bytes).map_err(|e| {
+            OrchestratorError::Invalid(format!("{}: not a checkpoint manifest this version can resume from ({e})", path.display()))
+        })?;
+        if manifest.format != MANIFEST_FORMAT {
+            return Err(OrchestratorError::Invalid(format!(
+                "{}: checkpoint format {} (this version resumes format {MANIFEST_FORMAT})",
+                path.display(),
+                manifest.format
+            )));
+        }
+        Ok(Some(manifest))
+    }
+}
+
+/// Phases that finished, with their summaries (`phases.json`), so a resumed run skips them.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+struct FinishedPhases {
+    #[serde(default)]
+    pretrain: Option<PhaseSummary>,
+    #[serde(default)]
+    base: Option<PhaseSummary>,
+    #[serde(default)]
+    adaptation: Option<PhaseSummary>,
+}
+
+const PHASES_FILE: &str = "phases.json";
+
+impl FinishedPhases {
+    fn read(run: &RunDir) -> Result<Self, OrchestratorError> {
+        let path = run.root.join(PHASES_FILE);
+        if !path.is_file() {
+            return Ok(Self::default());
+        }
+        let bytes = std::fs::read(&path).map_err(|e| OrchestratorError::Invalid(format!("{}: {e}", path.display())))?;
+        serde_json::from_slice(&bytes).map_err(|e| OrchestratorError::Invalid(format!("{}: {e}", path.display())))
+    }
+
+    fn write(&self, run: &RunDir) -> Result<(), OrchestratorError> {
+        write_atomic(&run.root.join(PHASES_FILE), &serde_json::to_vec_pretty(self).expect("phases serialise"))?;
+        Ok(())
+    }
+}
+
 fn row_json(row: &[(String, Value)]) -> serde_json::Value {
     serde_json::Value::Object(row.iter().map(|(k, v)| (k.clone(), v.to_json())).collect())
 }
@@ -262,81 +450,107 @@ struct Phase {
 }
 
 /// Train a base policy (and, when `[adaptation]` is enabled, its RMA adapter next):
-/// iterations, periodic evaluation, checkpoints, summary.
+/// iterations, periodic evaluation, checkpoints, summary. With `resume`, phases that
+/// finished are skipped and the phase that was cut goes on from its `latest`
+/// checkpoint; its tables are cut back to that checkpoint first, so no iteration
+/// appears twice.
 pub fn run_training(
     backend: &dyn Backend,
     cfg: &PipelineConfig,
     run: &RunDir,
     opts: RunOptions,
+    resume: bool,
 ) -> Result<RunSummary, OrchestratorError> {
     let device = backend.device()?;
-    tracing::info!(task = %cfg.task.name, num_envs = cfg.task.num_envs, device = %device, "building kernels (first iteration compiles)");
-    let build_start = Instant::now();
-    let mut trainer = backend.new_trainer(&cfg.to_json())?;
-    tracing::info!(built_in_s = build_start.elapsed().as_secs_f64(), "kernels built");
-
-    let mut pretraining = None;
-    let mut preference_loop = None;
+    let mut finished = if resume { FinishedPhases::read(run)? } else { FinishedPhases::default() };
+    let checkpoint = |name: &str| if resume { CheckpointManifest::read(run, name) } else { Ok(None) };
     let mut interrupted = false;
-    if cfg.preference.enabled {
-        let task = backend.tasks()?.into_iter().find(|t| t.name == cfg.task.name).map_or_else(|| cfg.task.name.clone(), |t| t.description);
-        let mut prefs = preference::PreferenceLoop::new(cfg, run.root.join("preferences.arrow"), task)?;
-        let steps = trainer.env_steps_per_iteration()?.max(1);
-        let pretrain_iterations = cfg.preference.pretrain_env_steps.div_ceil(steps);
-        if pretrain_iterations > 0 {
-            tracing::info!(iterations = pretrain_iterations, "unsupervised pretraining (state-entropy reward)");
-            trainer.set_phase("pretrain")?;
-            let phase = Phase {
-                name: "pretrain",
-                metrics: run.root.join("pretrain_metrics.arrow"),
-                eval: run.root.join("pretrain_eval.arrow"),
-                checkpoint_prefix: "pretrain_",
-                iterations: pretrain_iterations,
-                eval_every: 0,
-                best_after_env_steps: u64::MAX,
-            };
-            let (summary, stopped) = run_phase(backend, cfg, run, opts, trainer.as_mut(), &phase, None)?;
-            interrupted = stopped;
-            pretraining = Some(summary);
+    let mut preference = None;
+    // The phase an interrupt cut short, with what it did.
+    let mut cut: Option<(&str, PhaseSummary)> = None;
+
+    if finished.base.is_none() {
+        tracing::info!(task = %cfg.task.name, num_envs = cfg.task.num_envs, device = %device, "building kernels (first iteration compiles)");
+        let build_start = Instant::now();
+        let mut trainer = backend.new_trainer(&cfg.to_json())?;
+        tracing::info!(built_in_s = build_start.elapsed().as_secs_f64(), "kernels built");
+        let base_resume = checkpoint("latest")?;
+        let mut preference_loop = None;
+        if cfg.preference.enabled {
+            let task = backend.tasks()?.into_iter().find(|t| t.name == cfg.task.name).map_or_else(|| cfg.task.name.clone(), |t| t.description);
+            let state = base_resume.as_ref().and_then(|m| m.preference.clone());
+            let mut prefs = preference::PreferenceLoop::new(cfg, run.root.join("preferences.arrow"), task, resume.then_some(state.unwrap_or_default()))?;
+            if base_resume.is_none() {
+                let steps = trainer.env_steps_per_iteration()?.max(1);
+                let pretrain_iterations = cfg.preference.pretrain_env_steps.div_ceil(steps);
+                if pretrain_iterations > 0 && finished.pretrain.is_none() {
+                    tracing::info!(iterations = pretrain_iterations, "unsupervised pretraining (state-entropy reward)");
+                    trainer.set_phase("pretrain")?;
+                    let phase = Phase {
+                        name: "pretrain",
+                        metrics: run.root.join("pretrain_metrics.arrow"),
+                        eval: run.root.join("pretrain_eval.arrow"),
+                        checkpoint_prefix: "pretrain_",
+                        iterations: pretrain_iterations,
+                        eval_every: 0,
+                        best_after_env_steps: u64::MAX,
+                    };
+                    let start = load_resume_point(trainer.as_mut(), run, "pretrain_latest", checkpoint("pretrain_latest")?)?;
+                    let (summary, stopped) = run_phase(backend, cfg, run, opts, trainer.as_mut(), &phase, None, start)?;
+                    interrupted = stopped;
+                    if stopped {
+                        cut = Some(("pretrain", summary));
+                    } else {
+                        finished.pretrain = Some(summary);
+                        finished.write(run)?;
+                    }
+                } else if pretrain_iterations > 0 {
+                    // Pretraining finished, the base phase had not checkpointed yet.
+                    trainer.load_checkpoint(&run.checkpoint("pretrain_latest"))?;
+                }
+                if !interrupted {
+                    trainer.set_phase("train")?;
+                    prefs.initial_round(trainer.as_mut())?;
+                }
+            }
+            preference_loop = Some(prefs);
         }
         if !interrupted {
-            trainer.set_phase("train")?;
-            prefs.initial_round(trainer.as_mut())?;
+            tracing::info!("base policy phase");
+            let base = Phase {
+                name: "base",
+                metrics: run.metrics(),
+                eval: run.eval(),
+                checkpoint_prefix: "",
+                iterations: cfg.num_iterations(),
+                eval_every: u64::from(cfg.eval.every),
+                best_after_env_steps: if cfg.randomization.enabled { cfg.randomization.end_step } else { 0 },
+            };
+            let start = load_resume_point(trainer.as_mut(), run, "latest", base_resume)?;
+            let (summary, stopped) = run_phase(backend, cfg, run, opts, trainer.as_mut(), &base, preference_loop.as_mut(), start)?;
+            interrupted = stopped;
+            if stopped {
+                cut = Some(("base", summary));
+            } else {
+                finished.base = Some(summary);
+                finished.write(run)?;
+            }
         }
-        preference_loop = Some(prefs);
-    }
-    tracing::info!("base policy phase");
-    let base = Phase {
-        name: "base",
-        metrics: run.metrics(),
-        eval: run.eval(),
-        checkpoint_prefix: "",
-        iterations: cfg.num_iterations(),
-        eval_every: u64::from(cfg.eval.every),
-        best_after_env_steps: if cfg.randomization.enabled { cfg.randomization.end_step } else { 0 },
-    };
-    let base_summary = if interrupted {
-        PhaseSummary { iterations: 0, env_steps: 0, wall_time_s: 0.0, env_steps_per_s: 0.0, final_eval: None, best_success_once: None, best_checkpoint: None }
-    } else {
-        let (summary, stopped) = run_phase(backend, cfg, run, opts, trainer.as_mut(), &base, preference_loop.as_mut())?;
-        interrupted = stopped;
-        summary
-    };
-    let preference = match preference_loop.as_mut() {
-        Some(prefs) => {
+        if let Some(prefs) = preference_loop.as_mut() {
             prefs.finish(trainer.as_mut())?;
             let accuracy = prefs.teacher_accuracy();
-            Some(PreferenceSummary { queries: prefs.queries_total(), teacher_accuracy: accuracy.is_finite().then_some(accuracy) })
+            preference = Some(PreferenceSummary { queries: prefs.queries_total(), teacher_accuracy: accuracy.is_finite().then_some(accuracy) });
         }
-        None => None,
-    };
-    drop(preference_loop);
-    drop(trainer);
+    } else if cfg.preference.enabled {
+        let state = CheckpointManifest::read(run, "latest")?.and_then(|m| m.preference).unwrap_or_default();
+        let accuracy = state.teacher_accuracy();
+        preference = Some(PreferenceSummary { queries: state.queries_total, teacher_accuracy: accuracy.is_finite().then_some(accuracy) });
+    }
 
-    let mut adaptation = None;
-    if cfg.adaptation.enabled && !interrupted {
+    if cfg.adaptation.enabled && !interrupted && finished.adaptation.is_none() {
         // Report 4.1.3: the adapter learns from the base policy chosen by evaluation.
-        let base_ckpt = if base_summary.best_checkpoint.is_some() { "best" } else { "latest" };
+        let base_best = finished.base.as_ref().and_then(|b| b.best_checkpoint.as_ref());
+        let base_ckpt = if base_best.is_some() { "best" } else { "latest" };
         tracing::info!(base_checkpoint = base_ckpt, "adaptation phase (base policy and encoder frozen)");
         let mut adapter = backend.new_adapter(&cfg.to_json(), &run.checkpoint(base_ckpt))?;
         let steps = adapter.env_steps_per_iteration()?.max(1);
@@ -349,28 +563,51 @@ pub fn run_training(
             eval_every: u64::from(cfg.adaptation.eval_every),
             best_after_env_steps: 0,
         };
-        let (summary, stopped) = run_phase(backend, cfg, run, opts, adapter.as_mut(), &phase, None)?;
+        let start = load_resume_point(adapter.as_mut(), run, "adapter_latest", checkpoint("adapter_latest")?)?;
+        let (summary, stopped) = run_phase(backend, cfg, run, opts, adapter.as_mut(), &phase, None, start)?;
         interrupted = stopped;
-        adaptation = Some(summary);
+        if stopped {
+            cut = Some(("adaptation", summary));
+        } else {
+            finished.adaptation = Some(summary);
+            finished.write(run)?;
+        }
     }
 
+    let mut cut_phase = |name: &str| cut.take_if(|(n, _)| *n == name).map(|(_, s)| s);
     let summary = RunSummary {
         run_dir: run.root.clone(),
         task: cfg.task.name.clone(),
         device,
-        base: base_summary,
-        adaptation,
-        pretraining,
+        pretraining: finished.pretrain.or_else(|| cut_phase("pretrain")),
+        base: finished.base.or_else(|| cut_phase("base")).unwrap_or_else(PhaseSummary::empty),
+        adaptation: finished.adaptation.or_else(|| cut_phase("adaptation")),
         preference,
         interrupted,
+        rollbacks: 0,
     };
     write_atomic(&run.summary(), &serde_json::to_vec_pretty(&summary).expect("summary serialises"))?;
     Ok(summary)
 }
 
+/// Load checkpoint `name` into `trainer` when resuming from it.
+fn load_resume_point(
+    trainer: &mut dyn Trainer,
+    run: &RunDir,
+    name: &str,
+    manifest: Option<CheckpointManifest>,
+) -> Result<Option<CheckpointManifest>, OrchestratorError> {
+    if let Some(m) = &manifest {
+        tracing::info!(checkpoint = name, iteration = m.iteration, "resuming");
+        trainer.load_checkpoint(&run.checkpoint(name))?;
+    }
+    Ok(manifest)
+}
+
 /// One phase: `phase.iterations` fused kernel iterations with metrics rows, evaluations
 /// every `eval_every` (and at the end), the best and latest checkpoints. Returns the
 /// phase's summary and whether the user interrupted it.
+#[allow(clippy::too_many_arguments)]
 fn run_phase(
     backend: &dyn Backend,
     cfg: &PipelineConfig,
@@ -379,13 +616,17 @@ fn run_phase(
     trainer: &mut dyn Trainer,
     phase: &Phase,
     mut preferences: Option<&mut preference::PreferenceLoop>,
+    resume: Option<CheckpointManifest>,
 ) -> Result<(PhaseSummary, bool), OrchestratorError> {
     let steps_per_iter = trainer.env_steps_per_iteration()?;
     let iterations = phase.iterations;
-    tracing::info!(phase = phase.name, iterations, steps_per_iter, "training");
+    let first = resume.as_ref().map_or(0, |m| m.iteration);
+    tracing::info!(phase = phase.name, iterations, first_iteration = first + 1, steps_per_iter, "training");
 
-    let mut metrics = TableWriter::create(phase.metrics.clone());
-    let mut evals = TableWriter::create(phase.eval.clone());
+    // Rows after the checkpoint were made by iterations that are about to run again.
+    let upto = |row: &bigrasp_store::Row| get_i64(row, "iteration").is_some_and(|i| i as u64 <= first);
+    let (mut metrics, _) = TableWriter::reopen(phase.metrics.clone(), upto)?;
+    let (mut evals, _) = TableWriter::reopen(phase.eval.clone(), upto)?;
     let progress = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(iterations) };
     progress.set_style(
         ProgressStyle::with_template("{spinner} [{elapsed_precise}] {prefix} {bar:30} {pos}/{len} it  {msg}")
@@ -396,30 +637,40 @@ fn run_phase(
     progress.enable_steady_tick(Duration::from_millis(250));
 
     let start = Instant::now();
-    let mut train_time_s = 0.0;
-    let mut best: Option<(f64, String)> = None;
-    let mut final_eval = None;
+    let earlier_wall_s = resume.as_ref().map_or(0.0, |m| m.wall_time_s);
+    let mut train_time_s = resume.as_ref().map_or(0.0, |m| m.train_time_s);
+    let mut timed_iterations = resume.as_ref().map_or(0, |m| m.timed_iterations);
+    let mut best: Option<(f64, String)> = resume.as_ref().and_then(|m| m.best.clone());
+    let mut final_eval = resume.as_ref().and_then(|m| m.last_eval.clone());
     let mut last_log = Instant::now();
-    let mut done_iterations = 0;
+    let mut done_iterations = first;
+    progress.set_position(first);
     let mut interrupted = false;
     let ckpt_every = u64::from(cfg.train.checkpoint_every);
     let best_name = format!("{}best", phase.checkpoint_prefix);
     let latest_name = format!("{}latest", phase.checkpoint_prefix);
 
-    for it in 1..=iterations {
+    for it in first + 1..=iterations {
         let t0 = Instant::now();
         let out = trainer.train_iteration()?;
         let dt = t0.elapsed().as_secs_f64();
+        for (name, value) in &out {
+            let x = scalar(value).as_f64().unwrap_or(0.0);
+            if watched_metric(name) && !x.is_finite() {
+                return Err(OrchestratorError::NonFinite { phase: phase.name.into(), iteration: it, metric: name.clone(), value: x });
+            }
+        }
         let env_steps = it * steps_per_iter;
         let sps = steps_per_iter as f64 / dt;
-        // The first iteration includes compilation; the run's throughput counts from the second.
-        if it > 1 {
+        // The first iteration of a process includes compilation: throughput counts the rest.
+        if it > first + 1 {
             train_time_s += dt;
+            timed_iterations += 1;
         }
         let mut row = vec![
             ("iteration".to_string(), Value::I64(it as i64)),
             ("env_steps".to_string(), Value::I64(env_steps as i64)),
-            ("wall_time_s".to_string(), Value::F64(start.elapsed().as_secs_f64())),
+            ("wall_time_s".to_string(), Value::F64(earlier_wall_s + start.elapsed().as_secs_f64())),
             ("iteration_time_s".to_string(), Value::F64(dt)),
             ("env_steps_per_s".to_string(), Value::F64(sps)),
         ];
@@ -429,11 +680,15 @@ fn run_phase(
         }
         metrics.append(&row)?;
         done_iterations = it;
+        if phase.name == "base" && opts.inject_nonfinite_at == Some(it) {
+            tracing::warn!(iteration = it, "train.inject_nonfinite_at: poisoning the policy parameters with NaN");
+            trainer.poison_parameters()?;
+        }
 
         let success = get_f64(&row, "success_once").unwrap_or(f64::NAN);
         progress.set_position(it);
         progress.set_message(format!("{:.0} steps/s  train success_once {:.3}", sps, success));
-        if last_log.elapsed() > Duration::from_secs(30) || it == 1 {
+        if last_log.elapsed() > Duration::from_secs(30) || it == first + 1 {
             tracing::info!(phase = phase.name, iteration = it, env_steps, env_steps_per_s = sps as u64, success_once = success, "progress");
             last_log = Instant::now();
         }
@@ -452,14 +707,21 @@ fn run_phase(
             let s = get_f64(&row, "success_once").unwrap_or(0.0);
             tracing::info!(phase = phase.name, iteration = it, eval_success_once = s, eval_success_at_end = get_f64(&row, "success_at_end"), "evaluation");
             progress.println(format!("{} eval @ {env_steps} steps: success_once {s:.3}", phase.name));
-            if env_steps >= phase.best_after_env_steps && best.as_ref().is_none_or(|(b, _)| s > *b) {
-                save_checkpoint(trainer, run, &best_name, it, env_steps)?;
-                best = Some((s, best_name.clone()));
-            }
             final_eval = Some(row_json(&row));
+            if env_steps >= phase.best_after_env_steps && best.as_ref().is_none_or(|(b, _)| s > *b) {
+                best = Some((s, best_name.clone()));
+                let manifest = manifest(phase, it, env_steps, &best, &final_eval, (earlier_wall_s + start.elapsed().as_secs_f64(), train_time_s, timed_iterations), None);
+                save_checkpoint(trainer, run, &best_name, &manifest)?;
+            }
         }
         if it % ckpt_every == 0 || last {
-            save_checkpoint(trainer, run, &latest_name, it, env_steps)?;
+            // An answer still out is folded in first, so the checkpoint holds every label asked for.
+            let prefs = match preferences.as_deref_mut() {
+                Some(p) => Some(p.settle(trainer)?),
+                None => None,
+            };
+            let manifest = manifest(phase, it, env_steps, &best, &final_eval, (earlier_wall_s + start.elapsed().as_secs_f64(), train_time_s, timed_iterations), prefs);
+            save_checkpoint(trainer, run, &latest_name, &manifest)?;
         }
         if stop {
             interrupted = true;
@@ -470,10 +732,10 @@ fn run_phase(
     progress.finish_and_clear();
     metrics.finish()?;
     evals.finish()?;
-    let wall = start.elapsed().as_secs_f64();
+    let wall = earlier_wall_s + start.elapsed().as_secs_f64();
     let env_steps = done_iterations * steps_per_iter;
-    let timed_sps = if done_iterations > 1 && train_time_s > 0.0 {
-        ((done_iterations - 1) * steps_per_iter) as f64 / train_time_s
+    let timed_sps = if timed_iterations > 0 && train_time_s > 0.0 {
+        (timed_iterations * steps_per_iter) as f64 / train_time_s
     } else {
         env_steps as f64 / wall
     };
@@ -489,8 +751,32 @@ fn run_phase(
     Ok((summary, interrupted))
 }
 
-fn save_checkpoint(trainer: &mut dyn Trainer, run: &RunDir, name: &str, iteration: u64, env_steps: u64) -> Result<(), OrchestratorError> {
-    let manifest = serde_json::json!({"iteration": iteration, "env_steps": env_steps, "format": 1});
+/// `times`: (wall, timed iteration seconds, timed iterations) of the phase so far.
+fn manifest(
+    phase: &Phase,
+    iteration: u64,
+    env_steps: u64,
+    best: &Option<(f64, String)>,
+    last_eval: &Option<serde_json::Value>,
+    (wall_time_s, train_time_s, timed_iterations): (f64, f64, u64),
+    preference: Option<preference::PreferenceState>,
+) -> CheckpointManifest {
+    CheckpointManifest {
+        format: MANIFEST_FORMAT,
+        phase: phase.name.to_string(),
+        iteration,
+        env_steps,
+        best: best.clone(),
+        last_eval: last_eval.clone(),
+        wall_time_s,
+        train_time_s,
+        timed_iterations,
+        preference,
+    }
+}
+
+fn save_checkpoint(trainer: &mut dyn Trainer, run: &RunDir, name: &str, manifest: &CheckpointManifest) -> Result<(), OrchestratorError> {
+    let manifest = serde_json::to_value(manifest).expect("manifest serialises");
     let mut kernel_error = None;
     let result = publish_checkpoint(&run.checkpoint(name), &manifest, |dir| {
         trainer.save_checkpoint(dir).map_err(|e| {

@@ -10,11 +10,13 @@
 //! Every answer is appended to `preferences.arrow` (flushed) the moment the teacher
 //! gives it, from the teacher's task, so a killed run keeps every label it paid for.
 
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use bigrasp_config::PipelineConfig;
-use bigrasp_store::{TableWriter, Value};
+use bigrasp_store::{Row, TableWriter, Value};
+use serde::{Deserialize, Serialize};
 use bigrasp_teacher::scripted::{bpref_margin, ScriptedTeacher};
 use bigrasp_teacher::{Label, LabelRecord, Query, Teacher, TeacherError};
 use bigrasp_store::StoreError;
@@ -26,9 +28,38 @@ use crate::{KernelError, KernelOutput, KernelValue, OrchestratorError, Trainer};
 
 type RoundResult = (Box<dyn Teacher>, Vec<Query>, Result<Vec<LabelRecord>, TeacherError>, RoundLog);
 
+/// The loop's counters and the teacher's state, saved with every base checkpoint.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct PreferenceState {
+    pub next_query_id: u64,
+    pub queries_total: u64,
+    pub labels_total: u64,
+    /// Preferences that agree with ground truth, of `judged` that could.
+    pub agreeing: u64,
+    pub judged: u64,
+    pub rounds_deferred: u64,
+    /// The last reward-model update's metrics.
+    pub last_reward: Vec<(String, f64)>,
+    /// [`Teacher::save_state`].
+    pub teacher: Vec<u64>,
+}
+
+impl PreferenceState {
+    /// The teacher's agreement with ground truth so far (NaN before any preference).
+    pub fn teacher_accuracy(&self) -> f64 {
+        if self.judged > 0 {
+            self.agreeing as f64 / self.judged as f64
+        } else {
+            f64::NAN
+        }
+    }
+}
+
 /// What the teacher's task learned while storing one round's answers.
 #[derive(Default)]
 struct RoundLog {
+    /// Queries sent to the teacher (the others were answered before a resume).
+    asked: usize,
     /// VLM answers whose query failed (HTTP, parse of the response, caps).
     failed: usize,
     first_failure: Option<String>,
@@ -83,13 +114,10 @@ pub struct PreferenceLoop {
     per_round: u32,
     max_queries: u32,
     asynchronous: bool,
-    next_query_id: u64,
-    queries_total: u64,
-    labels_total: u64,
-    agreeing: u64,
-    judged: u64,
-    rounds_deferred: u64,
-    last_reward: Vec<(String, Value)>,
+    counts: PreferenceState,
+    /// Answers stored after the checkpoint a run resumed from, by query id: when the
+    /// resumed run asks the same pair again it gets the stored answer, not a new bill.
+    prepaid: HashMap<u64, (Row, LabelRecord)>,
 }
 
 fn teacher_error(e: TeacherError) -> OrchestratorError {
@@ -153,8 +181,15 @@ fn target(label: Label) -> Option<f64> {
 }
 
 impl PreferenceLoop {
-    pub fn new(cfg: &PipelineConfig, preferences: PathBuf, task_description: String) -> Result<Self, OrchestratorError> {
-        let (teacher, vlm, image_size): (Box<dyn Teacher>, _, _) = match cfg.preference.teacher {
+    /// `resume`: the state of the checkpoint a run goes on from; `preferences.arrow`
+    /// keeps the answers to its queries and hands the later ones to `prepaid`.
+    pub fn new(
+        cfg: &PipelineConfig,
+        preferences: PathBuf,
+        task_description: String,
+        resume: Option<PreferenceState>,
+    ) -> Result<Self, OrchestratorError> {
+        let (mut teacher, vlm, image_size): (Box<dyn Teacher>, _, _) = match cfg.preference.teacher {
             bigrasp_config::TeacherKind::Scripted => (
                 Box::new(
                     ScriptedTeacher::new(&cfg.scripted_teacher)
@@ -167,6 +202,24 @@ impl PreferenceLoop {
                 let teacher = new_vlm_teacher(cfg)?;
                 let handle = teacher.handle();
                 (Box::new(teacher), Some(handle), Some(cfg.preference.image_size))
+            }
+        };
+        let (store, counts, prepaid) = match resume {
+            None => (TableWriter::create(preferences), PreferenceState::default(), HashMap::new()),
+            Some(counts) => {
+                let asked_before = |row: &Row| query_id(row).is_some_and(|id| id < counts.next_query_id);
+                let (store, later) = TableWriter::reopen(preferences, asked_before)?;
+                // Only a paying teacher's answers are reused: the scripted teacher, its
+                // random stream restored, answers a repeated query exactly as before.
+                let prepaid = if vlm.is_some() {
+                    later.into_iter().filter_map(|row| Some((query_id(&row)?, (record_from_row(&row)?, row)))).map(|(id, (rec, row))| (id, (row, rec))).collect()
+                } else {
+                    HashMap::new()
+                };
+                if !counts.teacher.is_empty() {
+                    teacher.load_state(&counts.teacher).map_err(teacher_error)?;
+                }
+                (store, counts, prepaid)
             }
         };
         // Two workers: labelling (HTTP for the VLM teacher) progresses while Python trains.
@@ -183,20 +236,25 @@ impl PreferenceLoop {
             privileged_hint: cfg.vlm_teacher.privileged_hint,
             runtime,
             pending: None,
-            store: Arc::new(Mutex::new(TableWriter::create(preferences))),
+            store: Arc::new(Mutex::new(store)),
             task: task_description,
             query_every: u64::from(cfg.preference.query_every),
             per_round: cfg.preference.queries_per_round,
             max_queries: cfg.preference.max_queries,
             asynchronous: cfg.preference.asynchronous,
-            next_query_id: 0,
-            queries_total: 0,
-            labels_total: 0,
-            agreeing: 0,
-            judged: 0,
-            rounds_deferred: 0,
-            last_reward: Vec::new(),
+            counts,
+            prepaid,
         })
+    }
+
+    /// Fold in a round still out and return the state to checkpoint.
+    pub fn settle(&mut self, trainer: &mut dyn Trainer) -> Result<PreferenceState, OrchestratorError> {
+        if self.pending.is_some() {
+            self.collect_pending(trainer)?;
+        }
+        let mut state = self.counts.clone();
+        state.teacher = self.teacher.as_ref().map(|t| t.save_state()).unwrap_or_default();
+        Ok(state)
     }
 
     /// The first round, right after pretraining (PEBBLE: fit the reward on uniform
@@ -217,7 +275,7 @@ impl PreferenceLoop {
         }
         if iteration % self.query_every == 0 {
             if self.pending.is_some() {
-                self.rounds_deferred += 1;
+                self.counts.rounds_deferred += 1;
             } else if let Some(handle) = self.start_round(trainer)? {
                 if self.asynchronous {
                     self.pending = Some(handle);
@@ -247,13 +305,13 @@ impl PreferenceLoop {
 
     /// Sample queries and spawn the teacher on them; None once the query cap is spent.
     fn start_round(&mut self, trainer: &mut dyn Trainer) -> Result<Option<JoinHandle<RoundResult>>, OrchestratorError> {
-        let left = u64::from(self.max_queries).saturating_sub(self.queries_total);
+        let left = u64::from(self.max_queries).saturating_sub(self.counts.queries_total);
         let count = left.min(u64::from(self.per_round)) as u32;
         if count == 0 {
             return Ok(None);
         }
         let out = trainer.sample_queries(count)?;
-        let mut queries = queries_from(&out, self.next_query_id, &self.task)?;
+        let mut queries = queries_from(&out, self.counts.next_query_id, &self.task)?;
         if let Some(size) = self.image_size {
             let images = trainer.query_images(size, size)?;
             if images.len() != queries.len() {
@@ -261,13 +319,25 @@ impl PreferenceLoop {
             }
             queries = queries.into_iter().zip(images).map(|(q, (a, b))| q.with_images(a, b)).collect();
         }
-        if let (true, Some(vlm)) = (self.privileged_hint, &self.vlm) {
-            for (query, hint) in queries.iter().zip(hints_from(&out)?) {
-                vlm.add_hint(query.query_id, hint);
+        // Answers stored before a resume, for the same pair under the same id, are reused.
+        let mut reused = Vec::new();
+        for q in &queries {
+            let same_pair = |(_, r): &(Row, LabelRecord)| r.first_index == q.first_index && r.second_index == q.second_index;
+            if let Some((row, record)) = self.prepaid.remove(&q.query_id).filter(same_pair) {
+                lock(&self.store).append(&row)?;
+                reused.push(record);
             }
         }
-        self.next_query_id += queries.len() as u64;
-        self.queries_total += queries.len() as u64;
+        let ask: Vec<Query> = queries.iter().filter(|q| !reused.iter().any(|r| r.query_id == q.query_id)).cloned().collect();
+        if let (true, Some(vlm)) = (self.privileged_hint, &self.vlm) {
+            for (query, hint) in queries.iter().zip(hints_from(&out)?) {
+                if ask.iter().any(|a| a.query_id == query.query_id) {
+                    vlm.add_hint(query.query_id, hint);
+                }
+            }
+        }
+        self.counts.next_query_id += queries.len() as u64;
+        self.counts.queries_total += queries.len() as u64;
         let mut teacher = self.teacher.take().expect("one round at a time");
         let episode_return = scalar(&out, "recent_episode_return")?;
         let episode_length = scalar(&out, "episode_length")? as usize;
@@ -277,7 +347,7 @@ impl PreferenceLoop {
         }
         let (store, vlm) = (Arc::clone(&self.store), self.vlm.clone());
         Ok(Some(self.runtime.spawn(async move {
-            let log = Mutex::new(RoundLog::default());
+            let log = Mutex::new(RoundLog { asked: ask.len(), ..RoundLog::default() });
             let on_answer = |r: &LabelRecord| {
                 let detail = vlm.as_ref().and_then(|v| v.take_detail(r.query_id));
                 let mut log = lock(&log);
@@ -285,12 +355,18 @@ impl PreferenceLoop {
                     log.failed += 1;
                     log.first_failure = log.first_failure.take().or_else(|| d.reason.clone());
                 }
-                let Some(q) = queries.iter().find(|q| q.query_id == r.query_id) else { return };
+                let Some(q) = ask.iter().find(|q| q.query_id == r.query_id) else { return };
                 if log.store_error.is_none() {
                     log.store_error = lock(&store).append(&record_row(r, q, detail.as_ref())).err();
                 }
             };
-            let result = teacher.label_streaming(&queries, &on_answer).await;
+            let result = if ask.is_empty() { Ok(Vec::new()) } else { teacher.label_streaming(&ask, &on_answer).await };
+            // In the queries' order, the reused answers in their places.
+            let result = result.map(|asked| {
+                let mut all: Vec<LabelRecord> = asked.into_iter().chain(reused).collect();
+                all.sort_by_key(|r| queries.iter().position(|q| q.query_id == r.query_id));
+                all
+            });
             let log = log.into_inner().unwrap_or_else(|e| e.into_inner());
             (teacher, queries, result, log)
         })))
@@ -306,19 +382,19 @@ impl PreferenceLoop {
         if records.len() != queries.len() {
             return Err(OrchestratorError::Teacher(format!("teacher answered {} of {} queries", records.len(), queries.len())));
         }
-        if self.vlm.is_some() && !records.is_empty() && log.failed == records.len() {
+        if self.vlm.is_some() && log.asked > 0 && log.failed == log.asked {
             let reason = log.first_failure.unwrap_or_else(|| "no reason given".into());
             return Err(OrchestratorError::Teacher(format!(
                 "the VLM teacher failed on all {} queries of this round (check [vlm_teacher] and the endpoint, \
                  e.g. with `bigrasp-pipeline vlm-check`): {reason}",
-                records.len()
+                log.asked
             )));
         }
         let (mut first, mut second, mut labels) = (Vec::new(), Vec::new(), Vec::new());
         for r in &records {
             if let Some(agrees) = r.agrees {
-                self.judged += 1;
-                self.agreeing += u64::from(agrees);
+                self.counts.judged += 1;
+                self.counts.agreeing += u64::from(agrees);
             }
             if let Some(t) = target(r.label) {
                 first.push(r.first_index as i64);
@@ -326,22 +402,22 @@ impl PreferenceLoop {
                 labels.push(t);
             }
         }
-        self.labels_total += labels.len() as u64;
+        self.counts.labels_total += labels.len() as u64;
         if !labels.is_empty() {
             trainer.add_preferences(&first, &second, &labels)?;
             let out = trainer.train_reward()?;
-            self.last_reward = out.iter().map(|(k, v)| (k.clone(), crate::scalar(v))).collect();
+            self.counts.last_reward = out.iter().filter_map(|(k, v)| Some((k.clone(), crate::scalar(v).as_f64()?))).collect();
         }
         Ok(())
     }
 
     fn columns(&self) -> Vec<(String, Value)> {
-        let reward = |name: &str| self.last_reward.iter().find(|(k, _)| k == name).and_then(|(_, v)| v.as_f64()).unwrap_or(f64::NAN);
+        let reward = |name: &str| self.counts.last_reward.iter().find(|(k, _)| k == name).map_or(f64::NAN, |(_, v)| *v);
         let mut columns = vec![
-            ("queries_total".into(), Value::I64(self.queries_total as i64)),
-            ("labels_total".into(), Value::I64(self.labels_total as i64)),
+            ("queries_total".into(), Value::I64(self.counts.queries_total as i64)),
+            ("labels_total".into(), Value::I64(self.counts.labels_total as i64)),
             ("teacher_accuracy".into(), Value::F64(self.teacher_accuracy())),
-            ("rounds_deferred".into(), Value::I64(self.rounds_deferred as i64)),
+            ("rounds_deferred".into(), Value::I64(self.counts.rounds_deferred as i64)),
             ("labels_pending".into(), Value::Bool(self.pending.is_some())),
             ("reward_loss".into(), Value::F64(reward("reward_loss"))),
             ("reward_accuracy".into(), Value::F64(reward("reward_accuracy"))),
@@ -364,15 +440,11 @@ impl PreferenceLoop {
 
     /// The teacher's agreement with ground truth so far (NaN before any preference).
     pub fn teacher_accuracy(&self) -> f64 {
-        if self.judged > 0 {
-            self.agreeing as f64 / self.judged as f64
-        } else {
-            f64::NAN
-        }
+        self.counts.teacher_accuracy()
     }
 
     pub fn queries_total(&self) -> u64 {
-        self.queries_total
+        self.counts.queries_total
     }
 }
 
@@ -395,6 +467,49 @@ fn outcome_name(o: QueryOutcome) -> &'static str {
 
 /// One `preferences.arrow` row: the record, both images (empty for a scripted teacher)
 /// and the VLM's per-query details (defaults for a scripted teacher).
+fn query_id(row: &Row) -> Option<u64> {
+    row.iter().find(|(k, _)| k == "query_id").and_then(|(_, v)| if let Value::I64(i) = v { u64::try_from(*i).ok() } else { None })
+}
+
+/// The label record a stored row ([`record_row`]) was written from.
+fn record_from_row(row: &Row) -> Option<LabelRecord> {
+    let get = |name: &str| row.iter().find(|(k, _)| k == name).map(|(_, v)| v);
+    let int = |name: &str| if let Some(Value::I64(i)) = get(name) { Some(*i) } else { None };
+    let float = |name: &str| if let Some(Value::F64(x)) = get(name) { Some(*x) } else { None };
+    let text = |name: &str| if let Some(Value::Str(t)) = get(name) { Some(t.clone()) } else { None };
+    let label = |i: i64| match i {
+        0 => Some(Label::First),
+        1 => Some(Label::Second),
+        -1 => Some(Label::Skip),
+        _ => None,
+    };
+    let kind = text("label_kind")?;
+    let stored = if kind == "equal" { Label::Equal } else { label(int("label")?)? };
+    let ground_truth = match int("ground_truth")? {
+        0 => Label::First,
+        1 => Label::Second,
+        _ => Label::Equal,
+    };
+    let raw = |name: &str| text(name).filter(|t| !t.is_empty());
+    Some(LabelRecord {
+        query_id: u64::try_from(int("query_id")?).ok()?,
+        first_index: u64::try_from(int("first_index")?).ok()?,
+        second_index: u64::try_from(int("second_index")?).ok()?,
+        first_return: float("first_return")?,
+        second_return: float("second_return")?,
+        label: stored,
+        teacher: text("teacher")?,
+        ground_truth,
+        agrees: match int("agrees")? {
+            1 => Some(true),
+            0 => Some(false),
+            _ => None,
+        },
+        raw_stage1: raw("raw_stage1"),
+        raw_stage2: raw("raw_stage2"),
+    })
+}
+
 fn record_row(r: &LabelRecord, q: &Query, detail: Option<&QueryDetail>) -> Vec<(String, Value)> {
     let label = match r.label {
         Label::First => "first",

@@ -8,9 +8,10 @@
 use std::path::Path;
 
 use bigrasp_orchestrator::{Backend, KernelError, KernelOutput, KernelValue, TaskInfo, Trainer};
+use bigrasp_orchestrator::export::{ColumnData, RowChunk, RowColumn, RowStream};
 use numpy::{PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods};
 use pyo3::prelude::*;
-use pyo3::types::PyDict;
+use pyo3::types::{PyDict, PyIterator};
 
 const API: &str = "jax_kernels.api";
 const RUNTIME: &str = "jax_kernels.runtime";
@@ -69,7 +70,9 @@ struct PyBackend;
 impl Backend for PyBackend {
     fn configure(&self, platform: &str) -> Result<(), KernelError> {
         with_py(|py| {
-            py.import(RUNTIME)?.call_method1("configure", (platform,))?;
+            let runtime = py.import(RUNTIME)?;
+            runtime.call_method1("configure", (platform,))?;
+            runtime.call_method0("install_stop_handlers")?;
             Ok(())
         })
     }
@@ -114,9 +117,93 @@ impl Backend for PyBackend {
         with_py(|py| py.import(API)?.call_method1("render_pair", (config_json, size))?.extract())
     }
 
-    fn interrupted(&self) -> bool {
-        Python::attach(|py| py.check_signals().is_err())
+    fn render_episode(&self, config_json: &str, checkpoint: &Path, num_envs: u32, size: u32) -> Result<Vec<Vec<u8>>, KernelError> {
+        with_py(|py| {
+            let dir = checkpoint.to_string_lossy().into_owned();
+            py.import("jax_kernels.video")?.call_method1("episode_frames", (config_json, dir, num_envs, size))?.extract()
+        })
     }
+
+    fn interrupted(&self) -> bool {
+        // Runs the pending signal handlers, which only set the runtime's stop flag.
+        Python::attach(|py| {
+            let raised = py.check_signals().is_err();
+            let asked = py.import(RUNTIME).and_then(|m| m.call_method0("stop_requested")).and_then(|v| v.extract::<bool>());
+            raised || asked.unwrap_or(false)
+        })
+    }
+
+    fn export_trajectories(&self, request_json: &str) -> Result<Box<dyn RowStream>, KernelError> {
+        with_py(|py| {
+            let export = py.import(EXPORT)?.getattr("TrajectoryExport")?.call1((request_json,))?;
+            let json = py.import("json")?.call_method1("dumps", (export.getattr("info")?,))?.extract::<String>()?;
+            let info = serde_json::from_str(&json).map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))?;
+            let chunks = export.try_iter()?;
+            Ok(Box::new(PyRowStream { info, chunks: chunks.unbind() }) as Box<dyn RowStream>)
+        })
+    }
+}
+
+const EXPORT: &str = "jax_kernels.export";
+
+/// The chunks of a `jax_kernels.export.TrajectoryExport`, pulled one `next()` at a time.
+struct PyRowStream {
+    info: serde_json::Value,
+    chunks: Py<PyIterator>,
+}
+
+impl RowStream for PyRowStream {
+    fn info(&self) -> serde_json::Value {
+        self.info.clone()
+    }
+
+    fn next_chunk(&mut self) -> Result<Option<RowChunk>, KernelError> {
+        with_py(|py| match self.chunks.bind(py).clone().next() {
+            None => Ok(None),
+            Some(chunk) => row_chunk(&chunk?).map(Some),
+        })
+    }
+}
+
+/// dict[str, np.ndarray] of rows (1-d: a value per row, 2-d: a list per row) -> RowChunk.
+fn row_chunk(dict: &Bound<'_, PyAny>) -> PyResult<RowChunk> {
+    let dict = dict.downcast::<PyDict>()?;
+    let mut chunk = RowChunk::default();
+    for (i, (key, value)) in dict.iter().enumerate() {
+        let name: String = key.extract()?;
+        let array = value.downcast::<PyUntypedArray>()?;
+        let shape = array.shape().to_vec();
+        let width = match shape.len() {
+            1 => None,
+            2 => Some(shape[1]),
+            n => {
+                return Err(pyo3::exceptions::PyValueError::new_err(format!(
+                    "export column `{name}` has {n} dimensions; only 1 (a value per row) and 2 (a list per row) are accepted"
+                )))
+            }
+        };
+        if i == 0 {
+            chunk.rows = shape[0];
+        } else if shape[0] != chunk.rows {
+            return Err(pyo3::exceptions::PyValueError::new_err(format!(
+                "export column `{name}` has {} rows, the chunk's first column {}",
+                shape[0], chunk.rows
+            )));
+        }
+        let data = match array.dtype().kind() {
+            b'b' => ColumnData::Bool(value.downcast::<PyArrayDyn<bool>>()?.readonly().as_array().iter().copied().collect()),
+            b'i' | b'u' => {
+                let cast = value.call_method1("astype", ("int64",))?;
+                ColumnData::I64(cast.downcast::<PyArrayDyn<i64>>()?.readonly().as_array().iter().copied().collect())
+            }
+            _ => {
+                let cast = value.call_method1("astype", ("float32",))?;
+                ColumnData::F32(cast.downcast::<PyArrayDyn<f32>>()?.readonly().as_array().iter().copied().collect())
+            }
+        };
+        chunk.columns.push(RowColumn { name, width, data });
+    }
+    Ok(chunk)
 }
 
 /// Opaque handle on a `jax_kernels.api` trainer (PPO, SAC or the RMA adapter).
@@ -175,6 +262,13 @@ impl Trainer for PyTrainer {
 
     fn query_images(&mut self, width: u32, height: u32) -> Result<Vec<(Vec<u8>, Vec<u8>)>, KernelError> {
         with_py(|py| self.handle.bind(py).call_method1("query_images", (width, height))?.extract())
+    }
+
+    fn poison_parameters(&mut self) -> Result<(), KernelError> {
+        with_py(|py| {
+            self.handle.bind(py).call_method0("poison_parameters")?;
+            Ok(())
+        })
     }
 }
 

@@ -106,8 +106,14 @@ impl TableWriter {
     }
 
     pub fn append(&mut self, row: &Row) -> Result<(), StoreError> {
+        self.append_rows(std::slice::from_ref(row))
+    }
+
+    /// Append rows of one schema as one record batch, flushed.
+    pub fn append_rows(&mut self, rows: &[Row]) -> Result<(), StoreError> {
+        let Some(first) = rows.first() else { return Ok(()) };
         if self.schema.is_none() {
-            let fields: Vec<Field> = row.iter().map(|(name, v)| Field::new(name, v.data_type(), false)).collect();
+            let fields: Vec<Field> = first.iter().map(|(name, v)| Field::new(name, v.data_type(), false)).collect();
             let schema = Arc::new(Schema::new(fields));
             let file = File::create(&self.path).map_err(io_err(&self.path))?;
             let writer = FileWriter::try_new(BufWriter::new(file), &schema).map_err(arrow_err(&self.path))?;
@@ -115,33 +121,61 @@ impl TableWriter {
             self.schema = Some(schema);
         }
         let schema = self.schema.clone().expect("schema set above");
-        if schema.fields().len() != row.len() {
-            return Err(StoreError::Schema {
-                path: self.path.clone(),
-                message: format!("{} columns, the table has {}", row.len(), schema.fields().len()),
-            });
-        }
-        let mut columns: Vec<ArrayRef> = Vec::with_capacity(row.len());
-        for (field, (name, value)) in schema.fields().iter().zip(row) {
-            if field.name() != name || field.data_type() != &value.data_type() {
+        for row in rows {
+            if schema.fields().len() != row.len() {
                 return Err(StoreError::Schema {
                     path: self.path.clone(),
-                    message: format!("column `{name}` ({}) where `{}` ({}) was expected", value.data_type(), field.name(), field.data_type()),
+                    message: format!("{} columns, the table has {}", row.len(), schema.fields().len()),
                 });
             }
-            columns.push(match value {
-                Value::F64(v) => Arc::new(Float64Array::from(vec![*v])),
-                Value::I64(v) => Arc::new(Int64Array::from(vec![*v])),
-                Value::Bool(v) => Arc::new(BooleanArray::from(vec![*v])),
-                Value::Str(v) => Arc::new(StringArray::from(vec![v.as_str()])),
-                Value::Bytes(v) => Arc::new(BinaryArray::from(vec![v.as_slice()])),
-            });
+            for (field, (name, value)) in schema.fields().iter().zip(row) {
+                if field.name() != name || field.data_type() != &value.data_type() {
+                    return Err(StoreError::Schema {
+                        path: self.path.clone(),
+                        message: format!("column `{name}` ({}) where `{}` ({}) was expected", value.data_type(), field.name(), field.data_type()),
+                    });
+                }
+            }
         }
+        let column = |j: usize| -> ArrayRef {
+            let cells = rows.iter().map(move |r| &r[j].1);
+            match &first[j].1 {
+                Value::F64(_) => Arc::new(cells.map(|v| if let Value::F64(x) = v { *x } else { unreachable!("checked") }).collect::<Float64Array>()),
+                Value::I64(_) => Arc::new(cells.map(|v| if let Value::I64(x) = v { *x } else { unreachable!("checked") }).collect::<Int64Array>()),
+                Value::Bool(_) => Arc::new(cells.map(|v| Some(matches!(v, Value::Bool(true)))).collect::<BooleanArray>()),
+                Value::Str(_) => Arc::new(cells.map(|v| if let Value::Str(x) = v { x.as_str() } else { unreachable!("checked") }).map(Some).collect::<StringArray>()),
+                Value::Bytes(_) => Arc::new(
+                    cells.map(|v| if let Value::Bytes(x) = v { x.as_slice() } else { unreachable!("checked") }).map(Some).collect::<BinaryArray>(),
+                ),
+            }
+        };
+        let columns: Vec<ArrayRef> = (0..first.len()).map(column).collect();
         let batch = RecordBatch::try_new(schema, columns).map_err(arrow_err(&self.path))?;
         let writer = self.writer.as_mut().expect("writer set with schema");
         writer.write(&batch).map_err(arrow_err(&self.path))?;
         writer.flush().map_err(arrow_err(&self.path))?;
         Ok(())
+    }
+
+    /// Reopen a table to go on appending after a resume: the rows `keep` accepts are
+    /// rewritten (temporary file, fsync, rename; a missing file is an empty table) and
+    /// the others returned. Later appends follow the kept rows.
+    pub fn reopen(path: impl Into<PathBuf>, keep: impl Fn(&Row) -> bool) -> Result<(Self, Vec<Row>), StoreError> {
+        let path = path.into();
+        let rows = if path.exists() { read_table(&path)? } else { Vec::new() };
+        let (kept, dropped): (Vec<Row>, Vec<Row>) = rows.into_iter().partition(|r| keep(r));
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let tmp = path.with_file_name(format!(".{name}.reopen"));
+        let mut writer = Self::create(&tmp);
+        writer.append_rows(&kept)?;
+        if let Some(w) = writer.writer.as_mut() {
+            w.get_mut().get_ref().sync_all().map_err(io_err(&tmp))?;
+            fs::rename(&tmp, &path).map_err(io_err(&path))?;
+        } else if path.exists() {
+            fs::remove_file(&path).map_err(io_err(&path))?;
+        }
+        writer.path = path;
+        Ok((writer, dropped))
     }
 
     /// Write the footer and sync. Dropping without `finish` leaves a footer-less file
@@ -332,9 +366,15 @@ pub fn publish_checkpoint(
         fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
     }
     fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
-    fill(&tmp).map_err(|message| StoreError::RunDir { path: tmp.clone(), message })?;
-    let bytes = serde_json::to_vec_pretty(manifest).expect("json value serialises");
-    write_atomic(&tmp.join(CHECKPOINT_MANIFEST), &bytes)?;
+    let filled = fill(&tmp).map_err(|message| StoreError::RunDir { path: tmp.clone(), message }).and_then(|()| {
+        let bytes = serde_json::to_vec_pretty(manifest).expect("json value serialises");
+        write_atomic(&tmp.join(CHECKPOINT_MANIFEST), &bytes)
+    });
+    if let Err(e) = filled {
+        // A full disk, say: give back the space; the published checkpoint is untouched.
+        let _ = fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
     if target.exists() {
         let old = parent.join(format!(".{name}.old"));
         if old.exists() {
@@ -387,6 +427,30 @@ mod tests {
         std::mem::forget(w); // as if the process was killed: no footer
         let rows = read_table(&path).unwrap();
         assert_eq!(rows.len(), 3);
+    }
+
+    #[test]
+    fn reopen_keeps_accepted_rows_and_appends_after_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.arrow");
+        let mut w = TableWriter::create(&path);
+        for i in 0..6 {
+            w.append(&row(i, i as f64)).unwrap();
+        }
+        std::mem::forget(w); // killed: no footer
+        let keep = |r: &Row| matches!(r[0].1, Value::I64(i) if i < 4);
+        let (mut w, dropped) = TableWriter::reopen(&path, keep).unwrap();
+        assert_eq!(dropped, vec![row(4, 4.0), row(5, 5.0)]);
+        assert_eq!(read_table(&path).unwrap().len(), 4, "kept rows are on disk before any append");
+        w.append(&row(4, 40.0)).unwrap();
+        w.finish().unwrap();
+        let rows = read_table(&path).unwrap();
+        assert_eq!(rows.len(), 5);
+        assert_eq!(rows[3], row(3, 3.0));
+        assert_eq!(rows[4], row(4, 40.0));
+        // A table that never existed reopens empty; nothing kept leaves no file behind.
+        let (_, none) = TableWriter::reopen(dir.path().join("new.arrow"), |_| true).unwrap();
+        assert!(none.is_empty() && !dir.path().join("new.arrow").exists());
     }
 
     #[test]

@@ -297,6 +297,18 @@ pub trait Teacher: Send {
         Ok(())
     }
 
+    /// The teacher's own state (a random stream), saved with every checkpoint so a
+    /// resumed run labels as the uninterrupted one would. Stateless teachers: empty.
+    fn save_state(&self) -> Vec<u64> {
+        Vec::new()
+    }
+
+    /// Restore what [`Teacher::save_state`] gave.
+    fn load_state(&mut self, state: &[u64]) -> Result<(), TeacherError> {
+        let _ = state;
+        Ok(())
+    }
+
     /// Label a batch of queries.
     fn label<'a>(&'a mut self, queries: &'a [Query]) -> LabelFuture<'a>;
 

@@ -40,6 +40,16 @@ impl Xoshiro256PlusPlus {
         }
     }
 
+    /// The whole state, to checkpoint; `from_state` resumes the stream exactly.
+    pub(crate) fn state(&self) -> [u64; 4] {
+        self.s
+    }
+
+    /// None for the all-zero state, which xoshiro never leaves.
+    pub(crate) fn from_state(s: [u64; 4]) -> Option<Self> {
+        (s != [0; 4]).then_some(Self { s })
+    }
+
     pub(crate) fn next_u64(&mut self) -> u64 {
         let s = &mut self.s;
         let result = s[0].wrapping_add(s[3]).rotate_left(23).wrapping_add(s[0]);

@@ -458,6 +458,41 @@ impl Teacher for ScriptedTeacher {
     fn label<'a>(&'a mut self, queries: &'a [Query]) -> LabelFuture<'a> {
         Box::pin(async move { self.label_batch(queries) })
     }
+
+    fn save_state(&self) -> Vec<u64> {
+        self.rng.state().to_vec()
+    }
+
+    fn load_state(&mut self, state: &[u64]) -> Result<(), TeacherError> {
+        let rng = <[u64; 4]>::try_from(state).ok().and_then(Xoshiro256PlusPlus::from_state);
+        self.rng = rng.ok_or_else(|| TeacherError::Backend {
+            teacher: self.name.clone(),
+            message: format!("a saved random state is 4 non-zero words, got {state:?}"),
+        })?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod state_tests {
+    use super::*;
+
+    #[test]
+    fn saved_state_resumes_the_label_stream_exactly() {
+        let queries: Vec<Query> =
+            (0..40).map(|i| Query::new(i, 2 * i, 2 * i + 1, vec![1.0], vec![1.0 + (i % 3) as f32 * 0.01], "t")).collect();
+        let mut whole = ScriptedTeacher::from_preset(Preset::Mistake, 3);
+        let all = whole.label_batch(&queries).unwrap();
+        let mut first = ScriptedTeacher::from_preset(Preset::Mistake, 3);
+        let head = first.label_batch(&queries[..17]).unwrap();
+        let mut resumed = ScriptedTeacher::from_preset(Preset::Mistake, 3);
+        Teacher::load_state(&mut resumed, &Teacher::save_state(&first)).unwrap();
+        let tail = resumed.label_batch(&queries[17..]).unwrap();
+        let labels = |rs: &[LabelRecord]| rs.iter().map(|r| r.label).collect::<Vec<_>>();
+        assert_eq!(labels(&all), [labels(&head), labels(&tail)].concat());
+        assert!(Teacher::load_state(&mut resumed, &[0, 0, 0, 0]).is_err());
+        assert!(Teacher::load_state(&mut resumed, &[1, 2]).is_err());
+    }
 }
 
 #[cfg(test)]

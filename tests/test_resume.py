@@ -1,0 +1,211 @@
+"""Crash safety (issue 8): runs killed with SIGKILL or stopped with SIGINT / SIGTERM go on
+with `run --resume` and end with exactly the metrics of an uninterrupted run.
+
+On CPU, XLA is deterministic for a fixed program, and a resumed run restores every
+leaf of the training state (params, optimisers, env states, PRNG keys, replay buffer,
+reward ensemble) and the host counters (evaluation keys, query rounds, the scripted
+teacher's random stream), so the comparison is bit for bit: every column but the
+timing ones."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import signal
+import subprocess
+import time
+
+import pyarrow as pa
+import pyarrow.ipc as ipc
+import pytest
+
+from test_cli_e2e import CLI, ROOT, cli
+
+TIMING = {"wall_time_s", "iteration_time_s", "env_steps_per_s"}
+# 40 short PPO iterations, checkpoints every 4: long enough to kill in the middle.
+PPO_ARGS = ["--set", "train.total_env_steps=3200", "--set", "train.checkpoint_every=4", "--set", "eval.every=5"]
+
+
+def read_rows(path) -> list[dict]:
+    """Rows of an Arrow IPC file, also one whose writer was killed (no footer yet)."""
+    data = path.read_bytes()
+    try:
+        return ipc.open_file(pa.py_buffer(data)).read_all().to_pylist()
+    except pa.ArrowInvalid:
+        start = data.find(b"\xff\xff\xff\xff", 8)
+        rows = []
+        if start < 0:
+            return rows
+        try:
+            for batch in ipc.open_stream(pa.py_buffer(data[start:])):
+                rows.extend(batch.to_pylist())
+        except pa.ArrowInvalid:
+            pass  # a torn last message
+        return rows
+
+
+def untimed(rows):
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+
+def start(*args):
+    return subprocess.Popen([CLI, "--quiet", *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for_rows(proc, path, rows, timeout=600):
+    """Block until `path` holds at least `rows` rows (the process still running)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and len(read_rows(path)) >= rows:
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"exited {proc.returncode} before {rows} rows:\n{proc.stderr.read()}")
+        time.sleep(0.02)
+    raise AssertionError(f"no {rows} rows in {path} after {timeout} s")
+
+
+@pytest.fixture(scope="module")
+def reference_ppo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "ppo"
+    cli("run", "pipelines/smoke.toml", "--out", str(out), *PPO_ARGS)
+    return out
+
+
+def test_sigkill_then_resume_gives_the_uninterrupted_metrics(reference_ppo, tmp_path):
+    out = tmp_path / "killed"
+    proc = start("run", "pipelines/smoke.toml", "--out", str(out), *PPO_ARGS)
+    wait_for_rows(proc, out / "metrics.arrow", 10)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    rows_at_kill = len(read_rows(out / "metrics.arrow"))
+    assert proc.returncode == -signal.SIGKILL and rows_at_kill < 40, "killed mid-run"
+    manifest = json.loads((out / "checkpoints" / "latest" / "manifest.json").read_text())
+    assert manifest["iteration"] % 4 == 0 and manifest["iteration"] <= rows_at_kill
+
+    proc = cli("--json", "run", "--resume", str(out))
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["iterations"] == 40 and summary["interrupted"] is False
+    got, want = read_rows(out / "metrics.arrow"), read_rows(reference_ppo / "metrics.arrow")
+    assert [r["iteration"] for r in got] == list(range(1, 41)), "each iteration once"
+    assert untimed(got) == untimed(want)
+    assert read_rows(out / "eval.arrow") == read_rows(reference_ppo / "eval.arrow")
+    assert "run resumed" in (out / "run.log").read_text()
+    # A finished run has nothing to resume.
+    again = cli("run", "--resume", str(out))
+    assert "nothing to resume" in again.stdout
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_stop_signal_checkpoints_exits_130_and_resumes(reference_ppo, tmp_path, sig):
+    out = tmp_path / "stopped"
+    proc = start("--json", "run", "pipelines/smoke.toml", "--out", str(out), *PPO_ARGS)
+    wait_for_rows(proc, out / "metrics.arrow", 6)
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 130, stderr
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["interrupted"] is True and 6 <= summary["iterations"] < 40
+    # The iteration under way was finished and checkpointed.
+    manifest = json.loads((out / "checkpoints" / "latest" / "manifest.json").read_text())
+    assert manifest["iteration"] == summary["iterations"] == len(read_rows(out / "metrics.arrow"))
+    cli("run", "--resume", str(out))
+    assert untimed(read_rows(out / "metrics.arrow")) == untimed(read_rows(reference_ppo / "metrics.arrow"))
+
+
+def test_resume_refuses_bad_input(tmp_path):
+    proc = cli("run", "--resume", str(tmp_path / "nowhere"), check=False)
+    assert proc.returncode == 2 and "no such run directory" in proc.stderr
+    proc = cli("run", "pipelines/smoke.toml", "--resume", str(tmp_path), check=False)
+    assert proc.returncode == 2 and "cannot be used with" in proc.stderr
+
+
+def test_bigrasp_killed_at_random_points_keeps_every_label(smoke_bigrasp_run, tmp_path):
+    """Kill a reduced Bi-GRASP run (scripted teacher) at random moments, resume each time:
+    every run directory stays loadable, labels answered before a kill are still there
+    after the resume, no query is stored twice, and the end result is the uninterrupted
+    run's, label for label. BIGRASP_KILL_POINTS sets how many kills (default 3)."""
+    reference, _ = smoke_bigrasp_run
+    kills = int(os.environ.get("BIGRASP_KILL_POINTS", "3"))
+    rng = random.Random(0)
+    out = tmp_path / "bigrasp"
+    # The kill lands after this many preference rows / metric rows exist (random points
+    # across pretraining, the query rounds and the base phase).
+    points = [("preferences.arrow", n) for n in sorted(rng.sample(range(1, 24), max(kills - 1, 0)))]
+    points += [("adaptation_metrics.arrow", rng.randint(1, 3))][: min(kills, 1)]
+    proc = start("run", "pipelines/smoke_bigrasp.toml", "--out", str(out))
+    for table, rows in points:
+        wait_for_rows(proc, out / table, rows)
+        time.sleep(rng.uniform(0.0, 1.0))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        answered = {r["query_id"] for r in read_rows(out / "preferences.arrow")}
+        assert cli("inspect", str(out)).returncode == 0
+        proc = start("run", "--resume", str(out))
+        # After the resume has cut the store back and asked again, nothing is missing.
+        wait_for_rows(proc, out / "preferences.arrow", len(answered))
+    stdout, stderr = proc.communicate(timeout=900)
+    assert proc.returncode == 0, stderr
+    labels = read_rows(out / "preferences.arrow")
+    ids = [r["query_id"] for r in labels]
+    assert ids == sorted(set(ids)) == list(range(24)), "every query stored once, in order"
+    assert untimed(labels) == untimed(read_rows(reference / "preferences.arrow"))
+    assert untimed(read_rows(out / "metrics.arrow")) == untimed(read_rows(reference / "metrics.arrow"))
+    assert untimed(read_rows(out / "adaptation_metrics.arrow")) == untimed(read_rows(reference / "adaptation_metrics.arrow"))
+
+
+def test_injected_nan_rolls_back_with_a_smaller_learning_rate(reference_ppo, tmp_path):
+    out = tmp_path / "nan"
+    proc = cli("--json", "run", "pipelines/smoke.toml", "--out", str(out), *PPO_ARGS, "--set", "train.inject_nonfinite_at=6")
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["rollbacks"] == 1 and summary["iterations"] == 40 and not summary["interrupted"]
+    got, want = untimed(read_rows(out / "metrics.arrow")), untimed(read_rows(reference_ppo / "metrics.arrow"))
+    assert [r["iteration"] for r in got] == list(range(1, 41)), "each iteration once after the rollback"
+    # Identical up to the checkpoint rolled back to (iteration 4), then a new path.
+    assert got[:4] == want[:4] and got[4:] != want[4:]
+    assert all(math.isfinite(r["pg_loss"]) for r in got)
+    assert "learning_rate = 0.00015" in (out / "config.toml").read_text()
+    assert "rolling back to the last checkpoint" in (out / "run.log").read_text()
+
+
+def test_nan_with_stop_policy_exits_1_and_keeps_the_last_checkpoint(tmp_path):
+    out = tmp_path / "nan_stop"
+    args = [*PPO_ARGS, "--set", "train.inject_nonfinite_at=6", "--set", 'train.on_nonfinite="stop"']
+    proc = cli("run", "pipelines/smoke.toml", "--out", str(out), *args, check=False)
+    assert proc.returncode == 1, proc.stderr
+    assert "base iteration 7: `" in proc.stderr and "is NaN after 0 rollback(s)" in proc.stderr, proc.stderr
+    manifest = json.loads((out / "checkpoints" / "latest" / "manifest.json").read_text())
+    assert manifest["iteration"] == 4
+    assert cli("eval", str(out), "--checkpoint", "latest").returncode == 0
+
+
+def test_disk_full_stops_with_a_clear_error_and_keeps_the_last_checkpoint(tmp_path):
+    """The run directory on a 1.3 MB tmpfs (in a private mount namespace): the first
+    `latest` (0.5 MB) and `best` fit, the next checkpoint does not."""
+    import shutil
+
+    unshare = shutil.which("unshare")
+    if unshare is None or subprocess.run([unshare, "-rm", "true"], capture_output=True).returncode != 0:
+        pytest.skip("no mount namespace here (unshare -rm) for a small tmpfs")
+    mnt, copy = tmp_path / "mnt", tmp_path / "copy"
+    mnt.mkdir()
+    script = (
+        f'mount -t tmpfs -o size=1300k tmpfs "{mnt}" || exit 99\n'
+        f'"{CLI}" --quiet run pipelines/smoke.toml --out "{mnt}/run" {" ".join(PPO_ARGS)} 2>"{tmp_path}/stderr"\n'
+        f'echo $? >"{tmp_path}/rc"\n'
+        f'ls -a "{mnt}/run/checkpoints" >"{tmp_path}/listing"\n'
+        f'cp -a "{mnt}/run" "{copy}"\n'
+    )
+    proc = subprocess.run([unshare, "-rm", "sh", "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    if proc.returncode == 99:
+        pytest.skip("tmpfs cannot be mounted in a user namespace here")
+    stderr = (tmp_path / "stderr").read_text()
+    assert (tmp_path / "rc").read_text().strip() == "1", stderr
+    assert "No space left on device" in stderr, stderr
+    # The failed checkpoint's temporary directory is gone; `latest` is the last good one.
+    assert (tmp_path / "listing").read_text().split() == [".", "..", "best", "latest"]
+    manifest = json.loads((copy / "checkpoints" / "latest" / "manifest.json").read_text())
+    assert manifest["iteration"] == 4
+    proc = cli("--json", "run", "--resume", str(copy))
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["iterations"] == 40
