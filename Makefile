@@ -7,7 +7,7 @@ STAMP := $(VENV)/.deps-installed
 # Compiled XLA programs are cached here and shared by all test processes.
 export BIGRASP_JAX_CACHE ?= $(CURDIR)/.cache/jax
 
-.PHONY: run test build test-rust test-python install-cuda device-bundle clean
+.PHONY: run test build test-rust-build test-rust test-python install-cuda device-bundle clean
 
 $(STAMP): requirements-dev.txt
 	$(PYTHON) -m venv $(VENV)
@@ -21,7 +21,11 @@ build: $(STAMP)
 run: build
 	$(VENV)/bin/bigrasp-pipeline run pipelines/default.toml
 
-test-rust:
+# Compiles the Rust tests; needs no venv, so `make test` runs it beside the pip install.
+test-rust-build:
+	cargo test --release --workspace --exclude bigrasp-py --no-run -q
+
+test-rust: test-rust-build
 	cargo test --release --workspace --exclude bigrasp-py
 
 # The suite is bound by single-threaded XLA compiles: one worker per core, whole files
@@ -30,7 +34,10 @@ PYTEST_WORKERS ?= $(shell nproc 2>/dev/null || echo 2)
 test-python: build
 	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile --durations=15
 
-test: build test-rust test-python
+# The pip install (network-bound) and the Rust test build (CPU-bound) overlap.
+test:
+	$(MAKE) -j2 --output-sync=target $(STAMP) test-rust-build
+	$(MAKE) build test-rust test-python
 
 # Replace the CPU JAX with CUDA JAX (NVIDIA GPU machines with network access).
 install-cuda: build

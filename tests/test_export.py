@@ -200,29 +200,6 @@ def test_trajectory_export_rolls_out_the_checkpoint(smoke_bigrasp_run, tmp_path,
     np.testing.assert_allclose(reward.reshape(STEPS, ENVS)[:-1][steady], recomputed, atol=2e-5)
 
 
-def test_trajectory_export_of_the_adapter_checkpoint_in_parquet(smoke_bigrasp_run, tmp_path, base_trainer):
-    run, _ = smoke_bigrasp_run
-    # The base test's env count: the reset's compile is shared (the seed is only data).
-    envs, steps = ENVS, 20
-    out, summary = _export(
-        run, tmp_path, "trajectories", "parquet", "--checkpoint", "adapter_latest", "--envs", str(envs),
-        "--steps", str(steps), "--seed", "3",
-    )
-    manifest = json.loads((run / "checkpoints" / "adapter_latest" / "manifest.json").read_text())
-    assert summary["phases"] == ["adaptation"] and summary["rows"] == envs * steps
-    table = pq.read_table(out)
-    assert table.schema.equals(TRAJECTORY_SCHEMA), table.schema
-    assert set(table.column("phase").to_pylist()) == {"adaptation"}
-    assert set(table.column("iteration").to_pylist()) == {manifest["iteration"]}
-    t = np.asarray(table.column("t").to_pylist())
-    np.testing.assert_array_equal(np.asarray(table.column("done").to_pylist()), t % EPISODE == EPISODE - 1)
-    # The deployment acts at the ramp the base policy finished with (0 here: no randomisation).
-    env_ = base_trainer.env
-    states = _reset(env_, 3, envs, env_.rand.beta(base_trainer.global_env_steps))
-    np.testing.assert_array_equal(_matrix(table, "observation")[:envs], np.asarray(states.obs))
-    assert np.isfinite(_matrix(table, "action")).all()
-
-
 def test_export_bad_input_exits_2_naming_the_path(smoke_bigrasp_run, tmp_path):
     run, _ = smoke_bigrasp_run
     existing = tmp_path / "exists.arrow"

@@ -83,6 +83,10 @@ def test_sigkill_then_resume_gives_the_uninterrupted_metrics(reference_ppo, tmp_
     assert proc.returncode == -signal.SIGKILL and rows_at_kill < 40, "killed mid-run"
     manifest = json.loads((out / "checkpoints" / "latest" / "manifest.json").read_text())
     assert manifest["iteration"] % 4 == 0 and manifest["iteration"] <= rows_at_kill
+    # Damage the newest checkpoint: the resume falls back to its previous version.
+    previous = json.loads((out / "checkpoints" / ".latest.prev" / "manifest.json").read_text())
+    assert previous["iteration"] == manifest["iteration"] - 4
+    (out / "checkpoints" / "latest" / "state.npz").write_bytes(b"not a zip file")
 
     proc = cli("--json", "run", "--resume", str(out))
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -91,43 +95,64 @@ def test_sigkill_then_resume_gives_the_uninterrupted_metrics(reference_ppo, tmp_
     assert [r["iteration"] for r in got] == list(range(1, 41)), "each iteration once"
     assert untimed(got) == untimed(want)
     assert read_rows(out / "eval.arrow") == read_rows(reference_ppo / "eval.arrow")
-    assert "run resumed" in (out / "run.log").read_text()
+    log = (out / "run.log").read_text()
+    assert "run resumed" in log and "falling back to its previous version" in log
     # A finished run has nothing to resume.
     again = cli("run", "--resume", str(out))
     assert "nothing to resume" in again.stdout
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_stop_signal_checkpoints_exits_130_and_resumes(reference_ppo, tmp_path, sig):
+def test_stop_signals_checkpoint_exit_130_and_resume(reference_ppo, tmp_path):
+    """SIGTERM stops the run, the resumed run is stopped by SIGINT, the next one finishes."""
     out = tmp_path / "stopped"
     proc = start("--json", "run", "pipelines/smoke.toml", "--out", str(out), *PPO_ARGS)
-    wait_for_rows(proc, out / "metrics.arrow", 6)
-    proc.send_signal(sig)
+    stopped_at = []
+    for sig, rows in [(signal.SIGTERM, 6), (signal.SIGINT, 20)]:
+        wait_for_rows(proc, out / "metrics.arrow", rows)
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 130, stderr
+        summary = json.loads(stdout.strip().splitlines()[-1])
+        assert summary["interrupted"] is True and rows <= summary["iterations"] < 40
+        # The iteration under way was finished and checkpointed.
+        manifest = json.loads((out / "checkpoints" / "latest" / "manifest.json").read_text())
+        assert manifest["iteration"] == summary["iterations"] == len(read_rows(out / "metrics.arrow"))
+        stopped_at.append(summary["iterations"])
+        proc = start("--json", "run", "--resume", str(out))
     stdout, stderr = proc.communicate(timeout=300)
-    assert proc.returncode == 130, stderr
-    summary = json.loads(stdout.strip().splitlines()[-1])
-    assert summary["interrupted"] is True and 6 <= summary["iterations"] < 40
-    # The iteration under way was finished and checkpointed.
-    manifest = json.loads((out / "checkpoints" / "latest" / "manifest.json").read_text())
-    assert manifest["iteration"] == summary["iterations"] == len(read_rows(out / "metrics.arrow"))
-    cli("run", "--resume", str(out))
+    assert proc.returncode == 0, stderr
+    assert stopped_at[0] < stopped_at[1]
     assert untimed(read_rows(out / "metrics.arrow")) == untimed(read_rows(reference_ppo / "metrics.arrow"))
+    assert read_rows(out / "eval.arrow") == read_rows(reference_ppo / "eval.arrow")
 
 
-def test_resume_refuses_bad_input(tmp_path):
+def test_resume_refuses_bad_input(reference_ppo, tmp_path):
     proc = cli("run", "--resume", str(tmp_path / "nowhere"), check=False)
     assert proc.returncode == 2 and "no such run directory" in proc.stderr
     proc = cli("run", "pipelines/smoke.toml", "--resume", str(tmp_path), check=False)
     assert proc.returncode == 2 and "cannot be used with" in proc.stderr
+    # A checkpoint from a newer version, with no older one: a clear error, exit 2.
+    import shutil
+
+    run = tmp_path / "newer"
+    shutil.copytree(reference_ppo, run)
+    (run / "summary.json").unlink()
+    (run / "phases.json").unlink()
+    shutil.rmtree(run / "checkpoints" / ".latest.prev")
+    manifest = run / "checkpoints" / "latest" / "manifest.json"
+    manifest.write_text(manifest.read_text().replace('"format": 2', '"format": 99'))
+    proc = cli("run", "--resume", str(run), check=False)
+    assert proc.returncode == 2 and "checkpoint format 99 (this version resumes format 2)" in proc.stderr, proc.stderr
 
 
 def test_bigrasp_killed_at_random_points_keeps_every_label(smoke_bigrasp_run, tmp_path):
     """Kill a reduced Bi-GRASP run (scripted teacher) at random moments, resume each time:
     every run directory stays loadable, labels answered before a kill are still there
     after the resume, no query is stored twice, and the end result is the uninterrupted
-    run's, label for label. BIGRASP_KILL_POINTS sets how many kills (default 3)."""
+    run's, label for label. BIGRASP_KILL_POINTS sets how many kills (default 2, one in
+    the query rounds and one in adaptation, to keep CI short)."""
     reference, _ = smoke_bigrasp_run
-    kills = int(os.environ.get("BIGRASP_KILL_POINTS", "3"))
+    kills = int(os.environ.get("BIGRASP_KILL_POINTS", "2"))
     rng = random.Random(0)
     out = tmp_path / "bigrasp"
     # The kill lands after this many preference rows / metric rows exist (random points

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use bigrasp_config::PipelineConfig;
-use bigrasp_store::{publish_checkpoint, write_atomic, RunDir, StoreError, TableWriter, Value};
+use bigrasp_store::{previous_checkpoint, publish_checkpoint_with, write_atomic, RunDir, StoreError, TableWriter, Value};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
@@ -474,7 +474,8 @@ pub fn run_training(
         let build_start = Instant::now();
         let mut trainer = backend.new_trainer(&cfg.to_json())?;
         tracing::info!(built_in_s = build_start.elapsed().as_secs_f64(), "kernels built");
-        let base_resume = checkpoint("latest")?;
+        // Loaded now: the preference loop starts from this checkpoint's counters.
+        let base_resume = load_resume_point(trainer.as_mut(), run, "latest", checkpoint("latest"))?;
         let mut preference_loop = None;
         if cfg.preference.enabled {
             let task = backend.tasks()?.into_iter().find(|t| t.name == cfg.task.name).map_or_else(|| cfg.task.name.clone(), |t| t.description);
@@ -495,7 +496,7 @@ pub fn run_training(
                         eval_every: 0,
                         best_after_env_steps: u64::MAX,
                     };
-                    let start = load_resume_point(trainer.as_mut(), run, "pretrain_latest", checkpoint("pretrain_latest")?)?;
+                    let start = load_resume_point(trainer.as_mut(), run, "pretrain_latest", checkpoint("pretrain_latest"))?;
                     let (summary, stopped) = run_phase(backend, cfg, run, opts, trainer.as_mut(), &phase, None, start)?;
                     interrupted = stopped;
                     if stopped {
@@ -526,7 +527,7 @@ pub fn run_training(
                 eval_every: u64::from(cfg.eval.every),
                 best_after_env_steps: if cfg.randomization.enabled { cfg.randomization.end_step } else { 0 },
             };
-            let start = load_resume_point(trainer.as_mut(), run, "latest", base_resume)?;
+            let start = base_resume;
             let (summary, stopped) = run_phase(backend, cfg, run, opts, trainer.as_mut(), &base, preference_loop.as_mut(), start)?;
             interrupted = stopped;
             if stopped {
@@ -563,7 +564,7 @@ pub fn run_training(
             eval_every: u64::from(cfg.adaptation.eval_every),
             best_after_env_steps: 0,
         };
-        let start = load_resume_point(adapter.as_mut(), run, "adapter_latest", checkpoint("adapter_latest")?)?;
+        let start = load_resume_point(adapter.as_mut(), run, "adapter_latest", checkpoint("adapter_latest"))?;
         let (summary, stopped) = run_phase(backend, cfg, run, opts, adapter.as_mut(), &phase, None, start)?;
         interrupted = stopped;
         if stopped {
@@ -590,18 +591,40 @@ pub fn run_training(
     Ok(summary)
 }
 
-/// Load checkpoint `name` into `trainer` when resuming from it.
+/// Load checkpoint `name` into `trainer` when resuming from it; a damaged one (manifest
+/// or state unreadable) falls back to its previous version, and to a fresh start of
+/// the phase when there is none.
 fn load_resume_point(
     trainer: &mut dyn Trainer,
     run: &RunDir,
     name: &str,
-    manifest: Option<CheckpointManifest>,
+    manifest: Result<Option<CheckpointManifest>, OrchestratorError>,
 ) -> Result<Option<CheckpointManifest>, OrchestratorError> {
-    if let Some(m) = &manifest {
-        tracing::info!(checkpoint = name, iteration = m.iteration, "resuming");
-        trainer.load_checkpoint(&run.checkpoint(name))?;
+    let newest = match manifest {
+        Ok(None) => return Ok(None),
+        Ok(Some(m)) => match trainer.load_checkpoint(&run.checkpoint(name)) {
+            Ok(()) => {
+                tracing::info!(checkpoint = name, iteration = m.iteration, "resuming");
+                return Ok(Some(m));
+            }
+            Err(e) => e.message,
+        },
+        Err(e) => e.to_string(),
+    };
+    let prev = previous_checkpoint(&run.checkpoint(name));
+    let prev_name = prev.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    tracing::warn!(checkpoint = name, error = %newest, fallback = %prev_name, "checkpoint damaged; falling back to its previous version");
+    match CheckpointManifest::read(run, &prev_name)? {
+        Some(m) => {
+            trainer.load_checkpoint(&prev)?;
+            tracing::info!(checkpoint = %prev_name, iteration = m.iteration, "resuming");
+            Ok(Some(m))
+        }
+        None => Err(OrchestratorError::Invalid(format!(
+            "{}: checkpoint `{name}` is damaged ({newest}) and there is no previous version to fall back to",
+            run.root.display()
+        ))),
     }
-    Ok(manifest)
 }
 
 /// One phase: `phase.iterations` fused kernel iterations with metrics rows, evaluations
@@ -694,7 +717,9 @@ fn run_phase(
         }
 
         let stop = backend.interrupted();
-        let last = it == iterations || stop;
+        // A stop skips the closing evaluation: it would use an evaluation key the
+        // resumed run needs for its own schedule (resumed evaluations stay identical).
+        let last = it == iterations;
         if (phase.eval_every > 0 && it % phase.eval_every == 0) || last {
             let out = trainer.evaluate()?;
             let mut row = vec![
@@ -714,7 +739,7 @@ fn run_phase(
                 save_checkpoint(trainer, run, &best_name, &manifest)?;
             }
         }
-        if it % ckpt_every == 0 || last {
+        if it % ckpt_every == 0 || last || stop {
             // An answer still out is folded in first, so the checkpoint holds every label asked for.
             let prefs = match preferences.as_deref_mut() {
                 Some(p) => Some(p.settle(trainer)?),
@@ -778,7 +803,9 @@ fn manifest(
 fn save_checkpoint(trainer: &mut dyn Trainer, run: &RunDir, name: &str, manifest: &CheckpointManifest) -> Result<(), OrchestratorError> {
     let manifest = serde_json::to_value(manifest).expect("manifest serialises");
     let mut kernel_error = None;
-    let result = publish_checkpoint(&run.checkpoint(name), &manifest, |dir| {
+    // The `latest` checkpoints keep their previous version: a resume falls back to it.
+    let keep_previous = name.ends_with("latest");
+    let result = publish_checkpoint_with(&run.checkpoint(name), &manifest, keep_previous, |dir| {
         trainer.save_checkpoint(dir).map_err(|e| {
             let msg = e.message.clone();
             kernel_error = Some(e);

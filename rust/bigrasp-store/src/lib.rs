@@ -359,6 +359,24 @@ pub fn publish_checkpoint(
     manifest: &serde_json::Value,
     fill: impl FnOnce(&Path) -> Result<(), String>,
 ) -> Result<(), StoreError> {
+    publish_checkpoint_with(target, manifest, false, fill)
+}
+
+/// The hidden sibling where [`publish_checkpoint_with`] keeps a checkpoint's previous
+/// version: what a resume falls back to when the newest one is damaged.
+pub fn previous_checkpoint(target: &Path) -> PathBuf {
+    let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    target.with_file_name(format!(".{name}.prev"))
+}
+
+/// [`publish_checkpoint`]; with `keep_previous` the replaced version moves to
+/// [`previous_checkpoint`] instead of being deleted.
+pub fn publish_checkpoint_with(
+    target: &Path,
+    manifest: &serde_json::Value,
+    keep_previous: bool,
+    fill: impl FnOnce(&Path) -> Result<(), String>,
+) -> Result<(), StoreError> {
     let parent = target.parent().unwrap_or(Path::new("."));
     let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let tmp = parent.join(format!(".{name}.partial"));
@@ -375,7 +393,14 @@ pub fn publish_checkpoint(
         let _ = fs::remove_dir_all(&tmp);
         return Err(e);
     }
-    if target.exists() {
+    if target.exists() && keep_previous {
+        let prev = previous_checkpoint(target);
+        if prev.exists() {
+            fs::remove_dir_all(&prev).map_err(io_err(&prev))?;
+        }
+        fs::rename(target, &prev).map_err(io_err(target))?;
+        fs::rename(&tmp, target).map_err(io_err(target))?;
+    } else if target.exists() {
         let old = parent.join(format!(".{name}.old"));
         if old.exists() {
             fs::remove_dir_all(&old).map_err(io_err(&old))?;
