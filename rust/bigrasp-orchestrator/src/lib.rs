@@ -415,6 +415,9 @@ struct FinishedPhases {
 
 const PHASES_FILE: &str = "phases.json";
 
+/// The phase an interrupt cut short, with what it did.
+type CutPhase = Option<(&'static str, PhaseSummary)>;
+
 impl FinishedPhases {
     fn read(run: &RunDir) -> Result<Self, OrchestratorError> {
         let path = run.root.join(PHASES_FILE);
@@ -428,6 +431,29 @@ impl FinishedPhases {
     fn write(&self, run: &RunDir) -> Result<(), OrchestratorError> {
         write_atomic(&run.root.join(PHASES_FILE), &serde_json::to_vec_pretty(self).expect("phases serialise"))?;
         Ok(())
+    }
+
+    /// Record how phase `name` ended: finished (saved to `phases.json`, skipped by a
+    /// resume) or stopped (the run's cut phase). Returns whether it was stopped.
+    fn record(
+        &mut self,
+        run: &RunDir,
+        cut: &mut CutPhase,
+        name: &'static str,
+        (summary, stopped): (PhaseSummary, bool),
+    ) -> Result<bool, OrchestratorError> {
+        if stopped {
+            *cut = Some((name, summary));
+        } else {
+            let slot = match name {
+                "pretrain" => &mut self.pretrain,
+                "base" => &mut self.base,
+                _ => &mut self.adaptation,
+            };
+            *slot = Some(summary);
+            self.write(run)?;
+        }
+        Ok(stopped)
     }
 }
 
@@ -466,8 +492,7 @@ pub fn run_training(
     let checkpoint = |name: &str| if resume { CheckpointManifest::read(run, name) } else { Ok(None) };
     let mut interrupted = false;
     let mut preference = None;
-    // The phase an interrupt cut short, with what it did.
-    let mut cut: Option<(&str, PhaseSummary)> = None;
+    let mut cut: CutPhase = None;
 
     if finished.base.is_none() {
         tracing::info!(task = %cfg.task.name, num_envs = cfg.task.num_envs, device = %device, "building kernels (first iteration compiles)");
@@ -497,14 +522,8 @@ pub fn run_training(
                         best_after_env_steps: u64::MAX,
                     };
                     let start = load_resume_point(trainer.as_mut(), run, "pretrain_latest", checkpoint("pretrain_latest"))?;
-                    let (summary, stopped) = run_phase(backend, cfg, run, opts, trainer.as_mut(), &phase, None, start)?;
-                    interrupted = stopped;
-                    if stopped {
-                        cut = Some(("pretrain", summary));
-                    } else {
-                        finished.pretrain = Some(summary);
-                        finished.write(run)?;
-                    }
+                    let outcome = run_phase(backend, cfg, run, opts, trainer.as_mut(), &phase, None, start)?;
+                    interrupted = finished.record(run, &mut cut, "pretrain", outcome)?;
                 } else if pretrain_iterations > 0 {
                     // Pretraining finished, the base phase had not checkpointed yet.
                     trainer.load_checkpoint(&run.checkpoint("pretrain_latest"))?;
@@ -528,14 +547,8 @@ pub fn run_training(
                 best_after_env_steps: if cfg.randomization.enabled { cfg.randomization.end_step } else { 0 },
             };
             let start = base_resume;
-            let (summary, stopped) = run_phase(backend, cfg, run, opts, trainer.as_mut(), &base, preference_loop.as_mut(), start)?;
-            interrupted = stopped;
-            if stopped {
-                cut = Some(("base", summary));
-            } else {
-                finished.base = Some(summary);
-                finished.write(run)?;
-            }
+            let outcome = run_phase(backend, cfg, run, opts, trainer.as_mut(), &base, preference_loop.as_mut(), start)?;
+            interrupted = finished.record(run, &mut cut, "base", outcome)?;
         }
         if let Some(prefs) = preference_loop.as_mut() {
             prefs.finish(trainer.as_mut())?;
@@ -565,14 +578,8 @@ pub fn run_training(
             best_after_env_steps: 0,
         };
         let start = load_resume_point(adapter.as_mut(), run, "adapter_latest", checkpoint("adapter_latest"))?;
-        let (summary, stopped) = run_phase(backend, cfg, run, opts, adapter.as_mut(), &phase, None, start)?;
-        interrupted = stopped;
-        if stopped {
-            cut = Some(("adaptation", summary));
-        } else {
-            finished.adaptation = Some(summary);
-            finished.write(run)?;
-        }
+        let outcome = run_phase(backend, cfg, run, opts, adapter.as_mut(), &phase, None, start)?;
+        interrupted = finished.record(run, &mut cut, "adaptation", outcome)?;
     }
 
     let mut cut_phase = |name: &str| cut.take_if(|(n, _)| *n == name).map(|(_, s)| s);
