@@ -66,6 +66,8 @@ def _make_task(cfg: dict):
         kwargs["depth_size"] = task["depth_size"]
     if task.get("history_length"):
         kwargs["history_length"] = task["history_length"]
+    if not task.get("approach_reward", True):  # the config allows false for the lift tasks only
+        kwargs["approach_reward"] = False
     if cfg.get("randomization"):
         kwargs["randomization"] = cfg["randomization"]
     return make_env(task["name"], **kwargs)

@@ -10,8 +10,8 @@ from __future__ import annotations
 import math
 
 # Contact softness of every geom default and every explicit `<pair>` (pairs take no geom
-# defaults): stiff contacts (5 mm penetration at most under a full grip) keep grasped
-# objects from sinking into the pads.
+# defaults): MuJoCo clamps the time constant to 2 physics steps, so it is 10 ms at the
+# two-Panda scenes' 200 Hz (about 2 mm penetration under a full grip) and 20 ms at 100 Hz.
 PAIR_SOLREF = "0.01 1"
 PAIR_SOLIMP = "0.95 0.99 0.001"
 

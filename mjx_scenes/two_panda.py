@@ -2,7 +2,12 @@
 
 The table top is the plane z = 0. The left arm (agent 0, prefix `l_`) stands at
 (0, -0.75, 0) facing +y, the right arm (agent 1, prefix `r_`) at (0, +0.75, 0)
-facing -y. Physics runs at 100 Hz with 5 substeps per 20 Hz control step.
+facing -y. Physics runs at 200 Hz with 10 substeps per 20 Hz control step: at 100 Hz
+the contact time constant is clamped to 20 ms (2 steps), the finger pads sink about
+1 cm into a squeezed 4 cm cube and a scripted top grasp holds only a cube whose yaw
+matches the gripper's exactly; at 200 Hz (10 ms) they sink about 2 mm and the
+grasp holds yawed cubes too (`tests/test_pick_cube.py`). MuJoCo Playground's
+Panda also runs at 200 Hz.
 
 Every collision is an explicit `<pair>`: MJX pays for each *possible* contact
 pair on every step, so the scene lists exactly the pairs a task needs
@@ -18,8 +23,8 @@ from dataclasses import dataclass, field
 from mjx_scenes.mjcf import PAIR_SOLIMP, PAIR_SOLREF, scene_header_xml
 from mjx_scenes.panda import ArmNames, arm_actuator_xml, arm_body_xml
 
-PHYSICS_DT = 0.01
-CONTROL_SUBSTEPS = 5
+PHYSICS_DT = 0.005
+CONTROL_SUBSTEPS = 10
 CONTROL_DT = PHYSICS_DT * CONTROL_SUBSTEPS
 LEFT = ArmNames("l_")
 RIGHT = ArmNames("r_")

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jax_kernels.envs.lift_ycb import APPROACH_MAX
 from jax_kernels.envs.lift_drawer import CLEARANCE, INSTRUCTION, MAX_REWARD, lift_drawer_reward
 from mjx_scenes.drawer import BY_COLOUR, TOP_Z
 
@@ -94,7 +95,9 @@ def test_reset_and_random_rollout(drawer_env, drawer_batched):
     np.testing.assert_allclose(np.asarray(state.obs[:, 56:59]), expected_goal, atol=1e-6)
     # The start state is not a success (one still step, arms holding their pose).
     first = step(state, jnp.zeros((N, 16)))
-    assert not np.any(np.asarray(first.success)) and np.all(np.asarray(first.reward) == 0.0)
+    # Its reward is the approach stage's only: positive, below under-contact's 2.
+    assert not np.any(np.asarray(first.success))
+    assert np.all(np.asarray(first.reward) > 0.0) and np.all(np.asarray(first.reward) < APPROACH_MAX / MAX_REWARD)
     key = jax.random.PRNGKey(1)
     state, finite, dones = first, True, 0
     for _ in range(100):  # crosses the 100-step episode end (auto-reset)

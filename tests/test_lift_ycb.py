@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jax_kernels.envs.lift_ycb import LIFT_DIAMETER, lift_ycb_reward
+from jax_kernels.envs.lift_ycb import APPROACH_MAX, LIFT_DIAMETER, lift_ycb_reward
 
 
 @pytest.fixture(scope="module")
@@ -31,6 +31,27 @@ def _lift(**overrides):
     base.update(overrides)
     r, stage, success = lift_ycb_reward(**base)
     return float(r) * 12.0, int(stage), bool(success)
+
+
+def test_approach_stage_leads_both_tcps_to_the_sides_and_stays_below_under_contact():
+    radius = jnp.array(0.09)
+    obj = jnp.array([0.0, 0.0, 0.09])
+    side = lambda y, z: jnp.array([0.0, y, z])  # noqa: E731
+    far = dict(left_tcp=side(-0.4, 0.4), right_tcp=side(0.4, 0.4))
+    nearer = dict(left_tcp=side(-0.15, 0.1), right_tcp=side(0.15, 0.1))
+    # The approach points: 30 deg below the equator on each arm's side.
+    at = dict(left_tcp=obj + radius * jnp.array([0.0, -np.cos(np.pi / 6), -0.5]), right_tcp=obj + radius * jnp.array([0.0, np.cos(np.pi / 6), -0.5]))
+    contact = dict(left_contact=jnp.array(True), right_contact=jnp.array(True))
+    # Pads touching at the equator: not under the object yet, the approach stage's top.
+    equator = dict(contact, left_tcp=side(-0.09, 0.09), right_tcp=side(0.09, 0.09))
+    rewards = [_lift(obj_pos=obj, radius=radius, **s)[0] for s in (far, nearer, at, equator)]
+    assert 0.0 < rewards[0] < rewards[1] < rewards[2] == pytest.approx(1.0, abs=1e-6)
+    assert rewards[2] < rewards[3] < APPROACH_MAX
+    # Touching at the approach points is Algorithm 3's under-contact (2 + lift), above every approach value.
+    r_under, stage, _ = _lift(obj_pos=obj, radius=radius, **at, **contact)
+    assert stage == 1 and r_under == pytest.approx(_lift(obj_pos=obj, **at, **contact)[0]) and r_under > APPROACH_MAX
+    # Without a radius the function is Algorithm 3 exactly: nothing before under-contact.
+    assert _lift(obj_pos=obj, **equator)[0] == 0.0
 
 
 def test_algorithm_3_stages_in_order():
@@ -61,6 +82,9 @@ def test_lift_objects_are_enlarged_round_objects_and_rollout_is_finite(lift_env)
     reset = jax.jit(jax.vmap(lift_env.reset))
     step = jax.jit(jax.vmap(lift_env.step))
     state = reset(jax.random.split(jax.random.PRNGKey(0), 4))
+    # The approach stage pays from the first step (Algorithm 3 alone pays 0 there).
+    first = step(state, jnp.zeros((4, 16)))
+    assert np.all(np.asarray(first.reward) > 0.0) and np.all(np.asarray(first.reward) < APPROACH_MAX / 12.0)
     assert state.obs.shape == (4, 68)
     np.testing.assert_allclose(np.asarray(state.task.obj.half_height), LIFT_DIAMETER / 2, rtol=1e-5)
     key = jax.random.PRNGKey(1)

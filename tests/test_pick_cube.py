@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jax_kernels.envs.pick_cube import GOAL_THRESHOLD, pick_cube_reward
-from jax_kernels.envs.two_panda import contact_impulse
+from jax_kernels.envs.two_panda import contact_impulse, quat_from_yaw
 from mjx_scenes.panda import ARM_HOME, TCP_OFFSET
 from mjx_scenes.two_panda import LEFT_BASE, PHYSICS_DT, RIGHT_BASE
 
@@ -219,37 +219,42 @@ def _right_arm_ik_action(m, d, qpos, target, grip):
 
 
 def test_scripted_right_arm_grasp_carries_cube_to_goal(pick_cube_env, batched):
-    """Real MJX contacts: the right gripper closes on the cube, holds it and succeeds."""
+    """Real MJX contacts: the right gripper closes on the cube, holds it and succeeds, also
+    when the cube's yaw differs from the gripper's (the 200 Hz physics; at 100 Hz only the
+    aligned cube is held)."""
     reset, step = batched
     m = pick_cube_env.model.mj_model
     d = mujoco.MjData(m)
     state = reset(jax.random.split(jax.random.PRNGKey(4), 4))
     cube = np.array([0.0, 0.05, 0.02])
     goal = np.array([0.0, 0.15, 0.2])
-    qpos = state.data.qpos.at[:, 18:21].set(jnp.asarray(cube)).at[:, 21:25].set(jnp.array([1.0, 0, 0, 0]))
+    yaw = jnp.radians(jnp.array([0.0, 15.0, 30.0, 40.0]))
+    qpos = state.data.qpos.at[:, 18:21].set(jnp.asarray(cube)).at[:, 21:25].set(jax.vmap(quat_from_yaw)(yaw))
     # Long episodes for this test: step_count stays below the fixture's episode length.
     state = state.replace(data=state.data.replace(qpos=qpos), task=state.task.replace(goal=jnp.broadcast_to(goal, (4, 3))))
     plan = [(cube + [0, 0, 0.08], 1.0, 25), (cube, 1.0, 20), (cube, -1.0, 10), (goal, -1.0, 35)]
     grasped, success, squeeze = [], [], []
-    env0 = lambda tree: jax.tree.map(lambda x: x[0], tree)  # noqa: E731
+    pads = pick_cube_env.right.pad_geoms
+    impulse = jax.vmap(lambda data: contact_impulse(data, pads, pick_cube_env.cube_geom, PHYSICS_DT))
     for target, grip, steps in plan:
         for _ in range(steps):
-            action = _right_arm_ik_action(m, d, np.asarray(state.data.qpos[0]), target, grip)
-            state = step(state.replace(step_count=jnp.zeros(4, jnp.int32)), jnp.broadcast_to(jnp.asarray(action, jnp.float32), (4, 16)))
-            grasped.append(bool(pick_cube_env.right_grasping(env0(state.data))))
-            success.append(bool(state.success[0]))
-            pads = pick_cube_env.right.pad_geoms
-            squeeze.append(float(contact_impulse(env0(state.data), pads, pick_cube_env.cube_geom, PHYSICS_DT)))
-    final_cube = np.asarray(state.data.qpos[0, 18:21])
-    assert not any(grasped[:45]), "no grasp before the gripper closes"
-    assert all(grasped[-30:]), grasped
-    assert np.linalg.norm(final_cube - goal) < GOAL_THRESHOLD, final_cube
-    assert success[-1]
+            qpos = np.asarray(state.data.qpos)
+            action = np.stack([_right_arm_ik_action(m, d, qpos[i], target, grip) for i in range(4)])
+            state = step(state.replace(step_count=jnp.zeros(4, jnp.int32)), jnp.asarray(action, jnp.float32))
+            grasped.append(np.asarray(jax.vmap(pick_cube_env.right_grasping)(state.data)))
+            success.append(np.asarray(state.success))
+            squeeze.append(np.asarray(impulse(state.data)))
+    grasped, success, squeeze = np.array(grasped), np.array(success), np.array(squeeze)
+    final_cube = np.asarray(state.data.qpos[:, 18:21])
+    assert not grasped[:45].any(), "no grasp before the gripper closes"
+    assert grasped[-30:].all(), grasped[-30:].mean(axis=0)
+    assert np.all(np.linalg.norm(final_cube - goal, axis=1) < GOAL_THRESHOLD), final_cube
+    assert success[-1].all(), success[-1]
     # The privileged contact impulse: none before the gripper closes, a squeeze (N s per
-    # 10 ms step) that at least carries the cube's weight by friction while it is held.
+    # physics step) that at least carries the cube's weight by friction while it is held.
     weight_impulse = float(m.body_mass[pick_cube_env.cube_body]) * 9.81 * PHYSICS_DT
-    assert max(squeeze[:45]) == 0.0
-    assert min(squeeze[-30:]) > weight_impulse, squeeze[-30:]
+    assert squeeze[:45].max() == 0.0
+    assert squeeze[-30:].min() > weight_impulse, squeeze[-30:].min(axis=0)
 
 
 def test_cube_resting_on_the_table_presses_with_its_weight(pick_cube_env, batched):

@@ -24,6 +24,8 @@ Dense reward (`lift_drawer_reward`; max 15, normalised by 15), bands by stage:
   4 placed (d_xy <= 5 cm, z - target z in [-1, +1.5] cm, held or not):
     11 + 2 (1 - tanh(5 |object velocity|))                               in [11, 13]
   5 success: placed and the object slower than 0.1 m/s                  = 15
+  0 otherwise: Lift YCB's approach stage (`approach_reward`, on by default; a
+    deviation, see `lift_ycb`)                                           in [0, 1.5]
 A ball at rest anywhere on the white tray's floor (it rolls until the rail stops it)
 is within 5 cm of the centre for every drawn radius (0.063 to 0.108 m), so a released
 ball that stays in the tray counts as placed.
@@ -50,7 +52,14 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from jax_kernels.envs.lift_ycb import LIFT_DIAMETER, UNDER_MARGIN, LiftYcbEnv, lift_ycb_reward, reach
+from jax_kernels.envs.lift_ycb import (
+    LIFT_DIAMETER,
+    UNDER_MARGIN,
+    LiftYcbEnv,
+    approach_reward,
+    lift_ycb_reward,
+    reach,
+)
 from jax_kernels.envs.objects import ObjectTable
 from jax_kernels.envs.pick_ycb import OBS_SIZE, PRIVILEGED_SIZE, PickYcbTask
 from jax_kernels.envs.randomization import Randomization
@@ -69,8 +78,10 @@ PLACE_SPEED = 0.1
 TARGET_TOP = np.asarray(BY_COLOUR[TARGET_COLOUR].top, np.float32)
 
 
-def lift_drawer_reward(obj_pos, obj_vel, target, left_tcp, right_tcp, left_contact, right_contact):
-    """The staged dense reward on one env (module docstring). Returns (r / 15, stage 0..5, success)."""
+def lift_drawer_reward(obj_pos, obj_vel, target, left_tcp, right_tcp, left_contact, right_contact, radius=None):
+    """The staged dense reward on one env (module docstring). Returns (r / 15, stage 0..5, success).
+
+    With the object's `radius`, stage 0 pays the approach reward instead of 0."""
     both = left_contact & right_contact
     under = both & (left_tcp[2] < obj_pos[2] - UNDER_MARGIN) & (right_tcp[2] < obj_pos[2] - UNDER_MARGIN)
     carry_z = target[2] + CLEARANCE
@@ -87,7 +98,8 @@ def lift_drawer_reward(obj_pos, obj_vel, target, left_tcp, right_tcp, left_conta
     r_over = 8.0 + 3.0 * reach(jnp.maximum(dz, 0.0))
     r_placed = 11.0 + 2.0 * reach(speed)
     conds = [success, placed, over, lifted, under]
-    r = jnp.select(conds, [MAX_REWARD, r_placed, r_over, r_lifted, r_under], 0.0)
+    r_none = 0.0 if radius is None else approach_reward(obj_pos, radius, left_tcp, right_tcp, left_contact, right_contact)
+    r = jnp.select(conds, [MAX_REWARD, r_placed, r_over, r_lifted, r_under], r_none)
     stage = jnp.select(conds, [5, 4, 3, 2, 1], 0)
     return r / MAX_REWARD, stage, success
 
@@ -103,12 +115,14 @@ class LiftDrawerEnv(LiftYcbEnv):
         randomization: dict | None = None,
         depth_size: int = 0,
         history_length: int = 0,
+        approach_reward: bool = True,
     ):
         not_round = [CATALOG[i].name for i in object_ids if CATALOG[i].primitive != "sphere"]
         if not_round:
             raise ValueError(f"the drawer cabinet collides with sphere objects only; got {', '.join(not_round)}")
         # PickYcbEnv.__init__ + LiftYcbEnv.__init__ on the scene with the cabinet (keep in step with them).
         self.episode_length = episode_length
+        self.approach_reward = approach_reward
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(lift_drawer_spec()))
         self._setup_sensors(depth_size, history_length)
@@ -146,6 +160,7 @@ class LiftDrawerEnv(LiftYcbEnv):
             right_tcp=data.site_xpos[self.right.tcp_site],
             left_contact=left_contact,
             right_contact=right_contact,
+            radius=self._approach_radius(task),
         )
 
     def lift_reward(self, data, task: PickYcbTask):
@@ -160,4 +175,5 @@ class LiftDrawerEnv(LiftYcbEnv):
             right_contact=right_contact,
             left_qvel=data.qvel[self.left.qvel],
             right_qvel=data.qvel[self.right.qvel],
+            radius=self._approach_radius(task),
         )

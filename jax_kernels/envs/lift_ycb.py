@@ -12,6 +12,14 @@ Reward: the report's Algorithm 3, exactly (max 12, normalised by 12):
   + above * static, where above = object higher than the goal and both in contact,
   static = mean over arms of 1 - tanh(5 ||qvel[1:-2]||); on success + 5 + static.
 Success: above, and every arm joint of both arms slower than 0.2 rad/s.
+
+Approach stage (`approach_reward`, on by default; a documented deviation): Algorithm 3
+alone pays exactly 0 until both pads touch the object with both TCPs under it, and a
+GPU run of 5M steps never left that plateau (docs/results.md). Before under-contact
+(and not above), each TCP is drawn to a point on its own side of the object, 30 deg
+below the equator, and each touching pad adds 0.25: in [0, 1.5], below the 2 of
+under-contact, so the stages stay ordered and the maximum stays 12. `approach_reward
+= False` (config `task.approach_reward = false`) gives Algorithm 3 exactly.
 Observation, privileged vector and action: as Two Robot Pick YCB.
 """
 
@@ -21,6 +29,7 @@ from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from mujoco import mjx
 
 from jax_kernels.envs.objects import ObjectTable
@@ -34,14 +43,30 @@ MAX_REWARD = 12.0
 SPAWN_XY = 0.05
 GOAL_LIFT = (0.05, 0.15)
 UNDER_MARGIN = 0.03
+APPROACH_MAX = 1.5
+# Approach points on the object's surface, 30 deg below its equator on each arm's side.
+_APPROACH_SIDE, _APPROACH_DOWN = float(np.cos(np.pi / 6)), float(np.sin(np.pi / 6))
 
 
 def reach(d):
     return 1.0 - jnp.tanh(5.0 * d)
 
 
-def lift_ycb_reward(obj_pos, goal, left_tcp, right_tcp, left_contact, right_contact, left_qvel, right_qvel):
-    """Algorithm 3 on one env; qvel are the arms' 9 joint velocities. Returns (r / 12, stage, success)."""
+def approach_reward(obj_pos, radius, left_tcp, right_tcp, left_contact, right_contact):
+    """The approach stage (module docstring), in [0, APPROACH_MAX]. The left arm stands at -y."""
+    offset = radius * jnp.array([0.0, _APPROACH_SIDE, -_APPROACH_DOWN])
+    left_target = obj_pos + offset * jnp.array([1.0, -1.0, 1.0])
+    right_target = obj_pos + offset
+    near = 0.5 * (reach(jnp.linalg.norm(left_tcp - left_target)) + reach(jnp.linalg.norm(right_tcp - right_target)))
+    return near + 0.25 * (left_contact.astype(jnp.float32) + right_contact.astype(jnp.float32))
+
+
+def lift_ycb_reward(
+    obj_pos, goal, left_tcp, right_tcp, left_contact, right_contact, left_qvel, right_qvel, radius=None
+):
+    """Algorithm 3 on one env; qvel are the arms' 9 joint velocities. Returns (r / 12, stage, success).
+
+    With the object's `radius`, the approach stage is added before under-contact."""
     both = left_contact & right_contact
     under = both & (left_tcp[2] < obj_pos[2] - UNDER_MARGIN) & (right_tcp[2] < obj_pos[2] - UNDER_MARGIN)
     r_lift = 3.0 * reach(jnp.linalg.norm(goal - obj_pos))
@@ -51,6 +76,9 @@ def lift_ycb_reward(obj_pos, goal, left_tcp, right_tcp, left_contact, right_cont
     success = above & arms_static
     r = 2.0 * under + jnp.where(under, r_lift, 0.0) + jnp.where(above, static, 0.0)
     r = r + jnp.where(success, 5.0 + static, 0.0)
+    if radius is not None:
+        approach = approach_reward(obj_pos, radius, left_tcp, right_tcp, left_contact, right_contact)
+        r = r + jnp.where(under | above, 0.0, approach)
     stage = jnp.select([success, above, under], [3, 2, 1], 0)
     return r / MAX_REWARD, stage, success
 
@@ -65,7 +93,9 @@ class LiftYcbEnv(PickYcbEnv):
         randomization: dict | None = None,
         depth_size: int = 0,
         history_length: int = 0,
+        approach_reward: bool = True,
     ):
+        self.approach_reward = approach_reward
         super().__init__(
             episode_length=episode_length,
             object_ids=object_ids,
@@ -103,6 +133,9 @@ class LiftYcbEnv(PickYcbEnv):
         geom = task.obj.active_geom
         return contact_touching(data, int(arm.pad_geoms[0]), geom) | contact_touching(data, int(arm.pad_geoms[1]), geom)
 
+    def _approach_radius(self, task: PickYcbTask):
+        return task.obj.half_height if self.approach_reward else None
+
     def reward(self, data, task: PickYcbTask):
         return lift_ycb_reward(
             obj_pos=data.xpos[self.object_body],
@@ -113,4 +146,5 @@ class LiftYcbEnv(PickYcbEnv):
             right_contact=self.touching(data, task, self.right),
             left_qvel=data.qvel[self.left.qvel],
             right_qvel=data.qvel[self.right.qvel],
+            radius=self._approach_radius(task),
         )

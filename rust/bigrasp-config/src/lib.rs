@@ -259,6 +259,16 @@ pub struct TaskConfig {
     /// Steps of (observation, action) proprioception history kept in the env state (0: none).
     #[serde(default)]
     pub history_length: u32,
+    /// Lift tasks: add the approach stage before Algorithm 3's under-contact (false: Algorithm 3 exactly).
+    #[serde(default = "default_approach_reward")]
+    pub approach_reward: bool,
+}
+
+/// Tasks whose reward has the approach stage that `task.approach_reward` switches.
+pub const APPROACH_REWARD_TASKS: [&str; 2] = ["two_robot_lift_ycb", "two_robot_lift_ycb_drawer"];
+
+fn default_approach_reward() -> bool {
+    true
 }
 
 fn default_depth_size() -> u32 {
@@ -525,6 +535,13 @@ impl PipelineConfig {
         }
         check!("task.depth_size", self.task.depth_size, |v| (4..=256).contains(&v), "4 to 256");
         check!("task.history_length", self.task.history_length, |v| v <= 1000, "0 to 1000");
+        if !self.task.approach_reward && !APPROACH_REWARD_TASKS.contains(&self.task.name.as_str()) {
+            return Err(range(
+                "task.approach_reward",
+                "false".into(),
+                &format!("true (it switches the approach stage of {} only)", APPROACH_REWARD_TASKS.join(" and ")),
+            ));
+        }
         let p = &self.ppo;
         check!("ppo.rollout_steps", p.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
         check!("ppo.gamma", p.gamma, |v| (0.0..=1.0).contains(&v), "0 to 1");
@@ -731,6 +748,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
             depth_cameras: false,
             depth_size: default_depth_size(),
             history_length: 0,
+            approach_reward: default_approach_reward(),
         },
         ppo: PpoConfig::default(),
         train: TrainConfig::default(),
@@ -849,6 +867,11 @@ mod tests {
         assert!(err.contains("ddpg") && err.contains("ppo") && err.contains("sac"), "{err}");
         let err = parse_str(MINIMAL, &["adaptation.enabled=true"]).unwrap_err().to_string();
         assert!(err.contains("key `adaptation.enabled` = true"), "{err}");
+        // The approach stage exists in the lift tasks' rewards only.
+        let err = parse_str(MINIMAL, &["task.approach_reward=false"]).unwrap_err().to_string();
+        assert!(err.contains("key `task.approach_reward` = false") && err.contains("two_robot_lift_ycb"), "{err}");
+        let cfg = parse_str(MINIMAL, &["task.name=\"two_robot_lift_ycb\"", "task.approach_reward=false"]).unwrap();
+        assert!(!cfg.task.approach_reward);
     }
 
     #[test]
