@@ -57,6 +57,18 @@ def _ppo_config(cfg: dict) -> PpoConfig:
     )
 
 
+def memory_estimate(config_json: str) -> dict:
+    """Bytes of one env's state for the config's task (traced with `eval_shape`: nothing is
+    compiled or allocated) and the device memory, for the check of task.num_envs +
+    eval.num_envs before a run starts."""
+    from jax_kernels.runtime import device_memory_bytes
+
+    env = _make_task(json.loads(config_json))
+    state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    per_env = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree.leaves(state))
+    return dict(per_env_bytes=per_env, device_bytes=device_memory_bytes())
+
+
 def _make_task(cfg: dict):
     task = cfg["task"]
     kwargs = {}

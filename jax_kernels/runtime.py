@@ -60,6 +60,21 @@ def configure(platform: str = "auto", compilation_cache_dir: str | None = None) 
     _configured = True
 
 
+def device_memory_bytes() -> int:
+    """Memory the first device can give this process: the accelerator allocator's limit
+    (after XLA_PYTHON_CLIENT_MEM_FRACTION), or the host's available memory on CPU."""
+    import jax
+
+    stats = jax.devices()[0].memory_stats() or {}
+    if stats.get("bytes_limit"):
+        return int(stats["bytes_limit"])
+    with contextlib.suppress(OSError, ValueError, StopIteration):
+        with open("/proc/meminfo") as f:
+            line = next(ln for ln in f if ln.startswith("MemAvailable:"))
+            return int(line.split()[1]) * 1024
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
 def device_description() -> str:
     import jax
 

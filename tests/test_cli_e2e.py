@@ -146,6 +146,9 @@ def test_tasks_lists_every_task_with_sizes():
         ("task.num_envs=many", "key `task.num_envs`"),
         ("task.name=no_such_task", "key `task.name` = \"no_such_task\" is not a known task; allowed: two_robot_lift_ycb, two_robot_lift_ycb_drawer, two_robot_pick_cube, two_robot_pick_ycb, two_robot_push_box, two_robot_push_box_y, two_robot_stack_cube"),
         ("encoder.enabled=true", "key `encoder.enabled` = true, but task `two_robot_pick_cube` has no privileged vector"),
+        ("task.approach_reward=false", "key `task.approach_reward` = false is out of range; allowed: true"),
+        # 262144 envs of about 50 KiB (x3 during a step) want about 37 GiB: more than any CI machine has.
+        ("task.num_envs=262144", "key `task.num_envs` = 262144 does not fit in memory"),
     ],
 )
 def test_bad_config_exits_2_and_creates_nothing(tmp_path, override, message):

@@ -76,6 +76,17 @@ pub struct TaskInfo {
     pub privileged_size: u32,
 }
 
+/// What one env's state costs and what the device has (`Backend::memory_estimate`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MemoryEstimate {
+    pub per_env_bytes: u64,
+    pub device_bytes: u64,
+}
+
+/// An env's state is held about this many times during a step (the state, the next state
+/// and the contact solver's temporaries), so the check leaves that much room per env.
+pub const ENV_MEMORY_FACTOR: u64 = 3;
+
 /// The kernel side of the pipeline.
 pub trait Backend {
     /// Choose the JAX platform; must come before any other call.
@@ -91,6 +102,11 @@ pub trait Backend {
     fn render_pair(&self, config_json: &str, size: u32) -> Result<(Vec<u8>, Vec<u8>), KernelError> {
         let _ = (config_json, size);
         Err(KernelError::new("this backend renders no images"))
+    }
+    /// Bytes of one env's state for the config's task and the device's memory (None: unknown).
+    fn memory_estimate(&self, config_json: &str) -> Result<Option<MemoryEstimate>, KernelError> {
+        let _ = config_json;
+        Ok(None)
     }
     /// True once the user asked to stop (Ctrl-C / SIGTERM).
     fn interrupted(&self) -> bool {
@@ -185,7 +201,36 @@ pub fn check_task(backend: &dyn Backend, cfg: &PipelineConfig, file: &Path) -> R
         // The prompt file and the API key variable, before anything touches disk.
         preference::new_vlm_teacher(cfg).map_err(|e| OrchestratorError::Invalid(format!("{}: {e}", file.display())))?;
     }
+    if let Some(memory) = backend.memory_estimate(&cfg.to_json())? {
+        check_memory(cfg, memory, file)?;
+    }
     Ok(task)
+}
+
+/// Training and evaluation envs are resident together: both must fit in the device.
+fn check_memory(cfg: &PipelineConfig, memory: MemoryEstimate, file: &Path) -> Result<(), OrchestratorError> {
+    let per_env = memory.per_env_bytes.max(1) * ENV_MEMORY_FACTOR;
+    let fits = memory.device_bytes / per_env;
+    let (train, eval) = (u64::from(cfg.task.num_envs), u64::from(cfg.eval.num_envs));
+    if train + eval <= fits {
+        return Ok(());
+    }
+    let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+    let (key, value, allowed) = if train < fits {
+        ("eval.num_envs", eval, format!("at most {} next to task.num_envs = {train}", fits - train))
+    } else {
+        ("task.num_envs", train, format!("at most {} with eval.num_envs = {eval}", fits.saturating_sub(eval).max(1)))
+    };
+    Err(OrchestratorError::Invalid(format!(
+        "{}: key `{key}` = {value} does not fit in memory: each env's state takes {:.1} KiB (x{ENV_MEMORY_FACTOR} \
+         during a step), so {} training + evaluation envs need about {:.1} GiB of the {:.1} GiB this device \
+         has; allowed: {allowed}",
+        file.display(),
+        memory.per_env_bytes as f64 / 1024.0,
+        train + eval,
+        gib((train + eval) * per_env),
+        gib(memory.device_bytes),
+    )))
 }
 
 /// Per-env arrays -> one evaluation row (means, and std of the return).
@@ -867,5 +912,22 @@ mod tests {
         assert_eq!(get_f64(&row, "success_once"), Some(0.75));
         assert_eq!(get_f64(&row, "episode_return"), Some(2.0));
         assert_eq!(get_f64(&row, "episode_return_std"), Some(1.0));
+    }
+
+    #[test]
+    fn memory_check_names_the_key_that_overflows() {
+        let cfg = bigrasp_config::default_for_task("two_robot_pick_cube"); // 2048 train + 512 eval envs
+        let file = Path::new("p.toml");
+        // Room for exactly 2560 envs of 1 KiB (x3 during a step): fits.
+        let memory = MemoryEstimate { per_env_bytes: 1024, device_bytes: 2560 * 3 * 1024 };
+        check_memory(&cfg, memory, file).unwrap();
+        // One env less: the evaluation envs overflow, with the largest count that fits.
+        let tight = MemoryEstimate { device_bytes: memory.device_bytes - 3 * 1024, ..memory };
+        let err = check_memory(&cfg, tight, file).unwrap_err().to_string();
+        assert!(err.contains("key `eval.num_envs` = 512") && err.contains("allowed: at most 511"), "{err}");
+        // Training envs alone don't fit: task.num_envs is named.
+        let tiny = MemoryEstimate { per_env_bytes: 1024, device_bytes: 1000 * 3 * 1024 };
+        let err = check_memory(&cfg, tiny, file).unwrap_err().to_string();
+        assert!(err.contains("key `task.num_envs` = 2048") && err.contains("at most 488"), "{err}");
     }
 }

@@ -7,7 +7,7 @@
 
 use std::path::Path;
 
-use bigrasp_orchestrator::{Backend, KernelError, KernelOutput, KernelValue, TaskInfo, Trainer};
+use bigrasp_orchestrator::{Backend, KernelError, KernelOutput, KernelValue, MemoryEstimate, TaskInfo, Trainer};
 use bigrasp_orchestrator::export::{ColumnData, RowChunk, RowColumn, RowStream};
 use numpy::{PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods};
 use pyo3::prelude::*;
@@ -83,6 +83,16 @@ impl Backend for PyBackend {
             let json = py.import("json")?.call_method1("dumps", (infos,))?.extract::<String>()?;
             serde_json::from_str(&json)
                 .map_err(|e| pyo3::exceptions::PyValueError::new_err(format!("task_infos returned bad JSON: {e}")))
+        })
+    }
+
+    fn memory_estimate(&self, config_json: &str) -> Result<Option<MemoryEstimate>, KernelError> {
+        with_py(|py| {
+            let estimate = py.import(API)?.call_method1("memory_estimate", (config_json,))?;
+            let json = py.import("json")?.call_method1("dumps", (estimate,))?.extract::<String>()?;
+            serde_json::from_str(&json)
+                .map(Some)
+                .map_err(|e| pyo3::exceptions::PyValueError::new_err(format!("memory_estimate returned bad JSON: {e}")))
         })
     }
 
