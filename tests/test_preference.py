@@ -12,6 +12,7 @@ from jax_kernels.agents import replay
 from jax_kernels.agents.replay import Transition
 from jax_kernels.preference import knn, queries
 from jax_kernels.preference.reward_model import (
+    REWARD_CLIP,
     RewardModelConfig,
     RewardParams,
     add_preferences,
@@ -266,11 +267,19 @@ def test_ensemble_learns_oracle_preferences():
     np.testing.assert_allclose(np.asarray(knn.std(norm)), raw.std(1), rtol=1e-4)
     x = rng.normal(size=(6, 8)).astype(np.float32)
     rm = np.asarray(model.member_rewards(state.params, jnp.asarray(x)))
-    ref = ((rm - raw.mean(1)[:, None]) / raw.std(1)[:, None]).mean(0)
+    ref = np.clip((rm - raw.mean(1)[:, None]) / raw.std(1)[:, None], -REWARD_CLIP, REWARD_CLIP).mean(0)
     rp = RewardParams(params=state.params, norm=norm)
     np.testing.assert_allclose(
         np.asarray(model.sac_reward_fn(None, None, jnp.asarray(x), rp)), ref, rtol=1e-4, atol=1e-5
     )
+    # A buffer of nearly one state (tiny stds) and states away from it, where SAC would farm
+    # an unbounded MLP: the standardised reward stays within the clip.
+    narrow = jnp.asarray(1e-3 * rng.normal(size=(100, 8)).astype(np.float32))
+    tight = RewardParams(params=state.params, norm=model.fit_norm(state.params, narrow, jnp.int32(100), 16))
+    away = jnp.asarray(rng.normal(size=(64, 8)).astype(np.float32))
+    unclipped = (np.asarray(model.member_rewards(state.params, away)) - np.asarray(tight.norm.mean)[:, None]) / np.asarray(knn.std(tight.norm))[:, None]
+    assert np.abs(unclipped).max() > 10 * REWARD_CLIP
+    assert np.abs(np.asarray(model.sac_reward_fn(None, None, away, tight))).max() <= REWARD_CLIP
     # The normalised reward still ranks held-out pairs like the oracle.
     assert float(model.accuracy(state.params, ta, tb, tl, norm=norm)) > 0.85
 

@@ -20,6 +20,10 @@ The reward SAC sees is the ensemble mean of per-member standardised rewards (rep
 buffer after each reward update, right before relabelling, and then kept fixed until
 the next update: relabelled and freshly collected transitions share one scale, which
 running statistics over recent predictions would not give (they drift between relabels).
+Each standardised member reward is clipped to +-REWARD_CLIP: the MLP is unbounded, and
+states SAC reaches beyond the buffer can score hundreds of buffer stds. Unclipped, a
+GPU Push Box run's learned reward mean went 0 -> 17 -> 2136 in three iterations and the
+critics diverged to NaN (a reward-hacking loop).
 
 `make_reward_model(obs_size, cfg)` returns pure functions; the networks see the
 observation only (RL-VLM-F labels single states, L = 1), so segments are
@@ -46,6 +50,10 @@ from jax_kernels.preference.knn import (
     std,
     update,
 )
+
+
+# Bound of each member's standardised reward (in buffer stds).
+REWARD_CLIP = 5.0
 
 
 @dataclass(frozen=True)
@@ -260,9 +268,10 @@ def make_reward_model(obs_size: int, cfg: RewardModelConfig = RewardModelConfig(
         return member_rewards(params, seg).sum(axis=-1)
 
     def reward(params, norm: RunningStats, obs):
-        """Ensemble mean of per-member standardised rewards: [...] for obs [..., D]."""
+        """Ensemble mean of per-member standardised rewards, each clipped to +-REWARD_CLIP:
+        [...] for obs [..., D]."""
         r = jnp.moveaxis(member_rewards(params, obs), 0, -1)  # [..., M]
-        return normalize(norm, r).mean(axis=-1)
+        return jnp.clip(normalize(norm, r), -REWARD_CLIP, REWARD_CLIP).mean(axis=-1)
 
     def loss(params, seg_a, seg_b, labels, mask):
         """BT loss of member-wise batches: seg_* [M, B, L, D], labels/mask [M, B]."""
