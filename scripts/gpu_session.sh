@@ -7,6 +7,8 @@
 # then benchmarks physics of every task at 4096 envs until BENCH_SECONDS more have
 # passed (nothing else on the GPU by then, so the numbers are clean). LEARN_SECONDS 0:
 # no time limit; BENCH_SECONDS 0: no benchmark. Exit status: the first failed run's.
+# The run directories come back as one $OUT/runs.tgz without their checkpoints: the
+# device returns only a few files per call, and a cut-off file count loses metrics.
 set -uo pipefail
 learn=${1:?LEARN_SECONDS}; bench=${2:?BENCH_SECONDS}; shift 2
 source .device/setup.sh || exit 1
@@ -31,5 +33,9 @@ done
 rc=0
 for p in "${pids[@]}"; do wait "$p"; s=$?; [ "$rc" -ne 0 ] || rc=$s; done
 [ "$n" -gt 0 ] && tail -n 5 "$out"/stdout-*.log
+pack_runs() {
+  tar czf "${OUT:-/tmp/out}/runs.tgz" --exclude=checkpoints -C "${OUT:-/tmp/out}" runs && rm -rf "$out"
+}
+[ "$n" -gt 0 ] && pack_runs
 [ "$bench" -gt 0 ] && BENCH_DEADLINE=$bench bash bench/gpu_tasks.sh 4096
 exit $rc
