@@ -111,3 +111,46 @@ def test_a_missing_key_variable_exits_2_and_creates_nothing(tmp_path, monkeypatc
     proc = cli("run", "pipelines/smoke_bigrasp.toml", "--out", str(out), *_vlm_args("http://127.0.0.1:9/v1", tmp_path), check=False)
     assert proc.returncode == 2, proc.stderr
     assert KEY_VAR in proc.stderr and not out.exists()
+
+
+def _image_pair(body) -> tuple[str, ...]:
+    """The base64 PNG data URLs a chat-completions request shows, in order (none in stage 2)."""
+    content = body["messages"][0]["content"]
+    return tuple(p["image_url"]["url"] for p in content if p.get("type") == "image_url") if isinstance(content, list) else ()
+
+
+def _data_url(png: bytes) -> str:
+    return "data:image/png;base64," + base64.b64encode(png).decode()
+
+
+def test_a_killed_vlm_run_resumes_without_buying_an_answer_twice(tmp_path, monkeypatch):
+    """SIGKILL in the middle of the VLM rounds, then `run --resume`: every query is stored
+    once, no query answered before the kill is sent to the endpoint again (the resumed
+    run takes those answers from the cache), and the cache and the label store agree."""
+    import signal
+
+    from test_resume import read_rows, start, wait_for_rows
+
+    monkeypatch.setenv(KEY_VAR, SECRET)
+    out, cache = tmp_path / "run", tmp_path / "cache"
+    with VlmServer(label="1") as server:
+        proc = start("run", "pipelines/smoke_bigrasp.toml", "--out", str(out), *_vlm_args(server.url, cache))
+        wait_for_rows(proc, out / "preferences.arrow", 5)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        answered = read_rows(out / "preferences.arrow")
+        sent_before = len(server.requests)
+        proc = start("run", "--resume", str(out))
+        _, stderr = proc.communicate(timeout=900)
+        assert proc.returncode == 0, stderr
+    rows = read_rows(out / "preferences.arrow")
+    ids = [r["query_id"] for r in rows]
+    assert sorted(ids) == list(range(len(rows))) and len(rows) >= 16, ids
+    # Answers stored before the kill were paid once: their images are never sent again.
+    paid = {(_data_url(r["first_image"]), _data_url(r["second_image"])) for r in answered}
+    resent = [b for b in server.requests[sent_before:] if _image_pair(b) in paid]
+    assert len(answered) >= 5 and not resent, f"{len(resent)} paid queries sent again"
+    # One cache entry per stored answer, and every stored answer's images in the store once.
+    assert len(list(cache.glob("*.json"))) == len(rows)
+    assert len({r["first_image"] + r["second_image"] for r in rows}) == len(rows)
+    assert all(r["label"] == 1 and r["outcome"] == "preference" for r in rows)
