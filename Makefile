@@ -23,10 +23,10 @@ run: build
 
 # Compiles the Rust tests; needs no venv, so `make test` runs it beside the pip install.
 test-rust-build:
-	cargo test --release --workspace --exclude bigrasp-py --no-run -q
+	cargo test --release --workspace --no-run -q
 
 test-rust: test-rust-build
-	cargo test --release --workspace --exclude bigrasp-py
+	cargo test --release --workspace
 
 # The suite is bound by single-threaded XLA compiles: one worker per core, whole files
 # per worker (session fixtures stay shared within a file's tests).

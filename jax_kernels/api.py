@@ -307,12 +307,22 @@ def render_pair(config_json: str, size: int) -> tuple[bytes, bytes]:
 
     env = _make_task(json.loads(config_json))
     camera = env.scene_camera(int(size), int(size))
-    states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
-    key = jax.random.PRNGKey(1)
-    for _ in range(3):
-        key, k = jax.random.split(key)
-        states = jax.vmap(env.step)(states, jax.random.uniform(k, (2, env.spec.action_size), minval=-1, maxval=1))
-    images = np.asarray(jax.jit(jax.vmap(lambda s: env.render_rgb(camera, s)))(states))
+
+    # One jitted program: run eagerly, the MJX reset and steps dispatch (and compile) op by op.
+    @jax.jit
+    def render(key):
+        states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+
+        def random_step(carry, _):
+            states, key = carry
+            key, k = jax.random.split(key)
+            actions = jax.random.uniform(k, (2, env.spec.action_size), minval=-1, maxval=1)
+            return (jax.vmap(env.step)(states, actions), key), None
+
+        (states, _), _ = jax.lax.scan(random_step, (states, key), None, length=3)
+        return jax.vmap(lambda s: env.render_rgb(camera, s))(states)
+
+    images = np.asarray(render(jax.random.PRNGKey(1)))
     return encode_png(images[0]), encode_png(images[1])
 
 

@@ -9,13 +9,16 @@
 # no time limit; BENCH_SECONDS 0: no benchmark. Exit status: the first failed run's.
 # The run directories come back as one $OUT/runs.tgz without their checkpoints: the
 # device returns only a few files per call, and a cut-off file count loses metrics.
+# RUNS_DIR (default $OUT/runs) keeps them elsewhere: a run directory there that holds a
+# checkpoint is resumed (`run --resume`), so a second call on the still-warm machine
+# with RUNS_DIR=runs (git-ignored, kept between calls) goes on where the first stopped.
 set -uo pipefail
 learn=${1:?LEARN_SECONDS}; bench=${2:?BENCH_SECONDS}; shift 2
 source .device/setup.sh || exit 1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader || true
 n=$#
 frac=$(python3 -c "print(round(0.9 / max($n, 1), 2))")
-out=${OUT:-/tmp/out}/runs
+out=${RUNS_DIR:-${OUT:-/tmp/out}/runs}
 mkdir -p "$out"
 pids=()
 i=0
@@ -24,9 +27,14 @@ for spec in "$@"; do
   extra=()
   [[ "$spec" == *::* ]] && read -r -a extra <<<"${spec#*::}"
   limit=(); [ "$learn" -gt 0 ] && limit=(timeout --signal=INT "$learn")
+  dir="$out/$(basename "$cfg" .toml)-$i"
+  if [ -f "$dir/checkpoints/latest/manifest.json" ]; then
+    cmd=(run --resume "$dir")
+  else
+    cmd=(run "$cfg" --out "$dir" "${extra[@]}")
+  fi
   XLA_PYTHON_CLIENT_MEM_FRACTION=$frac "${limit[@]}" \
-    bigrasp-pipeline --quiet run "$cfg" --out "$out/$(basename "$cfg" .toml)-$i" "${extra[@]}" \
-    >"$out/stdout-$i.log" 2>&1 &
+    bigrasp-pipeline --quiet "${cmd[@]}" >>"$out/stdout-$i.log" 2>&1 &
   pids+=($!)
   i=$((i + 1))
 done
@@ -34,7 +42,8 @@ rc=0
 for p in "${pids[@]}"; do wait "$p"; s=$?; [ "$rc" -ne 0 ] || rc=$s; done
 [ "$n" -gt 0 ] && tail -n 5 "$out"/stdout-*.log
 pack_runs() {
-  tar czf "${OUT:-/tmp/out}/runs.tgz" --exclude=checkpoints -C "${OUT:-/tmp/out}" runs && rm -rf "$out"
+  tar czf "${OUT:-/tmp/out}/runs.tgz" --exclude=checkpoints -C "$(dirname "$out")" "$(basename "$out")" || return
+  [ -n "${RUNS_DIR:-}" ] || rm -rf "$out"
 }
 [ "$n" -gt 0 ] && pack_runs
 [ "$bench" -gt 0 ] && BENCH_DEADLINE=$bench bash bench/gpu_tasks.sh 4096

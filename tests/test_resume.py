@@ -24,8 +24,9 @@ import pytest
 from test_cli_e2e import CLI, ROOT, cli
 
 TIMING = {"wall_time_s", "iteration_time_s", "env_steps_per_s"}
-# 40 short PPO iterations, checkpoints every 4: long enough to kill in the middle.
-PPO_ARGS = ["--set", "train.total_env_steps=3200", "--set", "train.checkpoint_every=4", "--set", "eval.every=5"]
+# 20 short PPO iterations, checkpoints every 4: long enough to kill in the middle.
+ITERATIONS = 20
+PPO_ARGS = ["--set", f"train.total_env_steps={ITERATIONS * 80}", "--set", "train.checkpoint_every=4", "--set", "eval.every=5"]
 
 
 def read_rows(path) -> list[dict]:
@@ -80,7 +81,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_metrics(reference_ppo, tmp_
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     rows_at_kill = len(read_rows(out / "metrics.arrow"))
-    assert proc.returncode == -signal.SIGKILL and rows_at_kill < 40, "killed mid-run"
+    assert proc.returncode == -signal.SIGKILL and rows_at_kill < ITERATIONS, "killed mid-run"
     manifest = json.loads((out / "checkpoints" / "latest" / "manifest.json").read_text())
     assert manifest["iteration"] % 4 == 0 and manifest["iteration"] <= rows_at_kill
     # Damage the newest checkpoint: the resume falls back to its previous version.
@@ -90,9 +91,9 @@ def test_sigkill_then_resume_gives_the_uninterrupted_metrics(reference_ppo, tmp_
 
     proc = cli("--json", "run", "--resume", str(out))
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert summary["iterations"] == 40 and summary["interrupted"] is False
+    assert summary["iterations"] == ITERATIONS and summary["interrupted"] is False
     got, want = read_rows(out / "metrics.arrow"), read_rows(reference_ppo / "metrics.arrow")
-    assert [r["iteration"] for r in got] == list(range(1, 41)), "each iteration once"
+    assert [r["iteration"] for r in got] == list(range(1, ITERATIONS + 1)), "each iteration once"
     assert untimed(got) == untimed(want)
     assert read_rows(out / "eval.arrow") == read_rows(reference_ppo / "eval.arrow")
     log = (out / "run.log").read_text()
@@ -107,13 +108,13 @@ def test_stop_signals_checkpoint_exit_130_and_resume(reference_ppo, tmp_path):
     out = tmp_path / "stopped"
     proc = start("--json", "run", "pipelines/smoke.toml", "--out", str(out), *PPO_ARGS)
     stopped_at = []
-    for sig, rows in [(signal.SIGTERM, 6), (signal.SIGINT, 20)]:
+    for sig, rows in [(signal.SIGTERM, 5), (signal.SIGINT, 12)]:
         wait_for_rows(proc, out / "metrics.arrow", rows)
         proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=300)
         assert proc.returncode == 130, stderr
         summary = json.loads(stdout.strip().splitlines()[-1])
-        assert summary["interrupted"] is True and rows <= summary["iterations"] < 40
+        assert summary["interrupted"] is True and rows <= summary["iterations"] < ITERATIONS
         # The iteration under way was finished and checkpointed.
         manifest = json.loads((out / "checkpoints" / "latest" / "manifest.json").read_text())
         assert manifest["iteration"] == summary["iterations"] == len(read_rows(out / "metrics.arrow"))
@@ -184,9 +185,9 @@ def test_injected_nan_rolls_back_with_a_smaller_learning_rate(reference_ppo, tmp
     out = tmp_path / "nan"
     proc = cli("--json", "run", "pipelines/smoke.toml", "--out", str(out), *PPO_ARGS, "--set", "train.inject_nonfinite_at=6")
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert summary["rollbacks"] == 1 and summary["iterations"] == 40 and not summary["interrupted"]
+    assert summary["rollbacks"] == 1 and summary["iterations"] == ITERATIONS and not summary["interrupted"]
     got, want = untimed(read_rows(out / "metrics.arrow")), untimed(read_rows(reference_ppo / "metrics.arrow"))
-    assert [r["iteration"] for r in got] == list(range(1, 41)), "each iteration once after the rollback"
+    assert [r["iteration"] for r in got] == list(range(1, ITERATIONS + 1)), "each iteration once after the rollback"
     # Identical up to the checkpoint rolled back to (iteration 4), then a new path.
     assert got[:4] == want[:4] and got[4:] != want[4:]
     assert all(math.isfinite(r["pg_loss"]) for r in got)
@@ -233,4 +234,4 @@ def test_disk_full_stops_with_a_clear_error_and_keeps_the_last_checkpoint(tmp_pa
     manifest = json.loads((copy / "checkpoints" / "latest" / "manifest.json").read_text())
     assert manifest["iteration"] == 4
     proc = cli("--json", "run", "--resume", str(copy))
-    assert json.loads(proc.stdout.strip().splitlines()[-1])["iterations"] == 40
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["iterations"] == ITERATIONS

@@ -15,11 +15,14 @@ from jax_kernels.rma.adaptation import AdaptConfig, make_adaptation
 def adaptation(pick_ycb_env):
     env = pick_ycb_env
     ppo_cfg = PpoConfig(num_envs=4, rollout_steps=2, num_minibatches=1, encoder=True, latent_size=8)
-    actor, _, ppo_init, _, _ = make_ppo(env, ppo_cfg)
-    policy_params = jax.jit(ppo_init)(jax.random.PRNGKey(0)).actor_params
+    actor, _, _, _, _ = make_ppo(env, ppo_cfg)
+    # A freshly initialised base policy (PPO's init would also compile an env reset).
+    dummy = jnp.zeros((1, env.spec.observation_size + env.spec.privileged_size))
+    policy_params = jax.jit(actor.init)(jax.random.PRNGKey(0), dummy)
     cfg = AdaptConfig(num_envs=4, rollout_steps=8, learning_rate=3e-3, num_minibatches=2, update_epochs=2)
     adapter, init, train_iteration, evaluate = make_adaptation(env, actor, 8, cfg)
-    return policy_params, init, jax.jit(train_iteration), jax.jit(evaluate, static_argnums=3)
+    # A jitted init: an eager one's uncommitted arrays made train_iteration compile twice.
+    return policy_params, jax.jit(init), jax.jit(train_iteration), jax.jit(evaluate, static_argnums=3)
 
 
 def test_adapter_learns_to_predict_the_frozen_encoder(adaptation):

@@ -129,12 +129,15 @@ class BigraspTrainer:
         def learned_reward(obs, action, next_obs, params: BigraspRewardParams):
             return model.sac_reward_fn(obs[..., :obs_size], action, next_obs[..., :obs_size], params.learned)
 
+        def phase_reward(obs, action, next_obs, phased):
+            """The reward of the phase in `phased` = (phase, BigraspRewardParams): one
+            compiled iteration serves both phases (an MJX step compiles once)."""
+            phase, params = phased
+            return jax.lax.cond(phase == 0, pretrain_reward, learned_reward, obs, action, next_obs, params)
+
         extra = jax.vmap(self.env.render_snapshot) if self.images else None
-        self.actor, self.critic, sac_init, pretrain_iteration, evaluate = make_sac(
-            self.env, self.sac_cfg, reward_fn=pretrain_reward, transition_extra=extra
-        )
-        _, _, _, learned_iteration, _ = make_sac(
-            self.env, self.sac_cfg, reward_fn=learned_reward, transition_extra=extra
+        self.actor, self.critic, sac_init, sac_iteration, evaluate = make_sac(
+            self.env, self.sac_cfg, reward_fn=phase_reward, transition_extra=extra
         )
         images = self.images
 
@@ -155,8 +158,8 @@ class BigraspTrainer:
                 phase=jnp.zeros((), jnp.int32),
             )
 
-        def pretrain_step(state: BigraspState):
-            s = state.sac
+        def refresh_snapshot(s):
+            """Pretraining: the kNN reward's snapshot of the buffer, taken before collecting."""
             key, k_refresh = jax.random.split(s.key)
             buf = s.buffer
             fresh = knn.refresh_knn_params(
@@ -167,13 +170,12 @@ class BigraspTrainer:
                 k=k,
                 chunk_size=CHUNK,
             )
-            s = s.replace(key=key, reward_params=s.reward_params.replace(knn=fresh))
-            s, metrics = pretrain_iteration(s)
-            return state.replace(sac=s), metrics
+            return s.replace(key=key, reward_params=s.reward_params.replace(knn=fresh))
 
-        def train_step(state: BigraspState):
-            s, metrics = learned_iteration(state.sac)
-            return state.replace(sac=s), metrics
+        def step(state: BigraspState):
+            s = jax.lax.cond(state.phase == 0, refresh_snapshot, lambda s: s, state.sac)
+            s, metrics = sac_iteration(s.replace(reward_params=(state.phase, s.reward_params)))
+            return state.replace(sac=s.replace(reward_params=s.reward_params[1])), metrics
 
         def enter_train(state: BigraspState, key):
             """PEBBLE after pretraining: fresh critics (their values were for r_int)."""
@@ -244,10 +246,7 @@ class BigraspTrainer:
         seed = int(cfg["run"]["seed"])
         self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
         self._query_key = jax.random.fold_in(self._train_key, 7)
-        self._steps = {
-            "pretrain": jax.jit(pretrain_step, donate_argnums=0),
-            "train": jax.jit(train_step, donate_argnums=0),
-        }
+        self._step = jax.jit(step, donate_argnums=0)
         self._enter_train = jax.jit(enter_train, donate_argnums=0)
         self._sample = jax.jit(sample, static_argnums=(2, 3))
         self._add = jax.jit(add, donate_argnums=0)
@@ -291,7 +290,7 @@ class BigraspTrainer:
             raise ValueError("pretraining comes first: this trainer is already past it")
 
     def train_iteration(self) -> dict[str, np.ndarray]:
-        self.state, metrics = self._steps[self.phase](self.state)
+        self.state, metrics = self._step(self.state)
         out = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
         if float(out["episodes_done"]) > 0:
             self.recent_episode_return = float(out["episode_return"])
