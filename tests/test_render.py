@@ -86,10 +86,15 @@ def test_a_render_snapshot_reproduces_the_state_and_encodes_to_png(pick_ycb_env,
     states = step(states, jnp.full((4, env.spec.action_size), 0.5))
     state = jax.tree.map(lambda x: x[1], states)
     camera = env.scene_camera(24, 24, shadows=False)
-    # A stepped state's positions are one physics substep behind its qpos: refresh them.
-    state = state.replace(data=mjx.kinematics(env.mjx_model_for(state.task), state.data))
-    live = np.asarray(env.render_rgb(camera, state))
-    again = np.asarray(env.render_from_snapshot(camera, env.render_snapshot(state)))
+
+    # One program (run eagerly, the MJX calls would compile op by op).
+    @jax.jit
+    def live_and_again(state):
+        # A stepped state's positions are one physics substep behind its qpos: refresh them.
+        state = state.replace(data=mjx.kinematics(env.mjx_model_for(state.task), state.data))
+        return env.render_rgb(camera, state), env.render_from_snapshot(camera, env.render_snapshot(state))
+
+    live, again = (np.asarray(x) for x in live_and_again(state))
     assert np.abs(live.astype(int) - again.astype(int)).max() <= 1
     png = encode_png(again)
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and png[12:16] == b"IHDR"
