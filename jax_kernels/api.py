@@ -59,14 +59,14 @@ def _ppo_config(cfg: dict) -> PpoConfig:
 
 def memory_estimate(config_json: str) -> dict:
     """Bytes of one env's state for the config's task (traced with `eval_shape`: nothing is
-    compiled or allocated) and the device memory, for the check of task.num_envs +
-    eval.num_envs before a run starts."""
+    compiled or allocated), one device's memory and the device count, for the checks of
+    task.num_envs (split evenly over the devices) and eval.num_envs before a run starts."""
     from jax_kernels.runtime import device_memory_bytes
 
     env = _make_task(json.loads(config_json))
     state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
     per_env = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree.leaves(state))
-    return dict(per_env_bytes=per_env, device_bytes=device_memory_bytes())
+    return dict(per_env_bytes=per_env, device_bytes=device_memory_bytes(), device_count=jax.device_count())
 
 
 def _make_task(cfg: dict):
@@ -102,8 +102,9 @@ def _save_leaves(state, counters: dict[str, float], directory: str) -> None:
         os.fsync(f.fileno())
 
 
-def _load_leaves(state, directory: str):
-    """(state with the stored leaves, counters); shapes and dtypes must match `state`'s."""
+def _load_leaves(state, directory: str, shardings=None):
+    """(state with the stored leaves, counters); shapes and dtypes must match `state`'s.
+    With `shardings` (a tree like the state's) the leaves are placed that way."""
     path = os.path.join(directory, CHECKPOINT_FILE)
     leaves, treedef = jax.tree.flatten(state)
     with np.load(path) as z:
@@ -119,7 +120,26 @@ def _load_leaves(state, directory: str):
         counters = {k[len("counter_") :]: z[k].item() for k in z.files if k.startswith("counter_")}
         if "evaluations" in z.files:  # checkpoints before host counters had a prefix
             counters["evaluations"] = int(z["evaluations"])
-    return jax.device_put(jax.tree.unflatten(treedef, new)), counters
+    return jax.device_put(jax.tree.unflatten(treedef, new), shardings), counters
+
+
+def _data_parallel(init, key, num_envs: int):
+    """The data-parallel layout of a trainer state `init(key)` builds: its `env_state`
+    split over the devices along the env axis, everything else replicated (see
+    `runtime.data_shardings`). Returns (state shardings, replicated sharding)."""
+    from jax_kernels.runtime import data_shardings
+
+    devices = jax.device_count()
+    if num_envs % devices:
+        raise ValueError(
+            f"key `task.num_envs` = {num_envs} is not divisible by the {devices} devices of this run; "
+            f"allowed: a multiple of {devices}"
+        )
+    batch, replicated = data_shardings()
+    shapes = jax.eval_shape(init, key)
+    layout = jax.tree.map(lambda _: replicated, shapes)
+    env = jax.tree.map(lambda x: batch if x.ndim else replicated, shapes.env_state)
+    return layout.replace(env_state=env), replicated
 
 
 class _Trainer:
@@ -152,7 +172,7 @@ class _Trainer:
         _save_leaves(self.state, {k: getattr(self, k) for k in self._counters}, directory)
 
     def load_checkpoint(self, directory: str) -> None:
-        self.state, counters = _load_leaves(self.state, directory)
+        self.state, counters = _load_leaves(self.state, directory, getattr(self, "_shardings", None))
         for k in self._counters:
             if k in counters:
                 setattr(self, k, type(getattr(self, k))(counters[k]))
@@ -180,10 +200,13 @@ class PpoTrainer(_Trainer):
         self.actor, _, init, train_iteration, evaluate = make_ppo(self.env, self.ppo_cfg)
         seed = int(cfg["run"]["seed"])
         self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
+        self._shardings, replicated = _data_parallel(init, self._train_key, self.ppo_cfg.num_envs)
         # The state is donated: each iteration updates env and optimiser buffers in place.
-        self._train_iteration = jax.jit(train_iteration, donate_argnums=0)
+        self._train_iteration = jax.jit(
+            train_iteration, donate_argnums=0, out_shardings=(self._shardings, replicated)
+        )
         self._evaluate = jax.jit(evaluate, static_argnums=2)
-        self.state = jax.jit(init)(self._train_key)
+        self.state = jax.jit(init, out_shardings=self._shardings)(self._train_key)
         self.evaluations = 0
 
     @property
@@ -208,10 +231,13 @@ class SacTrainer(_Trainer):
         self.actor, _, init, train_iteration, evaluate = make_sac(self.env, self.sac_cfg)
         seed = int(cfg["run"]["seed"])
         self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
+        self._shardings, replicated = _data_parallel(init, self._train_key, self.sac_cfg.num_envs)
         # Donated: the replay buffer, env states and optimisers are updated in place.
-        self._train_iteration = jax.jit(train_iteration, donate_argnums=0)
+        self._train_iteration = jax.jit(
+            train_iteration, donate_argnums=0, out_shardings=(self._shardings, replicated)
+        )
         self._evaluate = jax.jit(evaluate, static_argnums=2)
-        self.state = jax.jit(init)(self._train_key)
+        self.state = jax.jit(init, out_shardings=self._shardings)(self._train_key)
         self.evaluations = 0
 
     @property

@@ -60,6 +60,20 @@ def configure(platform: str = "auto", compilation_cache_dir: str | None = None) 
     _configured = True
 
 
+def data_shardings():
+    """(per-env batch, replicated) shardings of the data-parallel layout: one mesh axis
+    "data" over every device. Env batches split along their first axis; parameters,
+    optimiser states and keys are replicated, so under `jit` XLA partitions the env
+    steps and all-reduces the gradients (the algorithms have no device branches; on one
+    device both shardings are that device)."""
+    import jax
+    import numpy as np
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(jax.devices()), ("data",))
+    return NamedSharding(mesh, PartitionSpec("data")), NamedSharding(mesh, PartitionSpec())
+
+
 def device_memory_bytes() -> int:
     """Memory the first device can give this process: the accelerator allocator's limit
     (after XLA_PYTHON_CLIENT_MEM_FRACTION), or the host's available memory on CPU."""

@@ -11,10 +11,14 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 os.environ.setdefault("BIGRASP_JAX_CACHE", str(ROOT / ".cache" / "jax"))
 # The suite is dominated by XLA compiling MJX steps for tiny batches: skipping the CPU
 # backend's optimisation passes compiles about a third faster and the few hundred steps
-# a test runs barely notice; the older (non-MLIR) fusion emitters compile a fifth faster
-# again and run as fast. Inherited by the CLI subprocesses of the end-to-end tests.
+# a test runs barely notice; the older (non-MLIR) fusion emitters and LLVM without its
+# expensive passes compile about a fifth faster again and run as fast. Inherited by the
+# CLI subprocesses of the end-to-end tests.
 if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    flags = " --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+    flags = (
+        " --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+        " --xla_llvm_disable_expensive_passes=true"
+    )
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + flags).strip()
 
 from jax_kernels.runtime import configure  # noqa: E402

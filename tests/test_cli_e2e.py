@@ -164,3 +164,47 @@ def test_missing_run_dir_is_a_clear_error(tmp_path):
     proc = cli("inspect", str(tmp_path / "nope"), check=False)
     assert proc.returncode == 2
     assert "no such run directory" in proc.stderr
+
+
+
+def run_on_devices(devices: int, reference, out, config: str) -> None:
+    """Run `config` with the env batch split over `devices` CPU devices (XLA's host
+    platform device count) and assert its metrics and evaluations are `reference`'s: the
+    envs step independently and only the gradient and metric reductions change their
+    summation order, so everything but timing agrees to 1e-4 relative."""
+    import os
+
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}")
+    proc = subprocess.run(
+        [CLI, "--quiet", "--json", "run", config, "--out", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=900, env=env,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert f"cpu:cpu x{devices}" in (out / "run.log").read_text()
+    timing = {"wall_time_s", "iteration_time_s", "env_steps_per_s"}
+    for table in ("metrics.arrow", "eval.arrow"):
+        with ipc.open_file(reference / table) as f:
+            want = f.read_all().to_pylist()
+        with ipc.open_file(out / table) as f:
+            got = f.read_all().to_pylist()
+        assert len(got) == len(want) > 0
+        for g, w in zip(got, want):
+            assert g.keys() == w.keys()
+            for k in g.keys() - timing:
+                assert g[k] == pytest.approx(w[k], rel=1e-4, abs=1e-6), (table, k, g[k], w[k])
+
+
+def test_four_host_devices_give_the_one_device_metrics(smoke_run, tmp_path):
+    """Data parallel PPO (issue 9); a batch that does not split evenly is refused."""
+    import os
+
+    reference, _ = smoke_run
+    run_on_devices(4, reference, tmp_path / "four", "pipelines/smoke.toml")
+    # 8 envs do not split over 3 devices: refused before anything is written.
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=3")
+    proc = subprocess.run(
+        [CLI, "run", "pipelines/smoke.toml", "--out", str(tmp_path / "three")],
+        cwd=ROOT, capture_output=True, text=True, timeout=900, env=env,
+    )
+    assert proc.returncode == 2 and "key `task.num_envs` = 8 is not divisible by the 3 devices" in proc.stderr, proc.stderr
+    assert not (tmp_path / "three").exists()

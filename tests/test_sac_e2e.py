@@ -6,14 +6,20 @@ import json
 import math
 
 import pyarrow.ipc as ipc
+import pytest
 
-from test_cli_e2e import cli
+from test_cli_e2e import cli, run_on_devices
 
 
-def test_sac_pipeline_fills_the_buffer_updates_and_evaluates(tmp_path):
-    out = tmp_path / "sac"
+@pytest.fixture(scope="module")
+def sac_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sac") / "sac"
     proc = cli("--quiet", "--json", "run", "pipelines/smoke_sac.toml", "--out", str(out))
-    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    return out, json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_sac_pipeline_fills_the_buffer_updates_and_evaluates(sac_run):
+    out, summary = sac_run
     assert summary["iterations"] == 3 and summary["env_steps"] == 120
     with ipc.open_file(out / "metrics.arrow") as f:
         rows = f.read_all().to_pylist()
@@ -27,3 +33,10 @@ def test_sac_pipeline_fills_the_buffer_updates_and_evaluates(tmp_path):
     assert (out / "checkpoints" / "latest" / "manifest.json").is_file()
     result = json.loads(cli("--quiet", "--json", "eval", str(out), "--checkpoint", "latest").stdout)
     assert result["num_envs"] == 8 and math.isfinite(result["episode_return"])
+
+
+def test_four_host_devices_give_the_one_device_sac_metrics(sac_run, tmp_path):
+    """Data parallel SAC (issue 9): env batch split over 4 CPU devices, replay buffer and
+    networks replicated; the metrics are the 1-device run's to 1e-4 relative."""
+    reference, _ = sac_run
+    run_on_devices(4, reference, tmp_path / "four", "pipelines/smoke_sac.toml")

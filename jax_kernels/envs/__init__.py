@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import importlib
 
+import jax
+
 from jax_kernels.envs.base import EnvState, TaskSpec
 
 _REGISTRY: dict[str, tuple] = {
@@ -58,7 +60,13 @@ def make_env(name: str, **kwargs):
         raise KeyError(f"unknown task {name!r}; known tasks: {', '.join(task_names())}")
     _, module, cls, *fixed = _REGISTRY[name]
     kwargs = {**(fixed[0] if fixed else {}), **kwargs}
-    return getattr(importlib.import_module(module), cls)(**kwargs)
+    env = getattr(importlib.import_module(module), cls)(**kwargs)
+    # `reset` and `step` as jitted functions: every program that contains them (training
+    # iteration, evaluation, export) reuses one trace of the MJX step per signature, instead
+    # of retracing it (seconds) in each; XLA inlines them, so the compiled code is the same.
+    env.reset = jax.jit(env.reset)
+    env.step = jax.jit(env.step)
+    return env
 
 
 __all__ = ["EnvState", "TaskSpec", "make_env", "task_names"]

@@ -80,7 +80,15 @@ pub struct TaskInfo {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct MemoryEstimate {
     pub per_env_bytes: u64,
+    /// Memory of one device.
     pub device_bytes: u64,
+    /// Devices the run's env batch is split over (data parallel; 1 unless several).
+    #[serde(default = "one_device")]
+    pub device_count: u64,
+}
+
+fn one_device() -> u64 {
+    1
 }
 
 /// An env's state is held about this many times during a step (the state, the next state
@@ -207,11 +215,22 @@ pub fn check_task(backend: &dyn Backend, cfg: &PipelineConfig, file: &Path) -> R
     Ok(task)
 }
 
-/// Training and evaluation envs are resident together: both must fit in the device.
+/// Training envs are split evenly over the devices (`task.num_envs` is global); each
+/// device holds its share next to all evaluation envs, and both must fit.
 fn check_memory(cfg: &PipelineConfig, memory: MemoryEstimate, file: &Path) -> Result<(), OrchestratorError> {
+    let devices = memory.device_count.max(1);
+    let (train, eval) = (u64::from(cfg.task.num_envs), u64::from(cfg.eval.num_envs));
+    if !train.is_multiple_of(devices) {
+        return Err(OrchestratorError::Invalid(format!(
+            "{}: key `task.num_envs` = {train} is not divisible by the {devices} devices of this run \
+             (each device steps an equal share); allowed: a multiple of {devices}, e.g. {}",
+            file.display(),
+            (train / devices + 1) * devices,
+        )));
+    }
     let per_env = memory.per_env_bytes.max(1) * ENV_MEMORY_FACTOR;
     let fits = memory.device_bytes / per_env;
-    let (train, eval) = (u64::from(cfg.task.num_envs), u64::from(cfg.eval.num_envs));
+    let train = train / devices;
     if train + eval <= fits {
         return Ok(());
     }
@@ -919,15 +938,29 @@ mod tests {
         let cfg = bigrasp_config::default_for_task("two_robot_pick_cube"); // 2048 train + 512 eval envs
         let file = Path::new("p.toml");
         // Room for exactly 2560 envs of 1 KiB (x3 during a step): fits.
-        let memory = MemoryEstimate { per_env_bytes: 1024, device_bytes: 2560 * 3 * 1024 };
+        let memory = MemoryEstimate { per_env_bytes: 1024, device_bytes: 2560 * 3 * 1024, device_count: 1 };
         check_memory(&cfg, memory, file).unwrap();
         // One env less: the evaluation envs overflow, with the largest count that fits.
         let tight = MemoryEstimate { device_bytes: memory.device_bytes - 3 * 1024, ..memory };
         let err = check_memory(&cfg, tight, file).unwrap_err().to_string();
         assert!(err.contains("key `eval.num_envs` = 512") && err.contains("allowed: at most 511"), "{err}");
         // Training envs alone don't fit: task.num_envs is named.
-        let tiny = MemoryEstimate { per_env_bytes: 1024, device_bytes: 1000 * 3 * 1024 };
+        let tiny = MemoryEstimate { per_env_bytes: 1024, device_bytes: 1000 * 3 * 1024, device_count: 1 };
         let err = check_memory(&cfg, tiny, file).unwrap_err().to_string();
         assert!(err.contains("key `task.num_envs` = 2048") && err.contains("at most 488"), "{err}");
+        // On 8 devices each holds an eighth of the training envs: 256 + 512 fit in 1000.
+        check_memory(&cfg, MemoryEstimate { device_count: 8, ..tiny }, file).unwrap();
+    }
+
+    #[test]
+    fn env_count_must_split_evenly_over_the_devices() {
+        let cfg = bigrasp_config::default_for_task("two_robot_pick_cube"); // 2048 train envs
+        let memory = MemoryEstimate { per_env_bytes: 1, device_bytes: 1 << 30, device_count: 3 };
+        let err = check_memory(&cfg, memory, Path::new("p.toml")).unwrap_err().to_string();
+        assert!(
+            err.contains("key `task.num_envs` = 2048 is not divisible by the 3 devices") && err.contains("a multiple of 3, e.g. 2049"),
+            "{err}"
+        );
+        check_memory(&cfg, MemoryEstimate { device_count: 8, ..memory }, Path::new("p.toml")).unwrap();
     }
 }
