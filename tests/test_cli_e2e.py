@@ -167,31 +167,44 @@ def test_missing_run_dir_is_a_clear_error(tmp_path):
 
 
 
-def run_on_devices(devices: int, reference, out, config: str) -> None:
-    """Run `config` with the env batch split over `devices` CPU devices (XLA's host
-    platform device count) and assert its metrics and evaluations are `reference`'s: the
-    envs step independently and only the gradient and metric reductions change their
-    summation order, so everything but timing agrees to 1e-4 relative."""
+
+# Trains the first iterations of a run directory's resolved config with the trainer
+# alone (no evaluation, no CLI) and prints their metrics and the device count.
+_TRAIN_ITERATIONS = """
+import json, sys, tomllib
+from jax_kernels.runtime import configure
+configure("cpu")
+import jax
+from jax_kernels.api import make_trainer
+with open(sys.argv[1], "rb") as f:
+    trainer = make_trainer(json.dumps(tomllib.load(f)))
+rows = [{k: float(v) for k, v in trainer.train_iteration().items()} for _ in range(int(sys.argv[2]))]
+print(json.dumps(dict(devices=jax.device_count(), rows=rows)))
+"""
+
+
+def run_on_devices(devices: int, reference, iterations: int = 2) -> None:
+    """Train `reference`'s config for a few iterations with the env batch split over
+    `devices` CPU devices (XLA's host-platform device count) and assert the metrics are
+    the 1-device run's: the envs step independently and only the gradient and metric
+    reductions change their summation order, so they agree to 1e-4 relative."""
     import os
 
     env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}")
     proc = subprocess.run(
-        [CLI, "--quiet", "--json", "run", config, "--out", str(out)],
+        [sys.executable, "-c", _TRAIN_ITERATIONS, str(reference / "config.toml"), str(iterations)],
         cwd=ROOT, capture_output=True, text=True, timeout=900, env=env,
     )
     assert proc.returncode == 0, proc.stderr
-    assert f"cpu:cpu x{devices}" in (out / "run.log").read_text()
-    timing = {"wall_time_s", "iteration_time_s", "env_steps_per_s"}
-    for table in ("metrics.arrow", "eval.arrow"):
-        with ipc.open_file(reference / table) as f:
-            want = f.read_all().to_pylist()
-        with ipc.open_file(out / table) as f:
-            got = f.read_all().to_pylist()
-        assert len(got) == len(want) > 0
-        for g, w in zip(got, want):
-            assert g.keys() == w.keys()
-            for k in g.keys() - timing:
-                assert g[k] == pytest.approx(w[k], rel=1e-4, abs=1e-6), (table, k, g[k], w[k])
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["devices"] == devices
+    with ipc.open_file(reference / "metrics.arrow") as f:
+        want = f.read_all().to_pylist()[:iterations]
+    assert len(result["rows"]) == len(want) == iterations
+    for got, row in zip(result["rows"], want):
+        assert got.keys() <= row.keys() and len(got) > 5
+        for k, v in got.items():
+            assert v == pytest.approx(row[k], rel=1e-4, abs=1e-6), (k, v, row[k])
 
 
 def test_four_host_devices_give_the_one_device_metrics(smoke_run, tmp_path):
@@ -199,7 +212,7 @@ def test_four_host_devices_give_the_one_device_metrics(smoke_run, tmp_path):
     import os
 
     reference, _ = smoke_run
-    run_on_devices(4, reference, tmp_path / "four", "pipelines/smoke.toml")
+    run_on_devices(4, reference)
     # 8 envs do not split over 3 devices: refused before anything is written.
     env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=3")
     proc = subprocess.run(

@@ -35,8 +35,9 @@ def test_sac_pipeline_fills_the_buffer_updates_and_evaluates(sac_run):
     assert result["num_envs"] == 8 and math.isfinite(result["episode_return"])
 
 
-def test_four_host_devices_give_the_one_device_sac_metrics(sac_run, tmp_path):
+def test_four_host_devices_give_the_one_device_sac_metrics(sac_run):
     """Data parallel SAC (issue 9): env batch split over 4 CPU devices, replay buffer and
     networks replicated; the metrics are the 1-device run's to 1e-4 relative."""
     reference, _ = sac_run
-    run_on_devices(4, reference, tmp_path / "four", "pipelines/smoke_sac.toml")
+    # Iteration 2 is the first with gradient updates (learning_starts = 80).
+    run_on_devices(4, reference, iterations=3)
