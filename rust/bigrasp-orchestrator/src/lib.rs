@@ -230,15 +230,17 @@ fn check_memory(cfg: &PipelineConfig, memory: MemoryEstimate, file: &Path) -> Re
     }
     let per_env = memory.per_env_bytes.max(1) * ENV_MEMORY_FACTOR;
     let fits = memory.device_bytes / per_env;
-    let train = train / devices;
-    if train + eval <= fits {
+    // What one device holds; the message names the configured (global) values.
+    let share = train / devices;
+    if share + eval <= fits {
         return Ok(());
     }
     let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
-    let (key, value, allowed) = if train < fits {
-        ("eval.num_envs", eval, format!("at most {} next to task.num_envs = {train}", fits - train))
+    let (key, value, allowed) = if share < fits {
+        ("eval.num_envs", eval, format!("at most {} next to task.num_envs = {train}", fits - share))
     } else {
-        ("task.num_envs", train, format!("at most {} with eval.num_envs = {eval}", fits.saturating_sub(eval).max(1)))
+        let most = fits.saturating_sub(eval).max(1) * devices;
+        ("task.num_envs", train, format!("at most {most} with eval.num_envs = {eval}"))
     };
     Err(OrchestratorError::Invalid(format!(
         "{}: key `{key}` = {value} does not fit in memory: each env's state takes {:.1} KiB (x{ENV_MEMORY_FACTOR} \
@@ -246,8 +248,8 @@ fn check_memory(cfg: &PipelineConfig, memory: MemoryEstimate, file: &Path) -> Re
          has; allowed: {allowed}",
         file.display(),
         memory.per_env_bytes as f64 / 1024.0,
-        train + eval,
-        gib((train + eval) * per_env),
+        share + eval,
+        gib((share + eval) * per_env),
         gib(memory.device_bytes),
     )))
 }
@@ -950,6 +952,9 @@ mod tests {
         assert!(err.contains("key `task.num_envs` = 2048") && err.contains("at most 488"), "{err}");
         // On 8 devices each holds an eighth of the training envs: 256 + 512 fit in 1000.
         check_memory(&cfg, MemoryEstimate { device_count: 8, ..tiny }, file).unwrap();
+        // On 2 devices 1024 + 512 do not; the message names the global count and limit.
+        let err = check_memory(&cfg, MemoryEstimate { device_count: 2, ..tiny }, file).unwrap_err().to_string();
+        assert!(err.contains("key `task.num_envs` = 2048") && err.contains("at most 976"), "{err}");
     }
 
     #[test]
