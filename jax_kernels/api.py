@@ -150,6 +150,16 @@ class _Trainer:
         self.state, metrics = self._train_iteration(self.state)
         return _to_numpy(metrics)
 
+    def _build_data_parallel(self, init, train_iteration, num_envs: int) -> None:
+        """`state` from `init(self._train_key)` and a jitted `_train_iteration`, both in the
+        data-parallel layout (`_data_parallel`). The state is donated: each iteration
+        updates env states, optimisers and any replay buffer in place."""
+        self._shardings, replicated = _data_parallel(init, self._train_key, num_envs)
+        self._train_iteration = jax.jit(
+            train_iteration, donate_argnums=0, out_shardings=(self._shardings, replicated)
+        )
+        self.state = jax.jit(init, out_shardings=self._shardings)(self._train_key)
+
     def _next_eval_key(self) -> jax.Array:
         key = jax.random.fold_in(self._eval_key, self.evaluations)
         self.evaluations += 1
@@ -167,12 +177,14 @@ class _Trainer:
 
     # Host-side attributes a resumed trainer needs besides `state` (all numbers).
     _counters = ("evaluations",)
+    # The state's layout over the devices (`_build_data_parallel`); None: default device.
+    _shardings = None
 
     def save_checkpoint(self, directory: str) -> None:
         _save_leaves(self.state, {k: getattr(self, k) for k in self._counters}, directory)
 
     def load_checkpoint(self, directory: str) -> None:
-        self.state, counters = _load_leaves(self.state, directory, getattr(self, "_shardings", None))
+        self.state, counters = _load_leaves(self.state, directory, self._shardings)
         for k in self._counters:
             if k in counters:
                 setattr(self, k, type(getattr(self, k))(counters[k]))
@@ -200,13 +212,8 @@ class PpoTrainer(_Trainer):
         self.actor, _, init, train_iteration, evaluate = make_ppo(self.env, self.ppo_cfg)
         seed = int(cfg["run"]["seed"])
         self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
-        self._shardings, replicated = _data_parallel(init, self._train_key, self.ppo_cfg.num_envs)
-        # The state is donated: each iteration updates env and optimiser buffers in place.
-        self._train_iteration = jax.jit(
-            train_iteration, donate_argnums=0, out_shardings=(self._shardings, replicated)
-        )
+        self._build_data_parallel(init, train_iteration, self.ppo_cfg.num_envs)
         self._evaluate = jax.jit(evaluate, static_argnums=2)
-        self.state = jax.jit(init, out_shardings=self._shardings)(self._train_key)
         self.evaluations = 0
 
     @property
@@ -231,13 +238,8 @@ class SacTrainer(_Trainer):
         self.actor, _, init, train_iteration, evaluate = make_sac(self.env, self.sac_cfg)
         seed = int(cfg["run"]["seed"])
         self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
-        self._shardings, replicated = _data_parallel(init, self._train_key, self.sac_cfg.num_envs)
-        # Donated: the replay buffer, env states and optimisers are updated in place.
-        self._train_iteration = jax.jit(
-            train_iteration, donate_argnums=0, out_shardings=(self._shardings, replicated)
-        )
+        self._build_data_parallel(init, train_iteration, self.sac_cfg.num_envs)
         self._evaluate = jax.jit(evaluate, static_argnums=2)
-        self.state = jax.jit(init, out_shardings=self._shardings)(self._train_key)
         self.evaluations = 0
 
     @property
