@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from jax_kernels.envs.pick_cube import GOAL_THRESHOLD, pick_cube_reward
-from jax_kernels.envs.two_panda import contact_impulse, quat_from_yaw
+from jax_kernels.envs.scripted import GRASP_GOAL, scripted_grasp
+from jax_kernels.envs.two_panda import contact_impulse
 from mjx_scenes.panda import ARM_HOME, TCP_OFFSET
 from mjx_scenes.two_panda import LEFT_BASE, PHYSICS_DT, RIGHT_BASE
 
@@ -199,53 +200,15 @@ def test_non_finite_env_is_reset_alone(batched):
     assert np.all(np.isfinite(np.asarray(nxt.data.qvel)))
 
 
-def _right_arm_ik_action(m, d, qpos, target, grip):
-    """One pd_joint_delta_pos action moving the right TCP toward `target`, hand pointing down."""
-    d.qpos[:] = qpos
-    mujoco.mj_kinematics(m, d)
-    mujoco.mj_comPos(m, d)
-    site = m.site("r_tcp").id
-    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-    mujoco.mj_jacSite(m, d, jacp, jacr, site)
-    cols = np.arange(9, 16)
-    J = np.vstack([jacp[:, cols], jacr[:, cols]])
-    z_axis = d.site_xmat[site].reshape(3, 3)[:, 2]
-    err = np.concatenate([target - d.site_xpos[site], 0.5 * np.cross(z_axis, [0.0, 0.0, -1.0])])
-    dq = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
-    action = np.zeros(16)
-    action[8:15] = np.clip(dq / 0.1, -1.0, 1.0)
-    action[15] = grip
-    return action
-
-
 def test_scripted_right_arm_grasp_carries_cube_to_goal(pick_cube_env, batched):
     """Real MJX contacts: the right gripper closes on the cube, holds it and succeeds, also
     when the cube's yaw differs from the gripper's (the 200 Hz physics; at 100 Hz only the
     aligned cube is held)."""
     reset, step = batched
     m = pick_cube_env.model.mj_model
-    d = mujoco.MjData(m)
-    state = reset(jax.random.split(jax.random.PRNGKey(4), 4))
-    cube = np.array([0.0, 0.05, 0.02])
-    goal = np.array([0.0, 0.15, 0.2])
-    yaw = jnp.radians(jnp.array([0.0, 15.0, 30.0, 40.0]))
-    qpos = state.data.qpos.at[:, 18:21].set(jnp.asarray(cube)).at[:, 21:25].set(jax.vmap(quat_from_yaw)(yaw))
-    # Long episodes for this test: step_count stays below the fixture's episode length.
-    state = state.replace(data=state.data.replace(qpos=qpos), task=state.task.replace(goal=jnp.broadcast_to(goal, (4, 3))))
-    plan = [(cube + [0, 0, 0.08], 1.0, 25), (cube, 1.0, 20), (cube, -1.0, 10), (goal, -1.0, 35)]
-    grasped, success, squeeze = [], [], []
-    pads = pick_cube_env.right.pad_geoms
-    impulse = jax.vmap(lambda data: contact_impulse(data, pads, pick_cube_env.cube_geom, PHYSICS_DT))
-    for target, grip, steps in plan:
-        for _ in range(steps):
-            qpos = np.asarray(state.data.qpos)
-            action = np.stack([_right_arm_ik_action(m, d, qpos[i], target, grip) for i in range(4)])
-            state = step(state.replace(step_count=jnp.zeros(4, jnp.int32)), jnp.asarray(action, jnp.float32))
-            grasped.append(np.asarray(jax.vmap(pick_cube_env.right_grasping)(state.data)))
-            success.append(np.asarray(state.success))
-            squeeze.append(np.asarray(impulse(state.data)))
-    grasped, success, squeeze = np.array(grasped), np.array(success), np.array(squeeze)
-    final_cube = np.asarray(state.data.qpos[:, 18:21])
+    run = scripted_grasp(pick_cube_env, reset, step, [0.0, 15.0, 30.0, 40.0])
+    grasped, success, squeeze, final_cube = run["grasped"], run["success"], run["squeeze"], run["final_cube"]
+    goal = GRASP_GOAL
     assert not grasped[:45].any(), "no grasp before the gripper closes"
     # Held while carried: a pad may lose contact for a physics step or two (the aligned
     # cube's faces sit flush), but the cube must stay in the hand and reach the goal.
@@ -270,3 +233,17 @@ def test_cube_resting_on_the_table_presses_with_its_weight(pick_cube_env, batche
     impulse = float(contact_impulse(data, pick_cube_env.cube_geom, table, PHYSICS_DT))
     weight = float(pick_cube_env.model.mj_model.body_mass[pick_cube_env.cube_body]) * 9.81
     assert impulse == pytest.approx(weight * PHYSICS_DT, rel=0.02)
+
+
+def test_physics_is_traced_at_highest_matmul_precision(pick_cube_env):
+    """GPUs run float32 matmuls in TF32 unless told otherwise; the MJX step must not."""
+    import re
+
+    state = pick_cube_env.reset(jax.random.PRNGKey(0))
+    text = pick_cube_env.step.lower(state, jnp.zeros(16)).as_text()
+    dots = re.findall(r"stablehlo\.dot_general.*", text)
+    assert dots, "the physics step has matmuls"
+    precisions = [re.search(r"precision = \[(\w+)", d) for d in dots]
+    assert all(p is not None and p.group(1) in ("HIGHEST", "HIGH") for p in precisions), {
+        p.group(1) if p else "unset" for p in precisions
+    }

@@ -55,7 +55,26 @@ def task_names() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def make_env(name: str, **kwargs):
+# Matmul precision of the physics. XLA runs float32 matmuls on NVIDIA GPUs since Ampere
+# in TF32 (10-bit mantissa) by default; MJX's constraint solver is not made for that
+# (MuJoCo Playground issue #86: training degrades on Ampere and later cards). CPUs ignore it.
+PHYSICS_MATMUL_PRECISION = "highest"
+
+
+def _with_precision(fn, precision: str | None):
+    if precision is None:
+        return fn
+
+    def wrapped(*args, **kwargs):
+        with jax.default_matmul_precision(precision):
+            return fn(*args, **kwargs)
+
+    return wrapped
+
+
+def make_env(name: str, physics_precision: str | None = PHYSICS_MATMUL_PRECISION, **kwargs):
+    """Build task `name`; `physics_precision` is the matmul precision that `reset` and `step`
+    are traced with (None: JAX's default, TF32 on recent GPUs)."""
     if name not in _REGISTRY:
         raise KeyError(f"unknown task {name!r}; known tasks: {', '.join(task_names())}")
     _, module, cls, *fixed = _REGISTRY[name]
@@ -64,8 +83,8 @@ def make_env(name: str, **kwargs):
     # `reset` and `step` as jitted functions: every program that contains them (training
     # iteration, evaluation, export) reuses one trace of the MJX step per signature, instead
     # of retracing it (seconds) in each; XLA inlines them, so the compiled code is the same.
-    env.reset = jax.jit(env.reset)
-    env.step = jax.jit(env.step)
+    env.reset = jax.jit(_with_precision(env.reset, physics_precision))
+    env.step = jax.jit(_with_precision(env.step, physics_precision))
     return env
 
 

@@ -1,0 +1,79 @@
+"""A scripted right-arm grasp on Two Robot Pick Cube: IK-driven joint deltas in CPU MuJoCo,
+physics in MJX. It shows that the physics can hold and carry the cube (the test suite) and
+how matmul precision changes that on a GPU (bench/physics_precision.py)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from jax_kernels.envs.two_panda import contact_impulse, quat_from_yaw
+from mjx_scenes.two_panda import PHYSICS_DT
+
+GRASP_CUBE = np.array([0.0, 0.05, 0.02])
+GRASP_GOAL = np.array([0.0, 0.15, 0.2])
+# (TCP target, gripper action, control steps): above the cube, down, close, carry to the goal.
+GRASP_PLAN = (
+    (GRASP_CUBE + [0, 0, 0.08], 1.0, 25),
+    (GRASP_CUBE, 1.0, 20),
+    (GRASP_CUBE, -1.0, 10),
+    (GRASP_GOAL, -1.0, 35),
+)
+
+
+def right_arm_ik_action(m: mujoco.MjModel, d: mujoco.MjData, qpos, target, grip) -> np.ndarray:
+    """One pd_joint_delta_pos action moving the right TCP toward `target`, hand pointing down."""
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_comPos(m, d)
+    site = m.site("r_tcp").id
+    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jacp, jacr, site)
+    cols = np.arange(9, 16)
+    J = np.vstack([jacp[:, cols], jacr[:, cols]])
+    z_axis = d.site_xmat[site].reshape(3, 3)[:, 2]
+    err = np.concatenate([target - d.site_xpos[site], 0.5 * np.cross(z_axis, [0.0, 0.0, -1.0])])
+    dq = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
+    action = np.zeros(16)
+    action[8:15] = np.clip(dq / 0.1, -1.0, 1.0)
+    action[15] = grip
+    return action
+
+
+def scripted_grasp(env, reset, step, yaw_degrees, key=None) -> dict:
+    """Run GRASP_PLAN on len(yaw_degrees) envs (batched `reset`/`step` of `env`), one cube yaw each.
+
+    Returns per control step and env: `grasped` (both right pads touch the cube), `success`,
+    `squeeze` (pad-cube normal impulse per physics step, N s); and `final_cube` positions.
+    """
+    n = len(yaw_degrees)
+    m = env.model.mj_model
+    d = mujoco.MjData(m)
+    key = jax.random.PRNGKey(4) if key is None else key
+    state = reset(jax.random.split(key, n))
+    yaw = jnp.radians(jnp.asarray(yaw_degrees, jnp.float32))
+    c = env.cube_qpos
+    qpos = state.data.qpos.at[:, c : c + 3].set(jnp.asarray(GRASP_CUBE, jnp.float32))
+    qpos = qpos.at[:, c + 3 : c + 7].set(jax.vmap(quat_from_yaw)(yaw))
+    goal = jnp.broadcast_to(jnp.asarray(GRASP_GOAL, jnp.float32), (n, 3))
+    state = state.replace(data=state.data.replace(qpos=qpos), task=state.task.replace(goal=goal))
+    impulse = jax.vmap(lambda data: contact_impulse(data, env.right.pad_geoms, env.cube_geom, PHYSICS_DT))
+    grasping = jax.vmap(env.right_grasping)
+    grasped, success, squeeze = [], [], []
+    for target, grip, steps in GRASP_PLAN:
+        for _ in range(steps):
+            qpos = np.asarray(state.data.qpos)
+            action = np.stack([right_arm_ik_action(m, d, qpos[i], target, grip) for i in range(n)])
+            # step_count held at 0: the plan outlasts any episode length, with no auto-reset.
+            state = step(state.replace(step_count=jnp.zeros(n, jnp.int32)), jnp.asarray(action, jnp.float32))
+            grasped.append(np.asarray(grasping(state.data)))
+            success.append(np.asarray(state.success))
+            squeeze.append(np.asarray(impulse(state.data)))
+    return dict(
+        grasped=np.array(grasped),
+        success=np.array(success),
+        squeeze=np.array(squeeze),
+        final_cube=np.asarray(state.data.qpos[:, c : c + 3]),
+    )
