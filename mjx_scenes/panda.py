@@ -40,13 +40,18 @@ ARM_KV = (20.0, 20.0, 4.0, 4.0, 2.0, 2.0, 2.0)
 ARM_DAMPING = (40.0, 40.0, 40.0, 40.0, 2.0, 2.0, 2.0)
 ARM_FORCE_LIMIT = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 ARMATURE = 0.1
-GRIPPER_KP = 350.0
+# Gripper PD as ManiSkill's (stiffness 1e3, damping 1e2, force limit 100; FACTS section 1):
+# a full close command moves each finger at up to 0.5 m/s, 2.5 mm per physics step (a pad
+# cannot tunnel through a 4 cm object), and 2 cm within one control step, so a single
+# exploratory "close" action already closes on an object between the pads. The mjx_panda
+# gains (kp 350, no damping) closed 2 cm per physics step and tunnelled; kp 350 with
+# damping 100 closed at 0.16 m/s and needed 3 consecutive close actions, which PPO's
+# Gaussian exploration around an "open" mean never produced.
+GRIPPER_KP = 1000.0
 GRIPPER_KV = 10.0
-GRIPPER_FORCE_LIMIT = 70.0
-# Finger joint damping (N s/m): with kp 350 the fingers close at <= 0.2 m/s, about 2 mm per
-# physics step, so a pad cannot tunnel through a 4 cm object in one step (as ManiSkill's
-# gripper PD, damping 1e2).
-GRIPPER_DAMPING = 100.0
+GRIPPER_FORCE_LIMIT = 100.0
+# Finger joint damping (N s/m); with the actuator's kv the total is 1e2.
+GRIPPER_DAMPING = 90.0
 # TCP: the point between the finger pads, 0.1034 m along the hand's z axis.
 TCP_OFFSET = 0.1034
 PAD_RADIUS = 0.008

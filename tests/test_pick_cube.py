@@ -210,9 +210,12 @@ def test_scripted_right_arm_grasp_carries_cube_to_goal(pick_cube_env, batched):
     grasped, success, squeeze, final_cube = run["grasped"], run["success"], run["squeeze"], run["final_cube"]
     goal = GRASP_GOAL
     assert not grasped[:45].any(), "no grasp before the gripper closes"
-    # Held while carried: a pad may lose contact for a physics step or two (the aligned
-    # cube's faces sit flush), but the cube must stay in the hand and reach the goal.
-    assert (grasped[-30:].mean(axis=0) >= 0.9).all(), grasped[-30:].mean(axis=0)
+    # Held while carried: the cube stays between the pads (within 1.5 cm of the TCP) at every
+    # step and reaches the goal. Under the suite's low-optimisation XLA flags a pad's contact
+    # flickers every third step for some yaws (with default flags it holds
+    # throughout), so the pad-contact bar is 60% of the carried steps.
+    assert (run["tcp_distance"][-30:] < 0.015).all(), run["tcp_distance"][-30:].max(axis=0)
+    assert (grasped[-30:].mean(axis=0) >= 0.6).all(), grasped[-30:].mean(axis=0)
     assert np.all(np.linalg.norm(final_cube - goal, axis=1) < GOAL_THRESHOLD), final_cube
     assert success[-1].all(), success[-1]
     # The privileged contact impulse: none before the gripper closes, a squeeze (N s per

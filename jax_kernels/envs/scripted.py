@@ -46,7 +46,8 @@ def scripted_grasp(env, reset, step, yaw_degrees, key=None) -> dict:
     """Run GRASP_PLAN on len(yaw_degrees) envs (batched `reset`/`step` of `env`), one cube yaw each.
 
     Returns per control step and env: `grasped` (both right pads touch the cube), `success`,
-    `squeeze` (pad-cube normal impulse per physics step, N s); and `final_cube` positions.
+    `squeeze` (pad-cube normal impulse per physics step, N s), `tcp_distance` (cube to right
+    TCP, m); and `final_cube` positions.
     """
     n = len(yaw_degrees)
     m = env.model.mj_model
@@ -61,7 +62,7 @@ def scripted_grasp(env, reset, step, yaw_degrees, key=None) -> dict:
     state = state.replace(data=state.data.replace(qpos=qpos), task=state.task.replace(goal=goal))
     impulse = jax.vmap(lambda data: contact_impulse(data, env.right.pad_geoms, env.cube_geom, PHYSICS_DT))
     grasping = jax.vmap(env.right_grasping)
-    grasped, success, squeeze = [], [], []
+    grasped, success, squeeze, tcp_distance = [], [], [], []
     for target, grip, steps in GRASP_PLAN:
         for _ in range(steps):
             qpos = np.asarray(state.data.qpos)
@@ -71,9 +72,12 @@ def scripted_grasp(env, reset, step, yaw_degrees, key=None) -> dict:
             grasped.append(np.asarray(grasping(state.data)))
             success.append(np.asarray(state.success))
             squeeze.append(np.asarray(impulse(state.data)))
+            cube = state.data.qpos[:, c : c + 3]
+            tcp_distance.append(np.asarray(jnp.linalg.norm(cube - state.data.site_xpos[:, env.right.tcp_site], axis=1)))
     return dict(
         grasped=np.array(grasped),
         success=np.array(success),
         squeeze=np.array(squeeze),
+        tcp_distance=np.array(tcp_distance),
         final_cube=np.asarray(state.data.qpos[:, c : c + 3]),
     )
