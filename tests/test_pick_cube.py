@@ -188,14 +188,16 @@ def test_episodes_auto_reset_and_counters_restart(pick_cube_env, batched):
 
 
 def test_non_finite_env_is_reset_alone(batched):
+    """A NaN state and an exploding but finite one (qvel 1e20) are both reset, alone."""
     reset, step = batched
     state = reset(jax.random.split(jax.random.PRNGKey(3), 4))
-    qvel = state.data.qvel.at[2, 0].set(jnp.nan)
+    qvel = state.data.qvel.at[2, 0].set(jnp.nan).at[3, 20].set(1e20)
     state = state.replace(data=state.data.replace(qvel=qvel))
     nxt = step(state, jnp.zeros((4, 16)))
-    assert np.asarray(nxt.terminated).tolist() == [False, False, True, False]
-    assert np.asarray(nxt.done).tolist() == [False, False, True, False]
-    assert float(nxt.reward[2]) == 0.0
+    assert np.asarray(nxt.terminated).tolist() == [False, False, True, True]
+    assert np.asarray(nxt.done).tolist() == [False, False, True, True]
+    assert float(nxt.reward[2]) == 0.0 and float(nxt.reward[3]) == 0.0
+    assert np.abs(np.asarray(nxt.obs)).max() < 1e3
     assert np.all(np.isfinite(np.asarray(nxt.obs)))
     assert np.all(np.isfinite(np.asarray(nxt.data.qvel)))
 

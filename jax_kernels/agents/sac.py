@@ -240,8 +240,13 @@ def _validate(cfg: SacConfig) -> None:
         raise ValueError(f"sac.init_alpha must be > 0, got {cfg.init_alpha}")
 
 
+# Bound on anything stored in the replay buffer: a value that overflows a network's
+# LayerNorm (squares beyond float32) turns every later update NaN.
+STORE_BOUND = 1e6
+
+
 def _finite(x):
-    return jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+    return jnp.clip(jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), -STORE_BOUND, STORE_BOUND)
 
 
 def make_sac(
@@ -468,6 +473,8 @@ def make_sac(
             success_at_end=(traj.success * done).sum() / safe,
             nonfinite_resets=traj.terminated.sum(),
             rand_beta=beta,
+            # Largest |policy input| collected (diagnoses exploding observations).
+            obs_absmax=jnp.max(jnp.abs(flat.obs)),
         )
         if reward_fn is not None:
             metrics["env_reward_mean"] = flat.env_reward.mean()

@@ -1,7 +1,7 @@
 """Env interface shared by the tasks: pure `reset(key)` and `step(state, action)`.
 
 Each function works on one env; the trainers `vmap` them. `step` resets an env
-in place when its episode ends (time limit or non-finite physics), so a
+in place when its episode ends (time limit or diverged physics), so a
 rollout is one `lax.scan` with no host round trip. The observation of the
 state before the reset is kept in `final_obs` for value bootstrapping.
 """
@@ -22,9 +22,10 @@ class EnvState:
     data: mjx.Data
     obs: jax.Array
     reward: jax.Array
-    # Episode ended on this step (time limit or non-finite state).
+    # Episode ended on this step (time limit or diverged physics).
     done: jax.Array
-    # Episode ended in a terminal state (no bootstrapping); only non-finite physics here.
+    # Episode ended in a terminal state (no bootstrapping); only diverged physics here
+    # (non-finite, or speeds beyond MAX_QVEL).
     terminated: jax.Array
     # Observation reached by this step before any auto-reset.
     final_obs: jax.Array
@@ -99,8 +100,15 @@ def select_tree(pred: jax.Array, on_true, on_false):
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
 
 
-def is_finite_data(data: mjx.Data) -> jax.Array:
-    return jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+# Joint / body speeds (rad/s, m/s) beyond which a step counts as diverged. Nothing in these
+# scenes moves at more than a few tens; an exploding but still finite state (qvel 1e20)
+# otherwise passes the finite check and its observation overflows the networks.
+MAX_QVEL = 1e3
+
+
+def physics_ok(data: mjx.Data) -> jax.Array:
+    """Finite positions and finite velocities no larger than MAX_QVEL."""
+    return jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.abs(data.qvel) <= MAX_QVEL)
 
 
 def privileged_of(env, data: mjx.Data, task) -> jax.Array:
@@ -143,7 +151,7 @@ def finish_step(env, state: EnvState, data: mjx.Data, action: jax.Array, force: 
     Counters restart on the step after a done (whose state still shows the old
     episode), so the finished episode's statistics stay readable on the done step.
     """
-    finite = is_finite_data(data)
+    finite = physics_ok(data)
     data = select_tree(finite, data, state.data)
     obs = env.observe(env._noisy(data, state.obs_noise), state.task)
     reward, _, success = env.reward(data, state.task)

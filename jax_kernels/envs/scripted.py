@@ -42,8 +42,8 @@ def right_arm_ik_action(m: mujoco.MjModel, d: mujoco.MjData, qpos, target, grip)
     return action
 
 
-def scripted_grasp(env, reset, step, yaw_degrees, key=None) -> dict:
-    """Run GRASP_PLAN on len(yaw_degrees) envs (batched `reset`/`step` of `env`), one cube yaw each.
+def scripted_grasp(env, reset, step, yaw_degrees, key=None, plan=GRASP_PLAN) -> dict:
+    """Run `plan` (default GRASP_PLAN) on len(yaw_degrees) envs (batched `reset`/`step` of `env`), one cube yaw each.
 
     Returns per control step and env: `grasped` (both right pads touch the cube), `success`,
     `squeeze` (pad-cube normal impulse per physics step, N s), `tcp_distance` (cube to right
@@ -63,7 +63,7 @@ def scripted_grasp(env, reset, step, yaw_degrees, key=None) -> dict:
     impulse = jax.vmap(lambda data: contact_impulse(data, env.right.pad_geoms, env.cube_geom, PHYSICS_DT))
     grasping = jax.vmap(env.right_grasping)
     grasped, success, squeeze, tcp_distance = [], [], [], []
-    for target, grip, steps in GRASP_PLAN:
+    for target, grip, steps in plan:
         for _ in range(steps):
             qpos = np.asarray(state.data.qpos)
             action = np.stack([right_arm_ik_action(m, d, qpos[i], target, grip) for i in range(n)])
