@@ -92,8 +92,24 @@ def _to_numpy(tree) -> dict[str, np.ndarray]:
 def _save_leaves(state, counters: dict[str, float], directory: str) -> None:
     """Every leaf of a training state (params, optimiser, env states, keys, replay buffer)
     and the trainer's host-side counters, as one fsynced .npz."""
+    if jax.process_count() > 1:
+        # Every process takes part in gathering the env shards of the other hosts; process 0
+        # alone writes (the run directory is on a file system all hosts share).
+        from jax.experimental import multihost_utils
+
+        from jax_kernels.runtime import barrier
+
+        leaves = [np.asarray(x) for x in multihost_utils.process_allgather(jax.tree.leaves(state), tiled=True)]
+        if jax.process_index() == 0:
+            _write_leaves(leaves, counters, directory)
+        # Nobody goes on (and perhaps reads it back) before the file is complete.
+        barrier("checkpoint written")
+    else:
+        _write_leaves(jax.tree.leaves(jax.device_get(state)), counters, directory)
+
+
+def _write_leaves(leaves, counters: dict[str, float], directory: str) -> None:
     os.makedirs(directory, exist_ok=True)
-    leaves = jax.tree.leaves(jax.device_get(state))
     arrays = {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}
     arrays.update({f"counter_{k}": np.asarray(v) for k, v in counters.items()})
     with open(os.path.join(directory, CHECKPOINT_FILE), "wb") as f:
@@ -102,11 +118,31 @@ def _save_leaves(state, counters: dict[str, float], directory: str) -> None:
         os.fsync(f.fileno())
 
 
-def _load_leaves(state, directory: str, shardings=None):
+def _load_leaves(state, directory: str, shardings=None, counter_names: tuple = ()):
     """(state with the stored leaves, counters); shapes and dtypes must match `state`'s.
-    With `shardings` (a tree like the state's) the leaves are placed that way."""
-    path = os.path.join(directory, CHECKPOINT_FILE)
+    With `shardings` (a tree like the state's) the leaves are placed that way. In a
+    multi-process run process 0 alone reads the file and sends the values to the others
+    (whose `directory` is not read); `counter_names` are the counters sent along."""
     leaves, treedef = jax.tree.flatten(state)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        if jax.process_index() == 0:
+            new, counters = _read_leaves(leaves, directory)
+        else:
+            new = [np.zeros(x.shape, x.dtype) for x in leaves]
+            counters = {}
+        values = np.array([counters.get(k, np.nan) for k in counter_names], np.float64)
+        new, values = multihost_utils.broadcast_one_to_all((new, values))
+        new = [np.asarray(x) for x in new]
+        counters = {k: float(v) for k, v in zip(counter_names, np.asarray(values)) if not np.isnan(v)}
+    else:
+        new, counters = _read_leaves(leaves, directory)
+    return jax.device_put(jax.tree.unflatten(treedef, new), shardings), counters
+
+
+def _read_leaves(leaves, directory: str):
+    path = os.path.join(directory, CHECKPOINT_FILE)
     with np.load(path) as z:
         stored = sorted(k for k in z.files if k.startswith("leaf_"))
         if len(stored) != len(leaves):
@@ -120,7 +156,7 @@ def _load_leaves(state, directory: str, shardings=None):
         counters = {k[len("counter_") :]: z[k].item() for k in z.files if k.startswith("counter_")}
         if "evaluations" in z.files:  # checkpoints before host counters had a prefix
             counters["evaluations"] = int(z["evaluations"])
-    return jax.device_put(jax.tree.unflatten(treedef, new), shardings), counters
+    return new, counters
 
 
 def _data_parallel(init, key, num_envs: int):
@@ -159,6 +195,12 @@ class _Trainer:
             train_iteration, donate_argnums=0, out_shardings=(self._shardings, replicated)
         )
         self.state = jax.jit(init, out_shardings=self._shardings)(self._train_key)
+        if jax.process_count() > 1:
+            # Every process compiles first, then all start stepping together.
+            from jax_kernels.runtime import barrier
+
+            self._train_iteration = self._train_iteration.lower(self.state).compile()
+            barrier("train iteration compiled")
 
     def _next_eval_key(self) -> jax.Array:
         key = jax.random.fold_in(self._eval_key, self.evaluations)
@@ -184,7 +226,7 @@ class _Trainer:
         _save_leaves(self.state, {k: getattr(self, k) for k in self._counters}, directory)
 
     def load_checkpoint(self, directory: str) -> None:
-        self.state, counters = _load_leaves(self.state, directory, self._shardings)
+        self.state, counters = _load_leaves(self.state, directory, self._shardings, self._counters)
         for k in self._counters:
             if k in counters:
                 setattr(self, k, type(getattr(self, k))(counters[k]))

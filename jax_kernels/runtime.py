@@ -11,6 +11,7 @@ import os
 
 _configured = False
 _stop_requested = False
+_barriers = 0
 
 
 def install_stop_handlers() -> None:
@@ -49,6 +50,7 @@ def configure(platform: str = "auto", compilation_cache_dir: str | None = None) 
 
     if platform != "auto":
         jax.config.update("jax_platforms", "cuda" if platform == "gpu" else platform)
+    _initialize_distributed(jax, platform)
     cache = compilation_cache_dir or os.environ.get("BIGRASP_JAX_CACHE")
     if cache is None:
         cache = os.path.join(os.path.expanduser("~"), ".cache", "bigrasp", "jax")
@@ -58,6 +60,58 @@ def configure(platform: str = "auto", compilation_cache_dir: str | None = None) 
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     _configured = True
+
+
+def _initialize_distributed(jax, platform: str) -> None:
+    """Join a multi-process (multi-host) run when one is configured, before any backend starts:
+    - `BIGRASP_COORDINATOR=host:port` with `BIGRASP_NUM_PROCESSES` and `BIGRASP_PROCESS_ID`;
+    - or under SLURM with more than one task (`SLURM_NTASKS` > 1), where
+      `jax.distributed.initialize()` reads the job's environment itself.
+    `BIGRASP_DISTRIBUTED=0` turns both off. Afterwards `jax.devices()` lists every process's
+    devices, so `data_shardings` spans all hosts."""
+    if os.environ.get("BIGRASP_DISTRIBUTED") == "0":
+        return
+    coordinator = os.environ.get("BIGRASP_COORDINATOR")
+    under_slurm = int(os.environ.get("SLURM_NTASKS", "1") or "1") > 1
+    if not coordinator and not under_slurm:
+        return
+    if platform == "cpu":
+        # CPU devices of different processes talk through gloo (tests, CPU clusters).
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if coordinator:
+        try:
+            count = int(os.environ["BIGRASP_NUM_PROCESSES"])
+            index = int(os.environ["BIGRASP_PROCESS_ID"])
+        except (KeyError, ValueError) as e:
+            raise ValueError(
+                "BIGRASP_COORDINATOR is set: BIGRASP_NUM_PROCESSES and BIGRASP_PROCESS_ID must be integers too"
+            ) from e
+        jax.distributed.initialize(coordinator, num_processes=count, process_id=index)
+    else:
+        jax.distributed.initialize()
+
+
+def process_info() -> tuple[int, int]:
+    """(this process's index, number of processes); (0, 1) outside a multi-process run."""
+    import jax
+
+    return jax.process_index(), jax.process_count()
+
+
+def barrier(name: str, timeout_s: float = 1800.0) -> None:
+    """Wait until every process of a multi-process run gets here (no-op in a single one).
+
+    Used before the first collective: CPU collectives (gloo) give a peer only 30 s to join,
+    which a process still compiling its first program can miss."""
+    import jax
+    from jax._src import distributed
+
+    global _barriers
+    client = distributed.global_state.client
+    if jax.process_count() > 1 and client is not None:
+        # Barrier ids are single-use: number them (every process passes the same sequence).
+        _barriers += 1
+        client.wait_at_barrier(f"bigrasp {_barriers}: {name}", int(timeout_s * 1000))
 
 
 def data_shardings():
@@ -79,7 +133,7 @@ def device_memory_bytes() -> int:
     (after XLA_PYTHON_CLIENT_MEM_FRACTION), or the host's available memory on CPU."""
     import jax
 
-    stats = jax.devices()[0].memory_stats() or {}
+    stats = jax.local_devices()[0].memory_stats() or {}
     if stats.get("bytes_limit"):
         return int(stats["bytes_limit"])
     with contextlib.suppress(OSError, ValueError, StopIteration):

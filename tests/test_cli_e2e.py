@@ -207,6 +207,96 @@ def run_on_devices(devices: int, reference, iterations: int = 2) -> None:
             assert v == pytest.approx(row[k], rel=1e-4, abs=1e-6), (k, v, row[k])
 
 
+# The same across processes (multi-host, issue 9): BIGRASP_COORDINATOR & co. join this
+# process to the others; it trains 2 iterations, checkpoints into argv[3] + its process
+# index (process 0 alone writes), every process loads process 0's, then trains 1 more.
+_TRAIN_ACROSS_PROCESSES = """
+import json, os, sys, tomllib
+from jax_kernels.runtime import configure, process_info
+configure("cpu")
+import jax
+from jax_kernels.api import make_trainer
+with open(sys.argv[1], "rb") as f:
+    trainer = make_trainer(json.dumps(tomllib.load(f)))
+rows = [{k: float(v) for k, v in trainer.train_iteration().items()} for _ in range(2)]
+index, count = process_info()
+trainer.save_checkpoint(sys.argv[2] + str(index))
+trainer.load_checkpoint(sys.argv[2] + "0")
+rows.append({k: float(v) for k, v in trainer.train_iteration().items()})
+print(json.dumps(dict(devices=jax.device_count(), process=index, processes=count, rows=rows)))
+"""
+
+
+def _assert_reference_rows(rows, reference) -> None:
+    with ipc.open_file(reference / "metrics.arrow") as f:
+        want = f.read_all().to_pylist()[: len(rows)]
+    assert len(want) == len(rows)
+    for got, row in zip(rows, want):
+        assert got.keys() <= row.keys() and len(got) > 5
+        for k, v in got.items():
+            assert v == pytest.approx(row[k], rel=1e-4, abs=1e-6), (k, v, row[k])
+
+
+def _run_processes(command, count: int = 2, devices_each: int = 2):
+    """Run `command` in `count` processes joined by jax.distributed (gloo on CPU), each with
+    `devices_each` host devices; returns their stdout once all exit 0."""
+    import os
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    procs = []
+    for index in range(count):
+        env = dict(
+            os.environ,
+            XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices_each}",
+            BIGRASP_COORDINATOR=f"127.0.0.1:{port}",
+            BIGRASP_NUM_PROCESSES=str(count),
+            BIGRASP_PROCESS_ID=str(index),
+        )
+        procs.append(subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env))
+    outputs = [p.communicate(timeout=900) for p in procs]
+    for p, (_, err) in zip(procs, outputs):
+        assert p.returncode == 0, err[-3000:]
+    return [out for out, _ in outputs]
+
+
+def test_two_processes_give_the_one_device_metrics_and_one_checkpoint(smoke_run, tmp_path):
+    """Multi-host data parallelism on one machine: 2 processes x 2 CPU devices joined by
+    jax.distributed (gloo) train the smoke config like 1 device does, through a checkpoint
+    that process 0 alone writes and reads, sending it to the other."""
+    reference, _ = smoke_run
+    command = [sys.executable, "-c", _TRAIN_ACROSS_PROCESSES, str(reference / "config.toml"), str(tmp_path / "ckpt")]
+    results = [json.loads(out.strip().splitlines()[-1]) for out in _run_processes(command)]
+    assert [(r["process"], r["processes"], r["devices"]) for r in results] == [(0, 2, 4), (1, 2, 4)]
+    assert (tmp_path / "ckpt0" / "state.npz").is_file()
+    assert not (tmp_path / "ckpt1").exists(), "only process 0 writes checkpoints"
+    for r in results:
+        _assert_reference_rows(r["rows"], reference)
+
+
+def test_two_process_cli_run_writes_from_process_0_only(smoke_run, tmp_path):
+    """`bigrasp-pipeline run` on 2 processes: process 0 owns the run directory (metrics,
+    evaluations, checkpoints), process 1 keeps its log and bookkeeping in RUN.process-1
+    with no checkpoint data; the metrics are the 1-device run's."""
+    reference, _ = smoke_run
+    run = tmp_path / "run"
+    _run_processes([CLI, "--quiet", "run", "pipelines/smoke.toml", "--out", str(run)])
+    other = tmp_path / "run.process-1"
+    assert (run / "checkpoints" / "latest" / "state.npz").is_file()
+    assert (other / "run.log").is_file() and (other / "checkpoints" / "latest" / "manifest.json").is_file()
+    assert not list(other.rglob("*.npz")), "only process 0 writes checkpoint data"
+    with ipc.open_file(run / "metrics.arrow") as f:
+        rows = f.read_all().to_pylist()
+    timing = ("wall_time_s", "iteration_time_s", "env_steps_per_s")
+    _assert_reference_rows([{k: v for k, v in r.items() if k not in timing} for r in rows], reference)
+    with ipc.open_file(run / "eval.arrow") as f, ipc.open_file(reference / "eval.arrow") as g:
+        for got, want in zip(f.read_all().to_pylist(), g.read_all().to_pylist()):
+            assert got["success_once"] == want["success_once"]
+            assert got["episode_return"] == pytest.approx(want["episode_return"], rel=1e-4, abs=1e-6)
+
+
 def test_four_host_devices_give_the_one_device_metrics(smoke_run, tmp_path):
     """Data parallel PPO (issue 9); a batch that does not split evenly is refused."""
     import os

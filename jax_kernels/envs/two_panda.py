@@ -43,7 +43,9 @@ class TwoPandaModel:
 
     def __init__(self, xml: str):
         self.mj_model = mujoco.MjModel.from_xml_string(xml)
-        self.mjx_model = mjx.put_model(self.mj_model)
+        # On this process's first device: jax.devices()[0], MJX's default, belongs to process 0
+        # in a multi-process run.
+        self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
         self.arms = tuple(ArmIndex(self.mj_model, names) for names in ARMS)
         lo = np.array([r[0] for r in ARM_JOINT_RANGES] + [0.0, 0.0], dtype=np.float32)
         hi = np.array([r[1] for r in ARM_JOINT_RANGES] + [0.04, 0.04], dtype=np.float32)

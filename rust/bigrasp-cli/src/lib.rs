@@ -313,6 +313,10 @@ fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Re
             let cfg = load_run_config(&run, &[])?;
             backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
             check_task(backend, &cfg, &run.config())?;
+            let run = match process_run_dir(backend, &cfg, dir)? {
+                Some(own) => open_run(&own)?,
+                None => run,
+            };
             if let Some(done) = finished_summary(&run)? {
                 println!("{} already finished; nothing to resume", run.root.display());
                 if cli.json {
@@ -334,6 +338,7 @@ fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Re
             backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
             check_task(backend, &cfg, config)?;
             let root = args.out.clone().unwrap_or_else(|| default_run_dir(&cfg.run.name));
+            let root = process_run_dir(backend, &cfg, &root)?.unwrap_or(root);
             let run = RunDir::create(&root).map_err(|e| BadInput(e.to_string()))?;
             bigrasp_store::write_atomic(&run.config(), cfg.to_toml().as_bytes())?;
             let file = std::fs::File::create(run.log()).with_context(|| format!("creating {}", run.log().display()))?;
@@ -367,6 +372,27 @@ fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Re
         );
     }
     Ok(if summary.interrupted { EXIT_INTERRUPTED } else { 0 })
+}
+
+/// In a multi-process (multi-host) run, process K > 0 keeps its own log and bookkeeping in
+/// `RUN_DIR.process-K` (never in RUN_DIR, which process 0 owns); None for process 0 or a
+/// single process. The kernels write checkpoints from process 0 only and read them there,
+/// sending the state to the others, so RUN_DIR.process-K holds no checkpoint data. Only
+/// the base PPO / SAC phase is data parallel across processes: other phases are refused.
+fn process_run_dir(backend: &dyn Backend, cfg: &PipelineConfig, root: &Path) -> Result<Option<PathBuf>> {
+    let (index, count) = backend.process_info().map_err(OrchestratorError::from)?;
+    if count > 1 && (cfg.adaptation.enabled || cfg.preference.enabled) {
+        return Err(BadInput(format!(
+            "this run has {count} processes, and only the base PPO / SAC phase runs across processes: \
+             set adaptation.enabled = false and preference.enabled = false, or run on one host"
+        ))
+        .into());
+    }
+    if index == 0 {
+        return Ok(None);
+    }
+    let name = root.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
+    Ok(Some(root.with_file_name(format!("{name}.process-{index}"))))
 }
 
 /// The summary of a run that finished (not interrupted), if it did.

@@ -116,6 +116,11 @@ pub trait Backend {
         let _ = config_json;
         Ok(None)
     }
+    /// (this process's index, number of processes) of a multi-process (multi-host) run;
+    /// (0, 1) for a single process. Valid after `configure`.
+    fn process_info(&self) -> Result<(u32, u32), KernelError> {
+        Ok((0, 1))
+    }
     /// True once the user asked to stop (Ctrl-C / SIGTERM).
     fn interrupted(&self) -> bool {
         false

@@ -100,6 +100,10 @@ impl Backend for PyBackend {
         with_py(|py| py.import(RUNTIME)?.call_method0("device_description")?.extract())
     }
 
+    fn process_info(&self) -> Result<(u32, u32), KernelError> {
+        with_py(|py| py.import(RUNTIME)?.call_method0("process_info")?.extract())
+    }
+
     fn new_trainer(&self, config_json: &str) -> Result<Box<dyn Trainer>, KernelError> {
         with_py(|py| {
             let trainer = py.import(API)?.call_method1("make_trainer", (config_json,))?;
