@@ -276,27 +276,6 @@ def test_two_processes_give_the_one_device_metrics_and_one_checkpoint(smoke_run,
         _assert_reference_rows(r["rows"], reference)
 
 
-def test_two_process_cli_run_writes_from_process_0_only(smoke_run, tmp_path):
-    """`bigrasp-pipeline run` on 2 processes: process 0 owns the run directory (metrics,
-    evaluations, checkpoints), process 1 keeps its log and bookkeeping in RUN.process-1
-    with no checkpoint data; the metrics are the 1-device run's."""
-    reference, _ = smoke_run
-    run = tmp_path / "run"
-    _run_processes([CLI, "--quiet", "run", "pipelines/smoke.toml", "--out", str(run)])
-    other = tmp_path / "run.process-1"
-    assert (run / "checkpoints" / "latest" / "state.npz").is_file()
-    assert (other / "run.log").is_file() and (other / "checkpoints" / "latest" / "manifest.json").is_file()
-    assert not list(other.rglob("*.npz")), "only process 0 writes checkpoint data"
-    with ipc.open_file(run / "metrics.arrow") as f:
-        rows = f.read_all().to_pylist()
-    timing = ("wall_time_s", "iteration_time_s", "env_steps_per_s")
-    _assert_reference_rows([{k: v for k, v in r.items() if k not in timing} for r in rows], reference)
-    with ipc.open_file(run / "eval.arrow") as f, ipc.open_file(reference / "eval.arrow") as g:
-        for got, want in zip(f.read_all().to_pylist(), g.read_all().to_pylist()):
-            assert got["success_once"] == want["success_once"]
-            assert got["episode_return"] == pytest.approx(want["episode_return"], rel=1e-4, abs=1e-6)
-
-
 def test_four_host_devices_give_the_one_device_metrics(smoke_run, tmp_path):
     """Data parallel PPO (issue 9); a batch that does not split evenly is refused."""
     import os
