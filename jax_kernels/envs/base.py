@@ -96,6 +96,12 @@ class ProprioHistory:
         return jnp.concatenate([history[1:], row[None]], axis=0)
 
 
+def local_device() -> jax.Device:
+    """Where MJX models and data templates go: this process's first device. MJX's default,
+    `jax.devices()[0]`, belongs to process 0 in a multi-process run."""
+    return jax.local_devices()[0]
+
+
 def select_tree(pred: jax.Array, on_true, on_false):
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
 
@@ -147,27 +153,27 @@ def initial_state(env, data: mjx.Data, task, key, rand_beta, obs_noise) -> EnvSt
 def finish_step(env, state: EnvState, data: mjx.Data, action: jax.Array, force: jax.Array) -> EnvState:
     """Everything after physics: observation, reward, counters and the auto-reset.
 
-    A diverged env keeps its last finite state for this step's outputs, then resets.
+    A diverged env keeps its last sound state for this step's outputs, then resets.
     Counters restart on the step after a done (whose state still shows the old
     episode), so the finished episode's statistics stay readable on the done step.
     """
-    finite = physics_ok(data)
-    data = select_tree(finite, data, state.data)
+    ok = physics_ok(data)
+    data = select_tree(ok, data, state.data)
     obs = env.observe(env._noisy(data, state.obs_noise), state.task)
     reward, _, success = env.reward(data, state.task)
-    reward = jnp.where(finite, reward, 0.0)
+    reward = jnp.where(ok, reward, 0.0)
     privileged = privileged_of(env, data, state.task)
     new_episode = state.done
     step_count = jnp.where(new_episode, 0, state.step_count) + 1
     success_once = jnp.where(new_episode, False, state.success_once) | success
     episode_return = jnp.where(new_episode, 0.0, state.episode_return) + reward
-    done = (step_count >= env.episode_length) | ~finite
+    done = (step_count >= env.episode_length) | ~ok
     stepped = state.replace(
         data=data,
         obs=obs,
         reward=reward,
         done=done,
-        terminated=~finite,
+        terminated=~ok,
         final_obs=obs,
         step_count=step_count,
         success=success,
@@ -183,7 +189,7 @@ def finish_step(env, state: EnvState, data: mjx.Data, action: jax.Array, force: 
     reset_state = fresh.replace(
         reward=reward,
         done=done,
-        terminated=~finite,
+        terminated=~ok,
         final_obs=obs,
         final_privileged=privileged,
         success=success,

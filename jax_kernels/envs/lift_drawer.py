@@ -50,7 +50,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
 
 from jax_kernels.envs.lift_ycb import (
     LIFT_DIAMETER,
@@ -132,7 +131,7 @@ class LiftDrawerEnv(LiftYcbEnv):
         base_scale = [LIFT_DIAMETER / (2 * CATALOG[i].size[0]) for i in object_ids]
         self.objects = ObjectTable(self.model, list(object_ids), base_scale=base_scale, **self._object_ranges())
         self.object_body = self.objects.body_id
-        self._data_template = mjx.make_data(self.model.mjx_model, device=jax.local_devices()[0])
+        self._data_template = self.model.make_data()
         description = "Both arms lift a round YCB object onto the white one of three coloured drawers."
         self.spec = self._task_spec(
             f'{description} Instruction: "{INSTRUCTION}"', OBS_SIZE, PRIVILEGED_SIZE, privileged_has_ids=True

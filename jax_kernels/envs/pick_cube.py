@@ -125,7 +125,7 @@ class PickCubeEnv(ProprioHistory, SnapshotRendering):
         self.cube_geom = self.model.geom_id("cube_geom")
         self.cube_qpos = self.model.free_joint_qpos("cube")
         self.cube_qvel = self.model.free_joint_qvel("cube")
-        self._data_template = mjx.make_data(self.model.mjx_model, device=jax.local_devices()[0])
+        self._data_template = self.model.make_data()
         self.spec = self._task_spec(
             "Left arm pushes a cube across the table, right arm carries it to a goal (handover).", OBS_SIZE
         )

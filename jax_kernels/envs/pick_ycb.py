@@ -76,7 +76,7 @@ class PickYcbEnv(PickCubeEnv):
         self.cube_qpos = self.model.free_joint_qpos("object")
         self.objects = ObjectTable(self.model, list(object_ids), **self._object_ranges())
         self.object_body = self.objects.body_id
-        self._data_template = mjx.make_data(self.model.mjx_model, device=jax.local_devices()[0])
+        self._data_template = self.model.make_data()
         self.spec = self._task_spec(
             "Pick Cube's handover with a YCB object, scale, density and friction drawn per env.",
             OBS_SIZE,

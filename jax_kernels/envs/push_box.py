@@ -75,7 +75,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from jax_kernels.envs.base import EnvState, ProprioHistory, TaskSpec, finish_step, initial_state
+from jax_kernels.envs.base import EnvState, ProprioHistory, TaskSpec, finish_step, initial_state, local_device
 from jax_kernels.envs.objects import ramp
 from jax_kernels.envs.randomization import Randomization, disturbance_step, sample_obs_noise
 from jax_kernels.envs.render import SceneCamera, SnapshotRendering
@@ -327,7 +327,7 @@ class PushBoxEnv(ProprioHistory, SnapshotRendering):
         self.rand = Randomization.from_config(randomization)
         m = mujoco.MjModel.from_xml_string(push_box_scene_xml())
         self.mj_model = m
-        self.mjx_model = mjx.put_model(m, device=jax.local_devices()[0])
+        self.mjx_model = mjx.put_model(m, device=local_device())
         self.arms = tuple(StickArmIndex(m, names) for names in ARMS)
         self.left, self.right = self.arms
         self.box_body = m.body("box").id
@@ -353,7 +353,7 @@ class PushBoxEnv(ProprioHistory, SnapshotRendering):
         self.ws_hi = jnp.asarray((base + WORKSPACE_HI).astype(np.float32))
         mask = np.array([0.0, 1.0, 0.0] if self.y_only else [1.0, 1.0, 1.0], dtype=np.float32)
         self.action_mask = jnp.asarray(mask)
-        self._data_template = mjx.make_data(self.mjx_model, device=jax.local_devices()[0])
+        self._data_template = mjx.make_data(self.mjx_model, device=local_device())
         description = "Two Panda Sticks push a long box onto a goal rectangle (one arm alone turns it)."
         if self.y_only:
             description += " Arms move along y only."

@@ -117,7 +117,7 @@ class StackCubeEnv(PickCubeEnv):
             [[g in (m.pair_geom1[p], m.pair_geom2[p]) for g in geoms] for p in range(m.npair)], jnp.float32
         )
         self.base_pair_friction = jnp.asarray(m.pair_friction, jnp.float32)
-        self._data_template = mjx.make_data(self.model.mjx_model, device=jax.local_devices()[0])
+        self._data_template = self.model.make_data()
         self.spec = self._task_spec(
             "Right arm brings the green cube to the goal, left arm stacks the blue cube on it.", OBS_SIZE, PRIVILEGED_SIZE
         )

@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from jax_kernels.envs.base import local_device
 from mjx_scenes.panda import ARM_HOME, ARM_JOINT_RANGES
 from mjx_scenes.two_panda import ARMS, CONTROL_SUBSTEPS
 
@@ -43,13 +44,15 @@ class TwoPandaModel:
 
     def __init__(self, xml: str):
         self.mj_model = mujoco.MjModel.from_xml_string(xml)
-        # On this process's first device: jax.devices()[0], MJX's default, belongs to process 0
-        # in a multi-process run.
-        self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
+        self.mjx_model = mjx.put_model(self.mj_model, device=local_device())
         self.arms = tuple(ArmIndex(self.mj_model, names) for names in ARMS)
         lo = np.array([r[0] for r in ARM_JOINT_RANGES] + [0.0, 0.0], dtype=np.float32)
         hi = np.array([r[1] for r in ARM_JOINT_RANGES] + [0.04, 0.04], dtype=np.float32)
         self.joint_low, self.joint_high = jnp.asarray(lo), jnp.asarray(hi)
+
+    def make_data(self) -> mjx.Data:
+        """A fresh mjx.Data of the model, on this process's device (the envs' template)."""
+        return mjx.make_data(self.mjx_model, device=local_device())
 
     def body_id(self, name: str) -> int:
         return self.mj_model.body(name).id
