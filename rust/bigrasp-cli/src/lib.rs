@@ -39,6 +39,10 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Run a pipeline config: train, evaluate every `eval.every` iterations, checkpoint.
+    #[command(after_help = "Several hosts: with BIGRASP_COORDINATOR=host:port, BIGRASP_NUM_PROCESSES and \
+BIGRASP_PROCESS_ID set (or under SLURM with more than one task), every process runs the same command \
+with the same --out; process 0 writes the run directory, process K only OUT.process-K. Only the base \
+PPO / SAC phase runs across processes (README: Several hosts).")]
     Run(RunArgs),
     /// Evaluate a run's checkpoint on `eval.num_envs` fresh envs.
     Eval(EvalArgs),
