@@ -192,7 +192,14 @@ def test_injected_nan_rolls_back_with_a_smaller_learning_rate(reference_ppo, tmp
     assert got[:4] == want[:4] and got[4:] != want[4:]
     assert all(math.isfinite(r["pg_loss"]) for r in got)
     assert "learning_rate = 0.00015" in (out / "config.toml").read_text()
-    assert "rolling back to the last checkpoint" in (out / "run.log").read_text()
+    log = (out / "run.log").read_text()
+    assert "rolling back to the last checkpoint" in log
+    # What led up to the NaN stays readable: the rows the rollback replaced, and the
+    # non-finite iteration's own metrics in the log.
+    superseded = untimed(read_rows(out / "metrics.superseded.arrow"))
+    assert [(r.pop("resumed_from"), r["iteration"]) for r in superseded] == [(4, 5), (4, 6)]
+    assert superseded == want[4:6]
+    assert "non-finite iteration" in log and "iteration=7" in log and "pg_loss=NaN" in log
 
 
 def test_nan_with_stop_policy_exits_1_and_keeps_the_last_checkpoint(tmp_path):

@@ -288,6 +288,37 @@ fn scalar(v: &KernelValue) -> Value {
     }
 }
 
+/// `metrics.arrow` -> `metrics.superseded.arrow`.
+pub fn superseded_path(table: &Path) -> PathBuf {
+    let stem = table.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    table.with_file_name(format!("{stem}.superseded.arrow"))
+}
+
+/// Rows of iterations that run again after a resume (a kill, or a rollback after a
+/// non-finite loss) move to `<table>.superseded.arrow`, each with the checkpoint
+/// iteration the re-run started from (`resumed_from`), so what led up to a divergence
+/// stays readable. Best effort: a failure here is logged and never stops a resume.
+fn keep_superseded(table: &Path, rows: Vec<bigrasp_store::Row>, resumed_from: u64) {
+    if rows.is_empty() {
+        return;
+    }
+    let path = superseded_path(table);
+    let rows: Vec<bigrasp_store::Row> = rows
+        .into_iter()
+        .map(|mut row| {
+            row.insert(0, ("resumed_from".to_string(), Value::I64(resumed_from as i64)));
+            row
+        })
+        .collect();
+    let kept = TableWriter::reopen(path.clone(), |_| true).and_then(|(mut table, _)| {
+        table.append_rows(&rows)?;
+        table.finish()
+    });
+    if let Err(e) = kept {
+        tracing::warn!(path = %path.display(), error = %e, "could not keep the superseded rows");
+    }
+}
+
 fn get_f64(row: &[(String, Value)], key: &str) -> Option<f64> {
     row.iter().find(|(k, _)| k == key).and_then(|(_, v)| v.as_f64())
 }
@@ -726,8 +757,10 @@ fn run_phase(
 
     // Rows after the checkpoint were made by iterations that are about to run again.
     let upto = |row: &bigrasp_store::Row| get_i64(row, "iteration").is_some_and(|i| i as u64 <= first);
-    let (mut metrics, _) = TableWriter::reopen(phase.metrics.clone(), upto)?;
-    let (mut evals, _) = TableWriter::reopen(phase.eval.clone(), upto)?;
+    let (mut metrics, superseded) = TableWriter::reopen(phase.metrics.clone(), upto)?;
+    keep_superseded(&phase.metrics, superseded, first);
+    let (mut evals, superseded) = TableWriter::reopen(phase.eval.clone(), upto)?;
+    keep_superseded(&phase.eval, superseded, first);
     let progress = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(iterations) };
     progress.set_style(
         ProgressStyle::with_template("{spinner} [{elapsed_precise}] {prefix} {bar:30} {pos}/{len} it  {msg}")
@@ -758,6 +791,15 @@ fn run_phase(
         for (name, value) in &out {
             let x = scalar(value).as_f64().unwrap_or(0.0);
             if watched_metric(name) && !x.is_finite() {
+                // The row is not written (the iteration runs again): log it, for diagnosis.
+                let all: Vec<String> = out
+                    .iter()
+                    .map(|(k, v)| match scalar(v) {
+                        Value::F64(x) => format!("{k}={x}"),
+                        other => format!("{k}={}", other.to_json()),
+                    })
+                    .collect();
+                tracing::warn!(phase = phase.name, iteration = it, metrics = %all.join(" "), "non-finite iteration");
                 return Err(OrchestratorError::NonFinite { phase: phase.name.into(), iteration: it, metric: name.clone(), value: x });
             }
         }
