@@ -34,6 +34,21 @@ def stop_requested() -> bool:
     return _stop_requested
 
 
+# XLA:CPU (jaxlib 0.10) can wedge for good when it runs an MJX step of 128 or more envs:
+# compiled and dispatched, then every worker thread idle and `block_until_ready` waiting
+# forever (a 256-env Push Box or Pick Cube step on a 2-core machine, every time). Its
+# concurrency-optimised HLO scheduler is the trigger: with it off the same step runs in
+# 0.3 s (docs/reliability.md). Only the CPU backend reads it.
+CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+
+def _xla_flags_with_cpu_workaround(flags: str) -> str:
+    """`flags` plus CPU_SCHEDULER_FLAG, unless the user already chose that setting."""
+    if "xla_cpu_enable_concurrency_optimized_scheduler" in flags:
+        return flags
+    return f"{flags} {CPU_SCHEDULER_FLAG}".strip()
+
+
 def configure(platform: str = "auto", compilation_cache_dir: str | None = None) -> None:
     """Pick the JAX platform ("cpu", "gpu" or "auto") and enable the persistent compile cache.
 
@@ -43,6 +58,8 @@ def configure(platform: str = "auto", compilation_cache_dir: str | None = None) 
     global _configured
     if _configured:
         return
+    # Read when the first backend starts (importing jax_kernels sets it too).
+    os.environ["XLA_FLAGS"] = _xla_flags_with_cpu_workaround(os.environ.get("XLA_FLAGS", ""))
     # mujoco.mjx probes for the optional Warp backend and prints when it is absent.
     with contextlib.redirect_stdout(io.StringIO()):
         import mujoco.mjx  # noqa: F401
