@@ -36,7 +36,7 @@ def stop_requested() -> bool:
 
 # XLA:CPU (jaxlib 0.10) can wedge for good when it runs an MJX step of 128 or more envs:
 # compiled and dispatched, then every worker thread idle and `block_until_ready` waiting
-# forever (a 256-env Push Box or Pick Cube step on a 2-core machine, every time). Its
+# forever (a 128- or 256-env Push Box or Pick Cube step on a 2-core machine, 5 runs in 6). Its
 # concurrency-optimised HLO scheduler is the trigger: with it off the same step runs in
 # 0.3 s (docs/reliability.md). Only the CPU backend reads it.
 CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
@@ -58,8 +58,6 @@ def configure(platform: str = "auto", compilation_cache_dir: str | None = None) 
     global _configured
     if _configured:
         return
-    # Read when the first backend starts (importing jax_kernels sets it too).
-    os.environ["XLA_FLAGS"] = _xla_flags_with_cpu_workaround(os.environ.get("XLA_FLAGS", ""))
     # mujoco.mjx probes for the optional Warp backend and prints when it is absent.
     with contextlib.redirect_stdout(io.StringIO()):
         import mujoco.mjx  # noqa: F401
@@ -108,6 +106,14 @@ def _initialize_distributed(jax, platform: str) -> None:
         jax.distributed.initialize()
 
 
+def local_device():
+    """This process's first device: where MJX models and data templates go and whose memory
+    bounds a run. `jax.devices()[0]` belongs to process 0 in a multi-process run."""
+    import jax
+
+    return jax.local_devices()[0]
+
+
 def process_info() -> tuple[int, int]:
     """(this process's index, number of processes); (0, 1) outside a multi-process run."""
     import jax
@@ -148,9 +154,7 @@ def data_shardings():
 def device_memory_bytes() -> int:
     """Memory the first device can give this process: the accelerator allocator's limit
     (after XLA_PYTHON_CLIENT_MEM_FRACTION), or the host's available memory on CPU."""
-    import jax
-
-    stats = jax.local_devices()[0].memory_stats() or {}
+    stats = local_device().memory_stats() or {}
     if stats.get("bytes_limit"):
         return int(stats["bytes_limit"])
     with contextlib.suppress(OSError, ValueError, StopIteration):

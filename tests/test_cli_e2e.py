@@ -183,6 +183,17 @@ print(json.dumps(dict(devices=jax.device_count(), rows=rows)))
 """
 
 
+def _assert_reference_rows(rows, reference) -> None:
+    """`rows` are the first metrics rows of `reference`'s 1-device run, to 1e-4 relative."""
+    with ipc.open_file(reference / "metrics.arrow") as f:
+        want = f.read_all().to_pylist()[: len(rows)]
+    assert len(want) == len(rows)
+    for got, row in zip(rows, want):
+        assert got.keys() <= row.keys() and len(got) > 5
+        for k, v in got.items():
+            assert v == pytest.approx(row[k], rel=1e-4, abs=1e-6), (k, v, row[k])
+
+
 def run_on_devices(devices: int, reference, iterations: int = 2) -> None:
     """Train `reference`'s config for a few iterations with the env batch split over
     `devices` CPU devices (XLA's host-platform device count) and assert the metrics are
@@ -198,13 +209,8 @@ def run_on_devices(devices: int, reference, iterations: int = 2) -> None:
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result["devices"] == devices
-    with ipc.open_file(reference / "metrics.arrow") as f:
-        want = f.read_all().to_pylist()[:iterations]
-    assert len(result["rows"]) == len(want) == iterations
-    for got, row in zip(result["rows"], want):
-        assert got.keys() <= row.keys() and len(got) > 5
-        for k, v in got.items():
-            assert v == pytest.approx(row[k], rel=1e-4, abs=1e-6), (k, v, row[k])
+    assert len(result["rows"]) == iterations
+    _assert_reference_rows(result["rows"], reference)
 
 
 # The same across processes (multi-host, issue 9): BIGRASP_COORDINATOR & co. join this
@@ -225,16 +231,6 @@ trainer.load_checkpoint(sys.argv[2] + "0")
 rows.append({k: float(v) for k, v in trainer.train_iteration().items()})
 print(json.dumps(dict(devices=jax.device_count(), process=index, processes=count, rows=rows)))
 """
-
-
-def _assert_reference_rows(rows, reference) -> None:
-    with ipc.open_file(reference / "metrics.arrow") as f:
-        want = f.read_all().to_pylist()[: len(rows)]
-    assert len(want) == len(rows)
-    for got, row in zip(rows, want):
-        assert got.keys() <= row.keys() and len(got) > 5
-        for k, v in got.items():
-            assert v == pytest.approx(row[k], rel=1e-4, abs=1e-6), (k, v, row[k])
 
 
 def _run_processes(command, count: int = 2, devices_each: int = 2):

@@ -96,12 +96,6 @@ class ProprioHistory:
         return jnp.concatenate([history[1:], row[None]], axis=0)
 
 
-def local_device() -> jax.Device:
-    """Where MJX models and data templates go: this process's first device. MJX's default,
-    `jax.devices()[0]`, belongs to process 0 in a multi-process run."""
-    return jax.local_devices()[0]
-
-
 def select_tree(pred: jax.Array, on_true, on_false):
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
 

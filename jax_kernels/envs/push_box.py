@@ -75,7 +75,8 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from jax_kernels.envs.base import EnvState, ProprioHistory, TaskSpec, finish_step, initial_state, local_device
+from jax_kernels.envs.base import EnvState, ProprioHistory, TaskSpec, finish_step, initial_state
+from jax_kernels.runtime import local_device
 from jax_kernels.envs.objects import ramp
 from jax_kernels.envs.randomization import Randomization, disturbance_step, sample_obs_noise
 from jax_kernels.envs.render import SceneCamera, SnapshotRendering

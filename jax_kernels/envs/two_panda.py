@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from jax_kernels.envs.base import local_device
+from jax_kernels.runtime import local_device
 from mjx_scenes.panda import ARM_HOME, ARM_JOINT_RANGES
 from mjx_scenes.two_panda import ARMS, CONTROL_SUBSTEPS
 
