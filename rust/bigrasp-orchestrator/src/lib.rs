@@ -323,6 +323,13 @@ fn get_f64(row: &[(String, Value)], key: &str) -> Option<f64> {
     row.iter().find(|(k, _)| k == key).and_then(|(_, v)| v.as_f64())
 }
 
+/// An iteration's train success_once, if an episode ended in it (rows without
+/// `episodes_done` count as having ended one).
+fn latest_train_success(row: &[(String, Value)]) -> Option<f64> {
+    let ended = get_f64(row, "episodes_done").is_none_or(|n| n > 0.0);
+    get_f64(row, "success_once").filter(|_| ended)
+}
+
 fn get_i64(row: &[(String, Value)], key: &str) -> Option<i64> {
     row.iter().find(|(k, _)| k == key).and_then(|(_, v)| if let Value::I64(i) = v { Some(*i) } else { None })
 }
@@ -777,6 +784,9 @@ fn run_phase(
     let mut best: Option<(f64, String)> = resume.as_ref().and_then(|m| m.best.clone());
     let mut final_eval = resume.as_ref().and_then(|m| m.last_eval.clone());
     let mut last_log = Instant::now();
+    // Train success of the latest iteration in which an episode ended: an iteration shorter
+    // than an episode (SAC's 8 steps against Push Box's 16) reports 0 with no episode done.
+    let mut train_success = f64::NAN;
     let mut done_iterations = first;
     progress.set_position(first);
     let mut interrupted = false;
@@ -828,11 +838,13 @@ fn run_phase(
             trainer.poison_parameters()?;
         }
 
-        let success = get_f64(&row, "success_once").unwrap_or(f64::NAN);
+        if let Some(success) = latest_train_success(&row) {
+            train_success = success;
+        }
         progress.set_position(it);
-        progress.set_message(format!("{:.0} steps/s  train success_once {:.3}", sps, success));
+        progress.set_message(format!("{:.0} steps/s  train success_once {:.3}", sps, train_success));
         if last_log.elapsed() > Duration::from_secs(30) || it == first + 1 {
-            tracing::info!(phase = phase.name, iteration = it, env_steps, env_steps_per_s = sps as u64, success_once = success, "progress");
+            tracing::info!(phase = phase.name, iteration = it, env_steps, env_steps_per_s = sps as u64, success_once = train_success, "progress");
             last_log = Instant::now();
         }
 
@@ -980,6 +992,14 @@ mod tests {
         assert_eq!(get_f64(&row, "success_once"), Some(0.75));
         assert_eq!(get_f64(&row, "episode_return"), Some(2.0));
         assert_eq!(get_f64(&row, "episode_return_std"), Some(1.0));
+    }
+
+    #[test]
+    fn train_success_skips_iterations_without_an_ended_episode() {
+        let row = |done: f64, success: f64| vec![("episodes_done".to_string(), Value::F64(done)), ("success_once".to_string(), Value::F64(success))];
+        assert_eq!(latest_train_success(&row(256.0, 0.97)), Some(0.97));
+        assert_eq!(latest_train_success(&row(0.0, 0.0)), None);
+        assert_eq!(latest_train_success(&[("success_once".to_string(), Value::F64(0.5))]), Some(0.5));
     }
 
     #[test]
