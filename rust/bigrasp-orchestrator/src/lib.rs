@@ -323,11 +323,9 @@ fn get_f64(row: &[(String, Value)], key: &str) -> Option<f64> {
     row.iter().find(|(k, _)| k == key).and_then(|(_, v)| v.as_f64())
 }
 
-/// An iteration's train success_once, if an episode ended in it (rows without
-/// `episodes_done` count as having ended one).
+/// An iteration's train success_once, if an episode ended in it (`bigrasp_store::episode_ended`).
 fn latest_train_success(row: &[(String, Value)]) -> Option<f64> {
-    let ended = get_f64(row, "episodes_done").is_none_or(|n| n > 0.0);
-    get_f64(row, "success_once").filter(|_| ended)
+    get_f64(row, "success_once").filter(|_| bigrasp_store::episode_ended(get_f64(row, "episodes_done")))
 }
 
 fn get_i64(row: &[(String, Value)], key: &str) -> Option<i64> {

@@ -210,7 +210,7 @@ struct Keep {
 
 const ALL: Keep = Keep { test: |_| true, what: "rows" };
 /// Train rows report 0 when no episode ended in the rollout: not a measurement.
-const EPISODES_ENDED: Keep = Keep { test: |row| get(row, "episodes_done").is_none_or(|n| n > 0.0), what: "row in which an episode ended" };
+const EPISODES_ENDED: Keep = Keep { test: |row| bigrasp_store::episode_ended(get(row, "episodes_done")), what: "row in which an episode ended" };
 
 /// (x, y) of every row with finite x and y that `keep` accepts; Err names what a run lacks.
 fn run_curve(run: &RunData, file: &str, x: &str, y: &str, keep: &Keep) -> Result<Vec<(f64, f64)>, String> {

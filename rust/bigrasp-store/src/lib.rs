@@ -197,6 +197,13 @@ impl Drop for TableWriter {
     }
 }
 
+/// Whether a train metrics row measures episodes, from its `episodes_done` column: a
+/// rollout in which no episode ended reports success and return 0, not a measurement.
+/// Rows without the column (older or other tables) count as measured.
+pub fn episode_ended(episodes_done: Option<f64>) -> bool {
+    episodes_done.is_none_or(|n| n > 0.0)
+}
+
 /// Read every row of an Arrow IPC file written by `TableWriter`.
 pub fn read_table(path: &Path) -> Result<Vec<Row>, StoreError> {
     let batches = read_batches(path)?;
