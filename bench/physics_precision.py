@@ -55,6 +55,31 @@ def physics_speed(reset, step, n, steps=20):
     return n * steps / (time.perf_counter() - start)
 
 
+def grasp_and_speed(env, reset, step, envs: int, key) -> tuple[dict, np.ndarray]:
+    """The scripted grasp at YAWS and the physics speed at `envs` envs, as JSON fields,
+    and the joint positions after 50 random steps on 8 envs (for a caller's comparison)."""
+    run = scripted_grasp(env, reset, step, YAWS)
+    carried = run["grasped"][-30:].mean(axis=0)
+    at_goal = np.linalg.norm(run["final_cube"] - GRASP_GOAL, axis=1) < GOAL_THRESHOLD
+    qpos = random_rollout(reset, step, 8, 50, key)
+    fields = dict(
+        grasp_yaw_deg=YAWS,
+        grasp_carried_contact=[round(float(v), 3) for v in carried],
+        grasp_at_goal=at_goal.tolist(),
+        grasp_success=run["success"][-1].tolist(),
+        physics_env_steps_per_s=round(physics_speed(reset, step, envs)),
+        envs=envs,
+    )
+    return fields, qpos
+
+
+def write_line(line: dict, out: str | None) -> None:
+    print(json.dumps(line), flush=True)
+    if out:
+        with open(out, "a") as f:
+            f.write(json.dumps(line) + "\n")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", type=int, default=4096)
@@ -66,25 +91,14 @@ def main() -> None:
         reference = random_rollout(cpu_reset, cpu_step, 8, 50, key)
     for precision in (None, "highest"):
         env, reset, step = batched(precision)
-        run = scripted_grasp(env, reset, step, YAWS)
-        carried = run["grasped"][-30:].mean(axis=0)
-        at_goal = np.linalg.norm(run["final_cube"] - GRASP_GOAL, axis=1) < GOAL_THRESHOLD
-        qpos = random_rollout(reset, step, 8, 50, key)
+        fields, qpos = grasp_and_speed(env, reset, step, args.envs, key)
         line = dict(
             device=jax.devices()[0].device_kind,
             physics_precision=precision or "default",
-            grasp_yaw_deg=YAWS,
-            grasp_carried_contact=[round(float(v), 3) for v in carried],
-            grasp_at_goal=at_goal.tolist(),
-            grasp_success=run["success"][-1].tolist(),
             max_qpos_diff_vs_cpu_50_steps=float(np.nanmax(np.abs(qpos - reference))),
-            physics_env_steps_per_s=round(physics_speed(reset, step, args.envs)),
-            envs=args.envs,
+            **fields,
         )
-        print(json.dumps(line), flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(line) + "\n")
+        write_line(line, args.out)
 
 
 if __name__ == "__main__":

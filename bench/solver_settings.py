@@ -18,15 +18,12 @@ Runs on the default device (the GPU machine's GPU; a CPU-only machine's CPU).
 from __future__ import annotations
 
 import argparse
-import json
 
 import jax
 import numpy as np
 
-from physics_precision import YAWS, physics_speed, random_rollout
+from physics_precision import grasp_and_speed, write_line
 from jax_kernels.envs import make_env
-from jax_kernels.envs.pick_cube import GOAL_THRESHOLD
-from jax_kernels.envs.scripted import GRASP_GOAL, scripted_grasp
 
 TASK = "two_robot_pick_cube"
 
@@ -59,27 +56,16 @@ def main() -> None:
     reference = None
     for iterations, ls_iterations in args.settings:
         env, reset, step = batched(iterations, ls_iterations)
-        run = scripted_grasp(env, reset, step, YAWS)
-        carried = run["grasped"][-30:].mean(axis=0)
-        at_goal = np.linalg.norm(run["final_cube"] - GRASP_GOAL, axis=1) < GOAL_THRESHOLD
-        qpos = random_rollout(reset, step, 8, 50, key)
+        fields, qpos = grasp_and_speed(env, reset, step, args.envs, key)
         reference = qpos if reference is None else reference
         line = dict(
             device=jax.devices()[0].device_kind,
             iterations=iterations,
             ls_iterations=ls_iterations,
-            grasp_yaw_deg=YAWS,
-            grasp_carried_contact=[round(float(v), 3) for v in carried],
-            grasp_at_goal=at_goal.tolist(),
-            grasp_success=run["success"][-1].tolist(),
             max_qpos_diff_vs_first_setting_50_steps=float(np.nanmax(np.abs(qpos - reference))),
-            physics_env_steps_per_s=round(physics_speed(reset, step, args.envs)),
-            envs=args.envs,
+            **fields,
         )
-        print(json.dumps(line), flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(line) + "\n")
+        write_line(line, args.out)
 
 
 if __name__ == "__main__":
