@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import pathlib
 
@@ -81,3 +82,18 @@ def smoke_bigrasp_run(tmp_path_factory):
             (root / "smoke_bigrasp_run.stdout").write_text(proc.stdout)
     summary = json.loads((root / "smoke_bigrasp_run.stdout").read_text().strip().splitlines()[-1])
     return out, summary
+
+
+@pytest.fixture(scope="session")
+def base_trainer(smoke_bigrasp_run):
+    """The smoke Bi-GRASP run's `best` checkpoint in the trainer its config names (as the
+    export loads it). A test that changes its state loads the checkpoint again after."""
+    import tomllib
+
+    from jax_kernels.api import make_trainer
+
+    run, _ = smoke_bigrasp_run
+    cfg = tomllib.loads((run / "config.toml").read_text())
+    trainer = make_trainer(json.dumps(cfg))
+    trainer.load_checkpoint(str(run / "checkpoints" / "best"))
+    return trainer

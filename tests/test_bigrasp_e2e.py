@@ -74,3 +74,43 @@ def test_inconsistent_bigrasp_configs_exit_2_and_create_nothing(tmp_path, overri
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr, proc.stderr
     assert not out.exists()
+
+
+def test_a_non_finite_reward_fit_is_discarded_and_located(smoke_bigrasp_run, base_trainer):
+    """A NaN in a stored segment turns the ensemble's fit NaN: the fit is discarded (the
+    previous model kept, the buffer relabelled by it), and the metrics say where it broke.
+    A GPU Push Box run's fit went NaN this way at 350 labels, and SAC followed."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    run, _ = smoke_bigrasp_run
+    trainer = base_trainer
+    try:
+        state = trainer.state
+        pbuf = state.preferences
+        count = int(pbuf.count)
+        assert count > 0
+        before = jax.device_get(state.reward_model.params)
+        rewards_before = np.asarray(state.sac.buffer.data.reward)
+        trainer.state = state.replace(preferences=pbuf.replace(seg_b=pbuf.seg_b.at[0].set(jnp.nan)))
+        out = trainer.train_reward()
+        assert out["reward_update_finite"] == 0.0
+        # Every epoch visits the poisoned pair, so the first epoch already breaks.
+        assert out["reward_bad_epoch"] == 0.0 and 0 <= out["reward_bad_step"] < math.ceil(count / 40)
+        assert out["stored_segments_absmax"] == np.inf and out["reward_bad_input_absmax"] == np.inf, out
+        assert np.isfinite(out["reward_bad_params_absmax"])  # the step started from finite params
+        after = jax.device_get(trainer.state.reward_model.params)
+        for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after)):
+            np.testing.assert_array_equal(a, b)
+        rewards = np.asarray(trainer.state.sac.buffer.data.reward)
+        assert np.all(np.isfinite(rewards))
+        np.testing.assert_allclose(rewards, rewards_before, rtol=1e-5, atol=1e-5)
+
+        # The same fit on the clean checkpoint is kept and reports no bad step.
+        trainer.load_checkpoint(str(run / "checkpoints" / "best"))
+        out = trainer.train_reward()
+        assert out["reward_update_finite"] == 1.0 and out["reward_bad_epoch"] == -1.0 and out["reward_bad_step"] == -1.0
+        assert np.isfinite(out["reward_grad_norm_max"]) and out["reward_grad_norm_max"] > 0
+    finally:
+        trainer.load_checkpoint(str(run / "checkpoints" / "best"))

@@ -6,7 +6,6 @@ the deterministic policy, the task's reward)."""
 from __future__ import annotations
 
 import json
-import tomllib
 
 import numpy as np
 import pyarrow as pa
@@ -124,18 +123,6 @@ def _push_box_reward(obs_next):
         + 2.0 * o[:, 54]
     )
     return np.where(o[:, 54] > 0.85, 8.0, dense) / 8.0
-
-
-@pytest.fixture(scope="module")
-def base_trainer(smoke_bigrasp_run):
-    """The run's `best` checkpoint in the trainer the config names (as the export loads it)."""
-    from jax_kernels.api import make_trainer
-
-    run, _ = smoke_bigrasp_run
-    cfg = tomllib.loads((run / "config.toml").read_text())
-    trainer = make_trainer(json.dumps(cfg))
-    trainer.load_checkpoint(str(run / "checkpoints" / "best"))
-    return trainer
 
 
 def _reset(env, seed, num_envs, beta):

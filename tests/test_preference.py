@@ -249,6 +249,9 @@ def test_ensemble_learns_oracle_preferences():
     state, metrics = fit(state, jax.random.PRNGKey(1))
     assert float(metrics["steps"][0]) == 10  # ceil(400 / 40)
     assert float(metrics["loss"][-1]) < 0.5 * float(metrics["loss"][0])
+    # A clean fit: no non-finite step in any epoch, finite gradients.
+    assert np.all(np.asarray(metrics["first_bad_step"]) == -1)
+    assert np.all(np.isfinite(np.asarray(metrics["grad_norm_max"])))
     after = float(model.accuracy(state.params, ta, tb, tl))
     members = np.asarray(model.member_accuracy(state.params, ta, tb, tl))
     assert after > 0.85 and after > before + 0.1 and np.all(members > 0.8), (before, after, members)

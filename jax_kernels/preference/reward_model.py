@@ -210,6 +210,34 @@ def add_preferences(pbuf: PreferenceBuffer, seg_a, seg_b, labels, keep=None) -> 
     )
 
 
+class StepDiagnostics(NamedTuple):
+    """One reward-model Adam step, for telling where a fit went non-finite: in the
+    inputs (stored segments), the forward pass (segment returns), the gradient or the
+    parameters it started from."""
+
+    loss: jax.Array
+    grad_norm: jax.Array
+    input_absmax: jax.Array
+    returns_absmax: jax.Array
+    params_absmax: jax.Array
+
+
+def absmax(x) -> jax.Array:
+    """Largest |x|, inf if any entry is NaN or inf (an XLA max reduction need not
+    propagate NaN)."""
+    return jnp.where(jnp.isfinite(x).all(), jnp.abs(x).max(), jnp.inf)
+
+
+def tree_absmax(tree) -> jax.Array:
+    """Largest |x| over every leaf, inf if any entry is not finite."""
+    return jnp.max(jnp.stack([absmax(x) for x in jax.tree.leaves(tree)]))
+
+
+def tree_finite(tree) -> jax.Array:
+    """True when every leaf is finite."""
+    return jnp.all(jnp.stack([jnp.isfinite(x).all() for x in jax.tree.leaves(tree)]))
+
+
 # -- the model -----------------------------------------------------------------------------------------
 
 
@@ -278,32 +306,42 @@ def make_reward_model(obs_size: int, cfg: RewardModelConfig = RewardModelConfig(
         ra = per_member.apply(params, seg_a).sum(axis=-1)
         rb = per_member.apply(params, seg_b).sum(axis=-1)
         right, counted = _correct(rb - ra, labels, mask)
-        return bradley_terry_loss(ra, rb, labels, mask), (right.sum(), counted.sum())
+        returns_absmax = jnp.maximum(absmax(ra), absmax(rb))
+        return bradley_terry_loss(ra, rb, labels, mask), (right.sum(), counted.sum(), returns_absmax)
 
     grad_fn = jax.value_and_grad(loss, has_aux=True)
 
     def apply_batch(state: RewardModelState, pbuf: PreferenceBuffer, idx, mask):
-        """One Adam step on member-wise rows `idx` [M, bs] of the buffer."""
-        (value, (right, counted)), grads = grad_fn(
-            state.params, pbuf.seg_a[idx], pbuf.seg_b[idx], pbuf.label[idx], mask
-        )
+        """One Adam step on member-wise rows `idx` [M, bs] of the buffer. Also returns the
+        step's diagnostics (StepDiagnostics), for finding where a fit turns non-finite."""
+        seg_a, seg_b = pbuf.seg_a[idx], pbuf.seg_b[idx]
+        (value, (right, counted, returns_absmax)), grads = grad_fn(state.params, seg_a, seg_b, pbuf.label[idx], mask)
         updates, opt_state = opt.update(grads, state.opt_state, state.params)
         new = RewardModelState(params=optax.apply_updates(state.params, updates), opt_state=opt_state)
-        return new, value, right, counted
+        diag = StepDiagnostics(
+            loss=value,
+            grad_norm=optax.tree.norm(grads),
+            input_absmax=jnp.maximum(absmax(seg_a), absmax(seg_b)),
+            returns_absmax=returns_absmax,
+            params_absmax=tree_absmax(state.params),
+        )
+        return new, value, right, counted, diag
 
     def train_step(state: RewardModelState, pbuf: PreferenceBuffer, key):
         """One step on `batch_size` pairs per member, drawn independently with replacement
         (a bootstrap); no-op gradient (zero weight) on an empty buffer."""
         idx = jax.random.randint(key, (m, bs), 0, jnp.maximum(pbuf.count, 1))
         mask = jnp.broadcast_to(pbuf.count > 0, (m, bs))
-        state, value, right, counted = apply_batch(state, pbuf, idx, mask)
+        state, value, right, counted, _ = apply_batch(state, pbuf, idx, mask)
         return state, {"loss": value / m, "accuracy": right / jnp.maximum(counted, 1.0)}
 
     def train_epoch(state: RewardModelState, pbuf: PreferenceBuffer, key):
         """One pass over the stored pairs in `ceil(count / batch_size)` steps, each member
         following its own random permutation (BPref's `train_reward`); the last batch is
         masked where it runs past `count`. Metrics: mean per-member loss over steps and
-        the training accuracy over all pairs seen."""
+        the training accuracy over all pairs seen, plus the diagnostics of the epoch's first
+        step with a non-finite loss, gradient or update (`first_bad_step` -1 if none; the
+        `bad_*` fields are then those of no step) and the largest gradient norm before it."""
         cap = pbuf.capacity
         u = jax.random.uniform(key, (m, cap))
         u = jnp.where(jnp.arange(cap)[None, :] < pbuf.count, u, 2.0)
@@ -312,19 +350,30 @@ def make_reward_model(obs_size: int, cfg: RewardModelConfig = RewardModelConfig(
         offs = jnp.arange(bs, dtype=jnp.int32)
 
         def body(i, carry):
-            state, loss_sum, right_sum, counted_sum = carry
+            state, loss_sum, right_sum, counted_sum, first_bad, grad_norm_max, bad = carry
             pos = i * bs + offs
             idx = perm[:, jnp.minimum(pos, cap - 1)]
             mask = jnp.broadcast_to(pos < pbuf.count, (m, bs))
-            state, value, right, counted = apply_batch(state, pbuf, idx, mask)
-            return state, loss_sum + value / m, right_sum + right, counted_sum + counted
+            new, value, right, counted, diag = apply_batch(state, pbuf, idx, mask)
+            finite = jnp.isfinite(diag.loss) & jnp.isfinite(diag.grad_norm) & tree_finite(new.params)
+            first = (first_bad < 0) & ~finite
+            first_bad = jnp.where(first, i, first_bad)
+            bad = jax.tree.map(lambda old, cur: jnp.where(first, cur, old), bad, diag)
+            grad_norm_max = jnp.where(first_bad < 0, jnp.maximum(grad_norm_max, diag.grad_norm), grad_norm_max)
+            return new, loss_sum + value / m, right_sum + right, counted_sum + counted, first_bad, grad_norm_max, bad
 
         zero = jnp.zeros((), jnp.float32)
-        state, loss_sum, right, counted = jax.lax.fori_loop(0, n_steps, body, (state, zero, zero, zero))
+        nan = jnp.full((), jnp.nan, jnp.float32)
+        no_step = StepDiagnostics(nan, nan, nan, nan, nan)
+        carry = (state, zero, zero, zero, jnp.full((), -1, jnp.int32), zero, no_step)
+        state, loss_sum, right, counted, first_bad, grad_norm_max, bad = jax.lax.fori_loop(0, n_steps, body, carry)
         metrics = {
             "loss": loss_sum / jnp.maximum(n_steps, 1).astype(jnp.float32),
             "accuracy": right / jnp.maximum(counted, 1.0),
             "steps": n_steps.astype(jnp.float32),
+            "first_bad_step": first_bad,
+            "grad_norm_max": grad_norm_max,
+            **{f"bad_{name}": value for name, value in bad._asdict().items()},
         }
         return state, metrics
 

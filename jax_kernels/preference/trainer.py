@@ -47,7 +47,9 @@ from jax_kernels.preference.reward_model import (
     RewardParams,
     add_preferences,
     init_preferences,
+    absmax,
     make_reward_model,
+    tree_finite,
 )
 
 PHASES = ("pretrain", "train")
@@ -227,7 +229,11 @@ class BigraspTrainer:
             def epoch(model_state, k):
                 return model.train_epoch(model_state, state.preferences, k)
 
-            model_state, stats = jax.lax.scan(epoch, state.reward_model, jax.random.split(key, self.reward_epochs))
+            fitted, stats = jax.lax.scan(epoch, state.reward_model, jax.random.split(key, self.reward_epochs))
+            # A non-finite fit is discarded (the previous model kept, the buffer relabelled
+            # by it as before): relabelling with NaN would turn every SAC update NaN.
+            finite = tree_finite(fitted.params) & tree_finite(fitted.opt_state)
+            model_state = jax.tree.map(lambda new, old: jnp.where(finite, new, old), fitted, state.reward_model)
             s = state.sac
             norm = model.fit_norm(model_state.params, points(s.buffer), s.buffer.size, chunk_size=CHUNK)
             learned = RewardParams(params=model_state.params, norm=norm)
@@ -236,10 +242,20 @@ class BigraspTrainer:
                 s.buffer, lambda o, a, n: learned_reward(o, a, n, params), chunk_size=CHUNK
             )
             s = s.replace(buffer=buffer, reward_params=params)
+            # The first epoch with a non-finite step, and that step's diagnostics.
+            bad = stats["first_bad_step"] >= 0
+            epoch_index = jnp.where(bad.any(), jnp.argmax(bad), -1)
+            at = jnp.maximum(epoch_index, 0)
             metrics = dict(
                 reward_loss=stats["loss"][-1],
                 reward_accuracy=stats["accuracy"][-1],
                 labelled_pairs=state.preferences.count.astype(jnp.float32),
+                reward_update_finite=finite.astype(jnp.float32),
+                reward_bad_epoch=epoch_index.astype(jnp.float32),
+                reward_bad_step=jnp.where(bad.any(), stats["first_bad_step"][at], -1).astype(jnp.float32),
+                reward_grad_norm_max=stats["grad_norm_max"].max(),
+                stored_segments_absmax=jnp.maximum(absmax(state.preferences.seg_a), absmax(state.preferences.seg_b)),
+                **{f"reward_{k}": stats[k][at] for k in stats if k.startswith("bad_")},
             )
             return state.replace(sac=s, reward_model=model_state), metrics
 

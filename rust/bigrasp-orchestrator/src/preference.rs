@@ -84,6 +84,20 @@ pub const COLUMNS: [&str; 8] = [
     "labelled_pairs",
 ];
 
+/// The kernels discard a reward-model fit that went non-finite (keeping the previous
+/// model); say so, with where it broke, since the run goes on with a stale reward.
+fn warn_if_discarded(metrics: &[(String, f64)]) {
+    if metrics.iter().any(|(k, v)| k == "reward_update_finite" && *v == 0.0) {
+        let details = metrics
+            .iter()
+            .filter(|(k, _)| k.starts_with("reward_bad") || k.ends_with("absmax") || k == "reward_grad_norm_max")
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect::<Vec<_>>()
+            .join(" ");
+        tracing::warn!("the reward-model fit went non-finite and was discarded (the previous model is kept): {details}");
+    }
+}
+
 /// Per-iteration columns of a VLM teacher's counters (only in VLM runs).
 pub const VLM_COLUMNS: [&str; 9] = [
     "vlm_requests",
@@ -407,6 +421,7 @@ impl PreferenceLoop {
             trainer.add_preferences(&first, &second, &labels)?;
             let out = trainer.train_reward()?;
             self.counts.last_reward = out.iter().filter_map(|(k, v)| Some((k.clone(), crate::scalar(v).as_f64()?))).collect();
+            warn_if_discarded(&self.counts.last_reward);
         }
         Ok(())
     }
