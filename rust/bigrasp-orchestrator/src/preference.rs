@@ -38,10 +38,28 @@ pub struct PreferenceState {
     pub agreeing: u64,
     pub judged: u64,
     pub rounds_deferred: u64,
-    /// The last reward-model update's metrics.
+    /// The last reward-model update's metrics. Non-finite ones (e.g. the diagnostics of
+    /// a fit with no bad step, NaN) are saved as JSON null and read back as NaN.
+    #[serde(with = "nan_as_null")]
     pub last_reward: Vec<(String, f64)>,
     /// [`Teacher::save_state`].
     pub teacher: Vec<u64>,
+}
+
+/// `Vec<(String, f64)>` with non-finite <-> null: serde_json writes NaN and inf as null
+/// and then cannot read null back as an f64, which made such a checkpoint unresumable.
+mod nan_as_null {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(values: &[(String, f64)], s: S) -> Result<S::Ok, S::Error> {
+        let v: Vec<(&str, Option<f64>)> = values.iter().map(|(k, x)| (k.as_str(), x.is_finite().then_some(*x))).collect();
+        v.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<(String, f64)>, D::Error> {
+        let v: Vec<(String, Option<f64>)> = Vec::deserialize(d)?;
+        Ok(v.into_iter().map(|(k, x)| (k, x.unwrap_or(f64::NAN))).collect())
+    }
 }
 
 impl PreferenceState {
@@ -563,6 +581,27 @@ mod tests {
 
     fn out(pairs: &[(&str, KernelValue)]) -> KernelOutput {
         pairs.iter().map(|(k, v)| (k.to_string(), v.clone())).collect()
+    }
+
+    #[test]
+    fn saved_state_with_non_finite_reward_metrics_reads_back() {
+        let state = PreferenceState {
+            labels_total: 350,
+            last_reward: vec![("reward_loss".into(), 0.61), ("reward_bad_loss".into(), f64::NAN), ("absmax".into(), f64::INFINITY)],
+            ..Default::default()
+        };
+        let json = serde_json::to_string(&state).unwrap();
+        assert!(json.contains(r#"["reward_bad_loss",null]"#), "{json}");
+        let back: PreferenceState = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.labels_total, 350);
+        assert_eq!(back.last_reward[0], ("reward_loss".to_string(), 0.61));
+        assert!(back.last_reward[1].1.is_nan() && back.last_reward[2].1.is_nan());
+        // A checkpoint manifest written before this fix (null in place of NaN) resumes too.
+        let old = r#"{"next_query_id":0,"queries_total":0,"labels_total":0,"agreeing":0,"judged":0,
+            "rounds_deferred":0,"last_reward":[["reward_bad_step",-1.0],["reward_bad_loss",null]],"teacher":[]}"#;
+        let back: PreferenceState = serde_json::from_str(old).unwrap();
+        assert_eq!(back.last_reward[0].1, -1.0);
+        assert!(back.last_reward[1].1.is_nan());
     }
 
     #[test]
