@@ -1,0 +1,118 @@
+"""Where does a Pick Cube PPO policy get stuck? Stage occupancy of a checkpoint's rollouts.
+
+  python bench/pick_cube_stages.py RUN_DIR [--checkpoint best|latest] [--envs 512] [--sample]
+
+Loads the checkpoint into the trainer of the run's config and rolls out one episode per
+env (the mean action, or with --sample the policy's Gaussian), at the run's randomisation
+stage. Prints one JSON line:
+  - `stage_fraction`: share of env steps in each reward stage 1..6 (pick_cube_reward);
+  - `reached_stage`: share of episodes that reached each stage at least once;
+  - in stage 2 (cube pushed across, no grasp), the means of the right TCP's distance to
+    the cube and height above it, the right pad gap, the right gripper action (+1 opens)
+    and the share of steps with one or both right pads touching the cube.
+A policy that hovers with open fingers next to the cube shows stage 2 near 1, a small
+distance, a gap near the open 0.08 and few pad contacts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import tomllib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jax_kernels.api import make_trainer
+from jax_kernels.envs.two_panda import contact_touching
+from jax_kernels.rma.policy import network_input
+
+STAGES = 6
+
+
+def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
+    env = trainer.env
+    if env.spec.name != "two_robot_pick_cube":
+        raise SystemExit(f"this diagnostic is for two_robot_pick_cube, the run's task is {env.spec.name}")
+    encoder = bool(trainer.cfg["encoder"]["enabled"])
+    params = trainer.policy_params
+    beta = jnp.asarray(env.rand.beta(trainer.global_env_steps), jnp.float32)
+    pads = env.right.pad_geoms
+
+    def one_step(state, k):
+        mean, log_std = trainer.actor.apply(params, network_input(state, encoder))
+        action = mean + (jnp.exp(log_std) * jax.random.normal(k, mean.shape) if sample else 0.0)
+        action = jnp.clip(action, -1.0, 1.0)
+        data = state.data
+        _, stage, _ = env.reward(data, state.task)
+        cube = data.qpos[env.cube_qpos : env.cube_qpos + 3]
+        tcp = data.site_xpos[env.right.tcp_site]
+        pad_pos = data.geom_xpos[pads]
+        touching = [contact_touching(data, int(p), env.cube_geom) for p in pads]
+        facts = dict(
+            stage=stage,
+            tcp_distance=jnp.linalg.norm(cube - tcp),
+            tcp_height=tcp[2] - cube[2],
+            gap=jnp.linalg.norm(pad_pos[0] - pad_pos[1]),
+            grip_action=action[-1],
+            pads_touching=touching[0].astype(jnp.int32) + touching[1].astype(jnp.int32),
+        )
+        return env.step(state, action), facts
+
+    @jax.jit
+    def run(key):
+        k_reset, k_steps = jax.random.split(key)
+        states = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, num_envs), beta)
+
+        def body(states, k):
+            return jax.vmap(one_step)(states, jax.random.split(k, num_envs))
+
+        _, facts = jax.lax.scan(body, states, jax.random.split(k_steps, env.episode_length))
+        return facts  # each [T, N]
+
+    f = jax.device_get(run(key))
+    stage = np.asarray(f["stage"])
+    in2 = stage == 2
+    mean2 = lambda x: float(np.asarray(x)[in2].mean()) if in2.any() else float("nan")  # noqa: E731
+    return dict(
+        num_envs=num_envs,
+        sampled_actions=sample,
+        stage_fraction=[float((stage == s).mean()) for s in range(1, STAGES + 1)],
+        reached_stage=[float((stage >= s).any(axis=0).mean()) for s in range(1, STAGES + 1)],
+        stage2_tcp_distance_m=mean2(f["tcp_distance"]),
+        stage2_tcp_height_above_cube_m=mean2(f["tcp_height"]),
+        stage2_pad_gap_m=mean2(f["gap"]),
+        stage2_grip_action=mean2(f["grip_action"]),
+        stage2_one_pad_touching=mean2(np.asarray(f["pads_touching"]) == 1),
+        stage2_both_pads_touching=mean2(np.asarray(f["pads_touching"]) == 2),
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=pathlib.Path)
+    parser.add_argument("--checkpoint", default="best")
+    parser.add_argument("--envs", type=int, default=512)
+    parser.add_argument("--sample", action="store_true", help="sample actions instead of the mean")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    cfg = tomllib.loads((args.run_dir / "config.toml").read_text())
+    checkpoint = args.run_dir / "checkpoints" / args.checkpoint
+    if not (checkpoint / "manifest.json").is_file():
+        raise SystemExit(f"{checkpoint}: no checkpoint there")
+    trainer = make_trainer(json.dumps(cfg))
+    trainer.load_checkpoint(str(checkpoint))
+    line = dict(
+        run_dir=str(args.run_dir),
+        checkpoint=args.checkpoint,
+        global_env_steps=trainer.global_env_steps,
+        device=jax.devices()[0].device_kind,
+        **rollout_stats(trainer, args.envs, args.sample, jax.random.PRNGKey(args.seed)),
+    )
+    print(json.dumps(line))
+
+
+if __name__ == "__main__":
+    main()
