@@ -45,9 +45,9 @@ from jax_kernels.preference import knn, queries
 from jax_kernels.preference.reward_model import (
     RewardModelConfig,
     RewardParams,
+    absmax,
     add_preferences,
     init_preferences,
-    absmax,
     make_reward_model,
     tree_finite,
 )
