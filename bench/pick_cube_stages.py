@@ -51,9 +51,21 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
         tcp = data.site_xpos[env.right.tcp_site]
         pad_pos = data.geom_xpos[pads]
         touching = [contact_touching(data, int(p), env.cube_geom) for p in pads]
+        quat = data.qpos[env.cube_qpos + 3 : env.cube_qpos + 7]
+        cube_yaw = jnp.arctan2(2 * (quat[0] * quat[3] + quat[1] * quat[2]), 1 - 2 * (quat[2] ** 2 + quat[3] ** 2))
+        closing = pad_pos[1] - pad_pos[0]
+        pad_yaw = jnp.arctan2(closing[1], closing[0])
+        # Angle between the closing axis and the nearest cube face normal, in [0, 45] deg.
+        misalign = jnp.abs(jnp.mod(pad_yaw - cube_yaw + jnp.pi / 4, jnp.pi / 2) - jnp.pi / 4)
         facts = dict(
             stage=stage,
             tcp_distance=jnp.linalg.norm(cube - tcp),
+            tcp_xy_distance=jnp.linalg.norm((cube - tcp)[:2]),
+            left_tcp_distance=jnp.linalg.norm(cube - data.site_xpos[env.left.tcp_site]),
+            cube_y=cube[1],
+            cube_z=cube[2],
+            yaw_misalign_deg=jnp.degrees(misalign),
+            closing_axis_tilt_deg=jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(closing[2]) / (jnp.linalg.norm(closing) + 1e-9), 0, 1))),
             tcp_height=tcp[2] - cube[2],
             gap=jnp.linalg.norm(pad_pos[0] - pad_pos[1]),
             grip_action=action[-1],
@@ -76,6 +88,12 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
     stage = np.asarray(f["stage"])
     in2 = stage == 2
     mean2 = lambda x: float(np.asarray(x)[in2].mean()) if in2.any() else float("nan")  # noqa: E731
+
+    def quantiles2(x):
+        # 10th, 50th and 90th percentile over stage-2 steps: a mean hides two postures.
+        v = np.asarray(x)[in2]
+        return [float(q) for q in np.quantile(v, [0.1, 0.5, 0.9])] if v.size else []
+
     return dict(
         num_envs=num_envs,
         sampled_actions=sample,
@@ -87,6 +105,21 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
         stage2_grip_action=mean2(f["grip_action"]),
         stage2_one_pad_touching=mean2(np.asarray(f["pads_touching"]) == 1),
         stage2_both_pads_touching=mean2(np.asarray(f["pads_touching"]) == 2),
+        stage2_quantiles_10_50_90={
+            k: quantiles2(f[k])
+            for k in (
+                "tcp_distance",
+                "tcp_xy_distance",
+                "tcp_height",
+                "gap",
+                "grip_action",
+                "yaw_misalign_deg",
+                "closing_axis_tilt_deg",
+                "left_tcp_distance",
+                "cube_y",
+                "cube_z",
+            )
+        },
     )
 
 
