@@ -28,6 +28,8 @@ METRIC_COLUMNS = {
     "v_loss": pa.float64(),
     "approx_kl": pa.float64(),
     "reward_mean": pa.float64(),
+    "stage_mean": pa.float64(),
+    "stage_max": pa.float64(),
 }
 EVAL_COLUMNS = {
     "iteration": pa.int64(),
@@ -87,6 +89,10 @@ def test_metrics_file_schema_and_values(smoke_run):
     assert table.column("env_steps").to_pylist() == [80, 160, 240]
     # smoke.toml ramps the randomisation over steps 0..160 (iteration k starts at step 80 (k - 1)).
     assert table.column("rand_beta").to_pylist() == [0.0, 0.5, 1.0]
+    # Every step reaches a reward stage (Pick Cube's are 1..6).
+    stages = table.column("stage_max").to_pylist()
+    assert all(1.0 <= s <= 6.0 for s in stages), stages
+    assert all(1.0 <= m <= s for m, s in zip(table.column("stage_mean").to_pylist(), stages))
     df = pl.read_ipc(out / "metrics.arrow")
     assert df.height == 3 and df["env_steps_per_s"].min() > 0
 

@@ -81,6 +81,7 @@ class Transition(NamedTuple):
     success_once: jax.Array
     success: jax.Array
     episode_return: jax.Array
+    stage: jax.Array
 
 
 def gaussian_log_prob(mean, log_std, x):
@@ -198,6 +199,7 @@ def make_ppo(env, cfg: PpoConfig):
                 success_once=nxt.success_once,
                 success=nxt.success,
                 episode_return=nxt.episode_return,
+                stage=nxt.stage,
             )
             return (nxt, key), tr
 
@@ -268,6 +270,8 @@ def make_ppo(env, cfg: PpoConfig):
             success_once=(traj.success_once * done).sum() / safe,
             success_at_end=(traj.success * done).sum() / safe,
             nonfinite_resets=traj.terminated.sum(),
+            stage_mean=traj.stage.mean(),
+            stage_max=traj.stage.max().astype(jnp.float32),
             action_std=jnp.exp(log_std).mean(),
             rand_beta=env.rand.beta(state.iteration * cfg.batch_size),
         )

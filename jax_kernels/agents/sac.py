@@ -148,6 +148,7 @@ class StepRecord(NamedTuple):
     success_once: jax.Array
     success: jax.Array
     episode_return: jax.Array
+    stage: jax.Array
     extra: Any = None
 
 
@@ -360,6 +361,7 @@ def make_sac(
                 success_once=nxt.success_once,
                 success=nxt.success,
                 episode_return=nxt.episode_return,
+                stage=nxt.stage,
                 extra=None if transition_extra is None else transition_extra(env_state),
             )
             return (nxt, key), rec
@@ -472,6 +474,8 @@ def make_sac(
             success_once=(traj.success_once * done).sum() / safe,
             success_at_end=(traj.success * done).sum() / safe,
             nonfinite_resets=traj.terminated.sum(),
+            stage_mean=traj.stage.mean(),
+            stage_max=traj.stage.max().astype(jnp.float32),
             rand_beta=beta,
             # Largest |policy input| collected (diagnoses exploding observations).
             obs_absmax=jnp.max(jnp.abs(flat.obs)),

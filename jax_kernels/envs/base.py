@@ -33,6 +33,9 @@ class EnvState:
     success: jax.Array
     success_once: jax.Array
     episode_return: jax.Array
+    # Stage of the task's staged dense reward reached by this step (1 = the first; 0 before
+    # any step): where a policy is stuck, logged as `stage_mean` / `stage_max`.
+    stage: jax.Array
     # Task-specific per-episode values (goal, initial joint positions, object draw, ...).
     task: Any
     key: jax.Array
@@ -132,6 +135,7 @@ def initial_state(env, data: mjx.Data, task, key, rand_beta, obs_noise) -> EnvSt
         success=false,
         success_once=false,
         episode_return=zero,
+        stage=jnp.zeros((), dtype=jnp.int32),
         task=task,
         key=key,
         rand_beta=rand_beta,
@@ -154,7 +158,8 @@ def finish_step(env, state: EnvState, data: mjx.Data, action: jax.Array, force: 
     ok = physics_ok(data)
     data = select_tree(ok, data, state.data)
     obs = env.observe(env._noisy(data, state.obs_noise), state.task)
-    reward, _, success = env.reward(data, state.task)
+    reward, stage, success = env.reward(data, state.task)
+    stage = jnp.asarray(stage, jnp.int32)
     reward = jnp.where(ok, reward, 0.0)
     privileged = privileged_of(env, data, state.task)
     new_episode = state.done
@@ -173,6 +178,7 @@ def finish_step(env, state: EnvState, data: mjx.Data, action: jax.Array, force: 
         success=success,
         success_once=success_once,
         episode_return=episode_return,
+        stage=stage,
         disturbance=force,
         depth=env.render_depth(state.task, data),
         history=env._push_history(state.history, obs, action),
@@ -189,6 +195,7 @@ def finish_step(env, state: EnvState, data: mjx.Data, action: jax.Array, force: 
         success=success,
         success_once=success_once,
         episode_return=episode_return,
+        stage=stage,
         step_count=step_count,
     )
     out = select_tree(done, reset_state, stepped)
