@@ -80,6 +80,8 @@ def _make_task(cfg: dict):
         kwargs["history_length"] = task["history_length"]
     if not task.get("approach_reward", True):  # the config allows false for the lift tasks only
         kwargs["approach_reward"] = False
+    if task.get("grasp_shaping"):  # the config allows true for Pick Cube only
+        kwargs["grasp_shaping"] = True
     if cfg.get("randomization"):
         kwargs["randomization"] = cfg["randomization"]
     return make_env(task["name"], **kwargs)

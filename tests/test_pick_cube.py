@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from jax_kernels.envs.pick_cube import GOAL_THRESHOLD, pick_cube_reward
+from jax_kernels.envs.pick_cube import CLOSED_PAD_GAP, GOAL_THRESHOLD, pick_cube_reward
 from jax_kernels.envs.scripted import GRASP_GOAL, scripted_grasp
 from jax_kernels.envs.two_panda import contact_impulse
 from mjx_scenes.panda import ARM_HOME, TCP_OFFSET
@@ -166,6 +166,30 @@ def test_reward_stages_are_reached_in_order():
         lo, hi = bands[stage]
         assert lo - 1e-5 <= r <= hi + 1e-5, (stage, r)
     assert [r[2] for r in results] == [False] * 5 + [True]
+
+
+def test_grasp_shaping_pays_the_grasp_posture_and_closing_there():
+    cube = jnp.array([0.0, 0.03, 0.02])
+    pushed = dict(cube_pos=cube, left_tcp=jnp.array([0.0, -0.2, 0.17]))
+    posture = lambda dz, gap, **kw: dict(  # noqa: E731  (right TCP dz above the cube, pads level)
+        pushed, right_tcp=cube + jnp.array([0.0, 0.0, dz]), right_gap=jnp.array(gap), **kw
+    )
+    open_gap, closed_gap = 0.08, CLOSED_PAD_GAP
+    plain = {k: _reward(**posture(*k)) for k in [(0.03, open_gap), (0.0, open_gap), (0.0, closed_gap)]}
+    shaped = {k: _reward(**posture(*k, grasp_shaping=True)) for k in plain}
+    # FACTS' reward barely tells hovering 3 cm above the cube from the grasp posture and
+    # pays less for closing there; the shaping pays both.
+    assert plain[(0.0, open_gap)][0] - plain[(0.03, open_gap)][0] < 0.15
+    assert plain[(0.0, closed_gap)][0] < plain[(0.0, open_gap)][0]
+    assert shaped[(0.0, open_gap)][0] - shaped[(0.03, open_gap)][0] > 0.3
+    assert shaped[(0.0, closed_gap)][0] > shaped[(0.0, open_gap)][0] + 0.1
+    # Closing above the grasp box (pads over the cube, not around it) still pays nothing.
+    assert _reward(**posture(0.03, closed_gap, grasp_shaping=True))[0] < shaped[(0.03, open_gap)][0]
+    # Still stage 2 and inside its band; the grasp itself leads on to stage 3 or 4 as before.
+    for r, stage, _ in shaped.values():
+        assert stage == 2 and 2.0 <= r <= 5.0 + 1e-5
+    grasped = _reward(**posture(0.0, closed_gap, grasp_shaping=True, right_grasping=jnp.array(True)))
+    assert grasped[1] >= 3 and grasped[0] >= 8.0
 
 
 def test_episodes_auto_reset_and_counters_restart(pick_cube_env, batched):

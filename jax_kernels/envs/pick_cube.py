@@ -47,6 +47,12 @@ GOAL_X = (-0.05, 0.05)
 GOAL_Y = (0.1, 0.2)
 GOAL_Z = (0.02, 0.32)
 START_NOISE = 0.02
+# Grasp shaping (`grasp_shaping`, a documented deviation from FACTS section 1): where the
+# right TCP is within this box of the cube centre (xy radius, |dz|), the pads straddle it.
+GRASP_BOX_XY = 0.015
+GRASP_BOX_Z = 0.015
+# Pad-centre gap (m) of fingers closed on a 4 cm cube face (inner faces 4 cm apart, pad radius 8 mm).
+CLOSED_PAD_GAP = 2 * CUBE_HALF + 0.016
 
 
 @struct.dataclass
@@ -71,21 +77,37 @@ def pick_cube_reward(
     left_arm_init,
     left_arm_qvel,
     right_arm_qvel,
+    grasp_shaping: bool = False,
 ):
     """Staged dense reward (FACTS section 1); returns (reward / 21, stage in 1..6, success).
 
     Stage bands: 1 in [0, 1], 2 in [2, 7], 3 in [8, 11], 4 in [12, 18], 5 in [19, 20], 6 = 21.
+
+    `grasp_shaping` changes two stage-2 terms, keeping their [0, 1] ranges and so the bands:
+    the right reach becomes the mean of reach(d) and the sharper 1 - tanh(30 d), so the last
+    centimetres to the grasp point pay (with reach(d) alone, hovering 3 cm above the cube
+    earns within 0.1 of 21 of a TCP at its centre); and inside the grasp box around the cube
+    the finger-gap term rewards a gap closed on the cube instead of the open 0.07, so
+    closing there pays before the grasp does.
     """
     stage1 = 0.5 * (
         reach(jnp.linalg.norm(cube_pos - left_tcp)) + 1.0 - jnp.tanh(5.0 * jnp.maximum(0.05 - cube_pos[1], 0.0))
     )
     pushed = cube_pos[1] >= 0.0
+    right_offset = cube_pos - right_tcp
+    right_dist = jnp.linalg.norm(right_offset)
+    gap_target = 0.07
+    right_reach = reach(right_dist)
+    if grasp_shaping:
+        in_grasp_box = (jnp.linalg.norm(right_offset[:2]) <= GRASP_BOX_XY) & (jnp.abs(right_offset[2]) <= GRASP_BOX_Z)
+        gap_target = jnp.where(in_grasp_box, CLOSED_PAD_GAP, gap_target)
+        right_reach = 0.5 * (right_reach + 1.0 - jnp.tanh(30.0 * right_dist))
     finger_align = 0.5 * (1.0 - jnp.tanh(10.0 * jnp.abs(right_pad_z[0] - right_pad_z[1]))) + 0.5 * (
-        1.0 - jnp.tanh(10.0 * jnp.abs(right_gap - 0.07))
+        1.0 - jnp.tanh(10.0 * jnp.abs(right_gap - gap_target))
     )
     left_retreat = 1.0 - jnp.tanh(5.0 * jnp.abs(left_tcp[1] + 0.2))
     grasp = right_grasping.astype(jnp.float32)
-    stage2 = 2.0 + reach(jnp.linalg.norm(cube_pos - right_tcp)) + finger_align + left_retreat + 2.0 * grasp
+    stage2 = 2.0 + right_reach + finger_align + left_retreat + 2.0 * grasp
     goal_dist = jnp.linalg.norm(goal - cube_pos)
     left_home = 1.0 - jnp.tanh(jnp.linalg.norm(left_arm_q - left_arm_init))
     carry = 2.0 * reach(goal_dist) + left_home
@@ -114,9 +136,15 @@ class PickCubeEnv(ProprioHistory, SnapshotRendering):
     noisy_objects: int = 1
 
     def __init__(
-        self, episode_length: int = 100, randomization: dict | None = None, depth_size: int = 0, history_length: int = 0
+        self,
+        episode_length: int = 100,
+        randomization: dict | None = None,
+        depth_size: int = 0,
+        history_length: int = 0,
+        grasp_shaping: bool = False,
     ):
         self.episode_length = episode_length
+        self.grasp_shaping = grasp_shaping
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF)))
         self._setup_sensors(depth_size, history_length)
@@ -262,6 +290,7 @@ class PickCubeEnv(ProprioHistory, SnapshotRendering):
             left_arm_init=task.left_arm_init,
             left_arm_qvel=data.qvel[self.left.qvel[:7]],
             right_arm_qvel=data.qvel[self.right.qvel[:7]],
+            grasp_shaping=self.grasp_shaping,
         )
 
     def _noisy(self, data: mjx.Data, obs_noise: jax.Array) -> mjx.Data:

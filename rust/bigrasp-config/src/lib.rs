@@ -262,7 +262,14 @@ pub struct TaskConfig {
     /// Lift tasks: add the approach stage before Algorithm 3's under-contact (false: Algorithm 3 exactly).
     #[serde(default = "default_approach_reward")]
     pub approach_reward: bool,
+    /// Pick Cube: the stage-2 grasp shaping (sharper right reach, closing paid inside the
+    /// grasp box; `jax_kernels/envs/pick_cube.py`). false: FACTS section 1's reward exactly.
+    #[serde(default)]
+    pub grasp_shaping: bool,
 }
+
+/// Tasks whose reward has the grasp shaping that `task.grasp_shaping` switches on.
+pub const GRASP_SHAPING_TASKS: [&str; 1] = ["two_robot_pick_cube"];
 
 /// Tasks whose reward has the approach stage that `task.approach_reward` switches.
 pub const APPROACH_REWARD_TASKS: [&str; 2] = ["two_robot_lift_ycb", "two_robot_lift_ycb_drawer"];
@@ -542,6 +549,13 @@ impl PipelineConfig {
                 &format!("true (it switches the approach stage of {} only)", APPROACH_REWARD_TASKS.join(" and ")),
             ));
         }
+        if self.task.grasp_shaping && !GRASP_SHAPING_TASKS.contains(&self.task.name.as_str()) {
+            return Err(range(
+                "task.grasp_shaping",
+                "true".into(),
+                &format!("false (the grasp shaping exists in {} only)", GRASP_SHAPING_TASKS.join(" and ")),
+            ));
+        }
         let p = &self.ppo;
         check!("ppo.rollout_steps", p.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
         check!("ppo.gamma", p.gamma, |v| (0.0..=1.0).contains(&v), "0 to 1");
@@ -749,6 +763,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
             depth_size: default_depth_size(),
             history_length: 0,
             approach_reward: default_approach_reward(),
+            grasp_shaping: false,
         },
         ppo: PpoConfig::default(),
         train: TrainConfig::default(),
@@ -872,6 +887,13 @@ mod tests {
         assert!(err.contains("key `task.approach_reward` = false") && err.contains("two_robot_lift_ycb"), "{err}");
         let cfg = parse_str(MINIMAL, &["task.name=\"two_robot_lift_ycb\"", "task.approach_reward=false"]).unwrap();
         assert!(!cfg.task.approach_reward);
+        // The grasp shaping exists in Pick Cube's reward only.
+        let err = parse_str(MINIMAL, &["task.name=\"two_robot_lift_ycb\"", "task.grasp_shaping=true"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("key `task.grasp_shaping` = true") && err.contains("two_robot_pick_cube"), "{err}");
+        let cfg = parse_str(MINIMAL, &["task.grasp_shaping=true"]).unwrap();
+        assert!(cfg.task.grasp_shaping);
     }
 
     #[test]
