@@ -38,6 +38,8 @@ class PointState:
     success: jax.Array
     success_once: jax.Array
     episode_return: jax.Array
+    # Reward stage (the task interface's): 1 on the way, 2 at the goal.
+    stage: jax.Array
     key: jax.Array
     rand_beta: jax.Array
 
@@ -67,7 +69,8 @@ class PointEnv:
         f = jnp.zeros(())
         b = jnp.zeros((), bool)
         return PointState(
-            pos, goal, obs, f, b, b, obs, jnp.zeros((), jnp.int32), b, b, f, key, jnp.asarray(rand_beta, jnp.float32)
+            pos, goal, obs, f, b, b, obs, jnp.zeros((), jnp.int32), b, b, f, jnp.zeros((), jnp.int32), key,
+            jnp.asarray(rand_beta, jnp.float32),
         )
 
     def step(self, state, action):
@@ -84,6 +87,7 @@ class PointEnv:
         stepped = state.replace(
             pos=pos, obs=obs, reward=reward, done=done, terminated=jnp.zeros((), bool), final_obs=obs,
             step_count=step_count, success=success, success_once=success_once, episode_return=episode_return,
+            stage=1 + success.astype(jnp.int32),
         )
         key, k_reset = jax.random.split(state.key)
         fresh = self.reset(k_reset, state.rand_beta)
