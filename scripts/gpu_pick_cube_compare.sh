@@ -6,6 +6,7 @@
 # shaped run until SHAPED_SECONDS pass), rolls each final policy out with
 # bench/pick_cube_stages.py (mean actions, 512 envs) and returns, under $OUT, the run
 # directories (latest checkpoint included: small enough to come back) and stages.jsonl.
+# BASELINE_STEPS 0: the shaped run alone (the whole GPU), for a short call.
 set -uo pipefail
 base_steps=${1:?BASELINE_STEPS}; shaped_s=${2:?SHAPED_SECONDS}
 source .device/setup.sh >/dev/null || exit 1
@@ -14,13 +15,18 @@ out=${OUT:-/tmp/out}; runs=runs; mkdir -p "$runs"
 cfg=pipelines/two_robot_pick_cube_ppo.toml
 common=(--set task.num_envs=4096)
 stages() { python bench/pick_cube_stages.py "$runs/$1" --checkpoint latest >>"$out/stages.jsonl" 2>>"$out/stages.err"; }
-XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" \
+frac=0.45; [ "$base_steps" -gt 0 ] || frac=0.9
+XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" \
   --out "$runs/shaped" "${common[@]}" --set task.grasp_shaping=true >"$out/shaped.log" 2>&1 &
 shaped=$!
-XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 bigrasp-pipeline --quiet run "$cfg" --out "$runs/baseline" "${common[@]}" \
-  --set train.total_env_steps="$base_steps" >"$out/baseline.log" 2>&1
-stages baseline
+done_runs=(shaped)
+if [ "$base_steps" -gt 0 ]; then
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 bigrasp-pipeline --quiet run "$cfg" --out "$runs/baseline" "${common[@]}" \
+    --set train.total_env_steps="$base_steps" >"$out/baseline.log" 2>&1
+  stages baseline
+  done_runs+=(baseline)
+fi
 wait $shaped
 stages shaped
 cat "$out/stages.jsonl"
-tar czf "$out/runs.tgz" --exclude=checkpoints/best -C "$runs" baseline shaped
+tar czf "$out/runs.tgz" --exclude=checkpoints/best -C "$runs" "${done_runs[@]}"
