@@ -5,7 +5,8 @@
 # Trains both side by side at 4,096 envs (the baseline for BASELINE_STEPS env steps, the
 # shaped run until SHAPED_SECONDS pass), rolls each final policy out with
 # bench/pick_cube_stages.py (mean actions, 512 envs) and returns, under $OUT, the run
-# directories (latest checkpoint included: small enough to come back) and stages.jsonl.
+# directories without checkpoints (they hold the 4,096 env states, over the device's
+# 16 MiB a file) and stages.jsonl.
 # BASELINE_STEPS 0: the shaped run alone (the whole GPU), for a short call.
 set -uo pipefail
 base_steps=${1:?BASELINE_STEPS}; shaped_s=${2:?SHAPED_SECONDS}
@@ -13,8 +14,10 @@ source .device/setup.sh >/dev/null || exit 1
 nvidia-smi --query-gpu=name --format=csv,noheader
 out=${OUT:-/tmp/out}; runs=runs; mkdir -p "$runs"
 cfg=pipelines/two_robot_pick_cube_ppo.toml
+# grasp_shaping is explicit on both sides: the committed config turns it on.
 common=(--set task.num_envs=4096)
-stages() { python bench/pick_cube_stages.py "$runs/$1" --checkpoint latest >>"$out/stages.jsonl" 2>>"$out/stages.err"; }
+# mujoco prints an import note on stdout: keep the JSON line only.
+stages() { python bench/pick_cube_stages.py "$runs/$1" --checkpoint latest 2>>"$out/stages.err" | grep "^{" >>"$out/stages.jsonl"; }
 frac=0.45; [ "$base_steps" -gt 0 ] || frac=0.9
 XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" \
   --out "$runs/shaped" "${common[@]}" --set task.grasp_shaping=true >"$out/shaped.log" 2>&1 &
@@ -22,11 +25,11 @@ shaped=$!
 done_runs=(shaped)
 if [ "$base_steps" -gt 0 ]; then
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 bigrasp-pipeline --quiet run "$cfg" --out "$runs/baseline" "${common[@]}" \
-    --set train.total_env_steps="$base_steps" >"$out/baseline.log" 2>&1
+    --set task.grasp_shaping=false --set train.total_env_steps="$base_steps" >"$out/baseline.log" 2>&1
   stages baseline
   done_runs+=(baseline)
 fi
 wait $shaped
 stages shaped
 cat "$out/stages.jsonl"
-tar czf "$out/runs.tgz" --exclude=checkpoints/best -C "$runs" "${done_runs[@]}"
+tar czf "$out/runs.tgz" --exclude=checkpoints -C "$runs" "${done_runs[@]}"
