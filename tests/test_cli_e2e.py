@@ -40,6 +40,7 @@ EVAL_COLUMNS = {
     "episode_return": pa.float64(),
     "episode_return_std": pa.float64(),
     "episode_length": pa.float64(),
+    "stage_reached": pa.float64(),
 }
 
 
@@ -106,6 +107,8 @@ def test_eval_file_schema_and_values(smoke_run):
     for v in table.column("success_once").to_pylist():
         assert 0.0 <= v <= 1.0
     assert table.column("episode_length").to_pylist() == [20.0, 20.0]
+    # Every episode reaches at least Pick Cube's first stage (1..6).
+    assert all(1.0 <= v <= 6.0 for v in table.column("stage_reached").to_pylist())
     assert summary["final_eval"]["iteration"] == 3
 
 

@@ -25,7 +25,8 @@ def evaluate_episodes(
     rand_beta=0.0,
     init_carry: Callable[[Any], Any] | None = None,
 ) -> dict[str, jax.Array]:
-    """Per-env arrays success_once, success_at_end, episode_return, episode_length.
+    """Per-env arrays success_once, success_at_end, episode_return, episode_length and
+    stage_reached (the highest stage of the task's staged reward in the episode).
 
     `init_carry(env_state)` builds the policy's carry from the reset states (None: no carry).
     """
@@ -34,15 +35,16 @@ def evaluate_episodes(
     policy_carry = None if init_carry is None else init_carry(env_state)
 
     def one_step(carry, t):
-        env_state, policy_carry, finished, once, at_end, ret, length = carry
+        env_state, policy_carry, finished, once, at_end, ret, length, stage = carry
         action, policy_carry = act(env_state, policy_carry, t)
         nxt = v_step(env_state, action)
+        stage = jnp.where(finished, stage, jnp.maximum(stage, nxt.stage))
         first_done = nxt.done & ~finished
         once = jnp.where(first_done, nxt.success_once, once)
         at_end = jnp.where(first_done, nxt.success, at_end)
         ret = jnp.where(first_done, nxt.episode_return, ret)
         length = jnp.where(first_done, nxt.step_count, length)
-        return (nxt, policy_carry, finished | nxt.done, once, at_end, ret, length), None
+        return (nxt, policy_carry, finished | nxt.done, once, at_end, ret, length, stage), None
 
     zeros_b = jnp.zeros(num_envs, bool)
     carry = (
@@ -53,7 +55,10 @@ def evaluate_episodes(
         zeros_b,
         jnp.zeros(num_envs),
         jnp.zeros(num_envs, jnp.int32),
+        jnp.zeros(num_envs, jnp.int32),
     )
     steps = jnp.arange(env.episode_length, dtype=jnp.int32)
-    (_, _, _, once, at_end, ret, length), _ = jax.lax.scan(one_step, carry, steps)
-    return dict(success_once=once, success_at_end=at_end, episode_return=ret, episode_length=length)
+    (_, _, _, once, at_end, ret, length, stage), _ = jax.lax.scan(one_step, carry, steps)
+    return dict(
+        success_once=once, success_at_end=at_end, episode_return=ret, episode_length=length, stage_reached=stage
+    )
