@@ -542,20 +542,27 @@ impl PipelineConfig {
         }
         check!("task.depth_size", self.task.depth_size, |v| (4..=256).contains(&v), "4 to 256");
         check!("task.history_length", self.task.history_length, |v| v <= 1000, "0 to 1000");
-        if !self.task.approach_reward && !APPROACH_REWARD_TASKS.contains(&self.task.name.as_str()) {
-            return Err(range(
-                "task.approach_reward",
-                "false".into(),
-                &format!("true (it switches the approach stage of {} only)", APPROACH_REWARD_TASKS.join(" and ")),
-            ));
-        }
-        if self.task.grasp_shaping && !GRASP_SHAPING_TASKS.contains(&self.task.name.as_str()) {
-            return Err(range(
-                "task.grasp_shaping",
-                "true".into(),
-                &format!("false (the grasp shaping exists in {} only)", GRASP_SHAPING_TASKS.join(" and ")),
-            ));
-        }
+        // A reward switch that only some tasks' rewards have: off its default only on those.
+        let task_switch = |key: &str, value: bool, default: bool, tasks: &[&str], what: &str| {
+            if value == default || tasks.contains(&self.task.name.as_str()) {
+                return Ok(());
+            }
+            Err(range(key, value.to_string(), &format!("{default} ({what} {} only)", tasks.join(" and "))))
+        };
+        task_switch(
+            "task.approach_reward",
+            self.task.approach_reward,
+            default_approach_reward(),
+            &APPROACH_REWARD_TASKS,
+            "it switches the approach stage of",
+        )?;
+        task_switch(
+            "task.grasp_shaping",
+            self.task.grasp_shaping,
+            false,
+            &GRASP_SHAPING_TASKS,
+            "the grasp shaping exists in",
+        )?;
         let p = &self.ppo;
         check!("ppo.rollout_steps", p.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
         check!("ppo.gamma", p.gamma, |v| (0.0..=1.0).contains(&v), "0 to 1");
