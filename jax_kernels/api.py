@@ -23,6 +23,11 @@ from jax_kernels.envs import make_env, task_names
 from jax_kernels.runtime import device_description
 
 CHECKPOINT_FILE = "state.npz"
+# The same checkpoint without per-env simulator states and the replay buffer: a few MB
+# where `state.npz` holds hundreds at GPU scale, so a run can move between machines.
+# Resuming from it starts the envs afresh and the replay buffer empty (README, `--resume`).
+PORTABLE_CHECKPOINT_FILE = "portable.npz"
+_NOT_PORTABLE = ("env_state", "buffer")
 
 
 def task_infos() -> list[dict]:
@@ -103,21 +108,36 @@ def _save_leaves(state, counters: dict[str, float], directory: str) -> None:
 
         leaves = [np.asarray(x) for x in multihost_utils.process_allgather(jax.tree.leaves(state), tiled=True)]
         if jax.process_index() == 0:
-            _write_leaves(leaves, counters, directory)
+            _write_leaves(leaves, counters, directory, portable_mask(state))
         # Nobody goes on (and perhaps reads it back) before the file is complete.
         barrier("checkpoint written")
     else:
-        _write_leaves(jax.tree.leaves(jax.device_get(state)), counters, directory)
+        _write_leaves(jax.tree.leaves(jax.device_get(state)), counters, directory, portable_mask(state))
 
 
-def _write_leaves(leaves, counters: dict[str, float], directory: str) -> None:
+def portable_mask(state) -> list[bool]:
+    """Per leaf of `state` (in flatten order): whether a portable checkpoint keeps it,
+    i.e. it lies under no `env_state` or replay `buffer` field."""
+    paths = [path for path, _ in jax.tree_util.tree_flatten_with_path(state)[0]]
+    return [
+        not any(isinstance(k, jax.tree_util.GetAttrKey) and k.name in _NOT_PORTABLE for k in path) for path in paths
+    ]
+
+
+def _write_leaves(leaves, counters: dict[str, float], directory: str, portable: list[bool]) -> None:
     os.makedirs(directory, exist_ok=True)
     arrays = {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}
-    arrays.update({f"counter_{k}": np.asarray(v) for k, v in counters.items()})
-    with open(os.path.join(directory, CHECKPOINT_FILE), "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
+    counter_arrays = {f"counter_{k}": np.asarray(v) for k, v in counters.items()}
+    kept = {k: v for (k, v), keep in zip(arrays.items(), portable) if keep}
+    # Leaf names keep their index in the whole state, so a reader knows what is missing.
+    for name, content in (
+        (CHECKPOINT_FILE, {**arrays, **counter_arrays}),
+        (PORTABLE_CHECKPOINT_FILE, {**kept, **counter_arrays, "num_leaves": np.asarray(len(leaves))}),
+    ):
+        with open(os.path.join(directory, name), "wb") as f:
+            np.savez(f, **content)
+            f.flush()
+            os.fsync(f.fileno())
 
 
 def _load_leaves(state, directory: str, shardings=None, counter_names: tuple = ()):
@@ -126,6 +146,17 @@ def _load_leaves(state, directory: str, shardings=None, counter_names: tuple = (
     multi-process run process 0 alone reads the file and sends the values to the others
     (whose `directory` is not read); `counter_names` are the counters sent along."""
     leaves, treedef = jax.tree.flatten(state)
+    portable = not os.path.exists(os.path.join(directory, CHECKPOINT_FILE)) and os.path.exists(
+        os.path.join(directory, PORTABLE_CHECKPOINT_FILE)
+    )
+    if portable:
+        if jax.process_count() > 1:
+            raise ValueError(
+                f"{directory}: holds only a portable checkpoint ({PORTABLE_CHECKPOINT_FILE}); "
+                "a multi-process run resumes from a full one (state.npz)"
+            )
+        new, counters = _read_portable_leaves(leaves, portable_mask(state), directory)
+        return jax.device_put(jax.tree.unflatten(treedef, new), shardings), counters
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
@@ -143,22 +174,44 @@ def _load_leaves(state, directory: str, shardings=None, counter_names: tuple = (
     return jax.device_put(jax.tree.unflatten(treedef, new), shardings), counters
 
 
+def _stored_leaf(z, path: str, name: str, ref):
+    x = z[name]
+    if x.shape != ref.shape or x.dtype != ref.dtype:
+        raise ValueError(f"{path}: {name} is {x.dtype}{x.shape}, expected {ref.dtype}{ref.shape}")
+    return x
+
+
+def _stored_counters(z) -> dict:
+    counters = {k[len("counter_") :]: z[k].item() for k in z.files if k.startswith("counter_")}
+    if "evaluations" in z.files:  # checkpoints before host counters had a prefix
+        counters["evaluations"] = int(z["evaluations"])
+    return counters
+
+
 def _read_leaves(leaves, directory: str):
     path = os.path.join(directory, CHECKPOINT_FILE)
     with np.load(path) as z:
         stored = sorted(k for k in z.files if k.startswith("leaf_"))
         if len(stored) != len(leaves):
             raise ValueError(f"{path}: holds {len(stored)} arrays, this config's state has {len(leaves)}")
-        new = []
-        for k, ref in zip(stored, leaves):
-            x = z[k]
-            if x.shape != ref.shape or x.dtype != ref.dtype:
-                raise ValueError(f"{path}: {k} is {x.dtype}{x.shape}, expected {ref.dtype}{ref.shape}")
-            new.append(x)
-        counters = {k[len("counter_") :]: z[k].item() for k in z.files if k.startswith("counter_")}
-        if "evaluations" in z.files:  # checkpoints before host counters had a prefix
-            counters["evaluations"] = int(z["evaluations"])
-    return new, counters
+        new = [_stored_leaf(z, path, k, ref) for k, ref in zip(stored, leaves)]
+        return new, _stored_counters(z)
+
+
+def _read_portable_leaves(leaves, portable: list[bool], directory: str):
+    """`leaves` with every portable one replaced by its stored value; the others (env
+    states, replay buffer) stay as given, i.e. as the trainer initialised them."""
+    path = os.path.join(directory, PORTABLE_CHECKPOINT_FILE)
+    with np.load(path) as z:
+        expected = [f"leaf_{i:05d}" for i, keep in enumerate(portable) if keep]
+        stored = sorted(k for k in z.files if k.startswith("leaf_"))
+        if int(z["num_leaves"]) != len(leaves) or stored != expected:
+            raise ValueError(
+                f"{path}: a portable checkpoint of a state with {int(z['num_leaves'])} arrays "
+                f"({len(stored)} kept), this config's state has {len(leaves)} ({len(expected)} portable)"
+            )
+        new = [_stored_leaf(z, path, f"leaf_{i:05d}", ref) if keep else ref for i, (keep, ref) in enumerate(zip(portable, leaves))]
+        return new, _stored_counters(z)
 
 
 def _data_parallel(init, key, num_envs: int):

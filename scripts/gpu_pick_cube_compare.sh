@@ -5,8 +5,8 @@
 # Trains both side by side at 4,096 envs (the baseline for BASELINE_STEPS env steps, the
 # shaped run until SHAPED_SECONDS pass), rolls each final policy out with
 # bench/pick_cube_stages.py (mean actions, 512 envs) and returns, under $OUT, the run
-# directories without checkpoints (they hold the 4,096 env states, over the device's
-# 16 MiB a file) and stages.jsonl.
+# directories with portable checkpoints only (scripts/pack_runs.sh: the full ones hold
+# the 4,096 env states, over the device's 16 MiB a file) and stages.jsonl.
 # BASELINE_STEPS 0: the shaped run alone (the whole GPU), for a short call.
 set -uo pipefail
 base_steps=${1:?BASELINE_STEPS}; shaped_s=${2:?SHAPED_SECONDS}
@@ -32,4 +32,4 @@ fi
 wait $shaped
 stages shaped
 cat "$out/stages.jsonl"
-tar czf "$out/runs.tgz" --exclude=checkpoints -C "$runs" "${done_runs[@]}"
+bash scripts/pack_runs.sh "$out/runs.tgz" "$runs" "${done_runs[@]}"

@@ -42,7 +42,7 @@ rc=0
 for p in "${pids[@]}"; do wait "$p"; s=$?; [ "$rc" -ne 0 ] || rc=$s; done
 [ "$n" -gt 0 ] && tail -n 5 "$out"/stdout-*.log
 pack_runs() {
-  tar czf "${OUT:-/tmp/out}/runs.tgz" --exclude=checkpoints -C "$(dirname "$out")" "$(basename "$out")" || return
+  bash scripts/pack_runs.sh "${OUT:-/tmp/out}/runs.tgz" "$(dirname "$out")" "$(basename "$out")" || return
   [ -n "${RUNS_DIR:-}" ] || rm -rf "$out"
 }
 [ "$n" -gt 0 ] && pack_runs

@@ -146,6 +146,45 @@ def test_resume_refuses_bad_input(reference_ppo, tmp_path):
     assert proc.returncode == 2 and "checkpoint format 99 (this version resumes format 2)" in proc.stderr, proc.stderr
 
 
+def test_portable_checkpoints_evaluate_alike_and_resume(reference_ppo, tmp_path):
+    """A run directory copied without its `state.npz` files (as from the GPU machine, whose
+    full checkpoints hold every env state): the portable checkpoints give the same
+    evaluation, and `--resume` goes on from one with fresh envs."""
+    import shutil
+
+    import numpy as np
+
+    run = tmp_path / "portable"
+    shutil.copytree(reference_ppo, run)
+    full = sorted(set(run.glob("checkpoints/*/state.npz")) | set(run.glob("checkpoints/.*/state.npz")))
+    assert full, "the reference run wrote no checkpoint"
+    for state in full:
+        with np.load(state) as whole, np.load(state.with_name("portable.npz")) as portable:
+            kept = [k for k in portable.files if k.startswith("leaf_")]
+            # The portable file is the whole state minus env states: fewer leaves, and
+            # each kept one equal to its counterpart.
+            assert 0 < len(kept) < sum(k.startswith("leaf_") for k in whole.files)
+            assert int(portable["num_leaves"]) == sum(k.startswith("leaf_") for k in whole.files)
+            assert all(np.array_equal(whole[k], portable[k]) for k in kept)
+        state.unlink()
+    as_full = json.loads(cli("eval", str(reference_ppo), "--checkpoint", "best").stdout)
+    as_portable = json.loads(cli("eval", str(run), "--checkpoint", "best").stdout)
+    assert as_portable == as_full
+    # Resume from iteration 16 (the latest checkpoint's previous version) of the copy.
+    (run / "summary.json").unlink()
+    (run / "phases.json").unlink()
+    shutil.rmtree(run / "checkpoints" / "latest")
+    (run / "checkpoints" / ".latest.prev").rename(run / "checkpoints" / "latest")
+    resumed_from = json.loads((run / "checkpoints" / "latest" / "manifest.json").read_text())["iteration"]
+    assert 0 < resumed_from < ITERATIONS
+    cli("run", "--resume", str(run))
+    assert "portable checkpoint" in (run / "run.log").read_text()
+    rows = read_rows(run / "metrics.arrow")
+    assert [r["iteration"] for r in rows] == [r["iteration"] for r in read_rows(reference_ppo / "metrics.arrow")]
+    assert untimed(rows[:resumed_from]) == untimed(read_rows(reference_ppo / "metrics.arrow")[:resumed_from])
+    assert all(math.isfinite(r["pg_loss"]) for r in rows[resumed_from:])
+
+
 def test_bigrasp_killed_at_random_points_keeps_every_label(smoke_bigrasp_run, tmp_path):
     """Kill a reduced Bi-GRASP run (scripted teacher) at random moments, resume each time:
     every run directory stays loadable, labels answered before a kill are still there
@@ -214,8 +253,8 @@ def test_nan_with_stop_policy_exits_1_and_keeps_the_last_checkpoint(tmp_path):
 
 
 def test_disk_full_stops_with_a_clear_error_and_keeps_the_last_checkpoint(tmp_path):
-    """The run directory on a 1.3 MB tmpfs (in a private mount namespace): the first
-    `latest` (0.5 MB) and `best` fit, the next checkpoint does not."""
+    """The run directory on a 1.9 MB tmpfs (in a private mount namespace): the first
+    `latest` (0.75 MB) and `best` fit, the next checkpoint does not."""
     import shutil
 
     unshare = shutil.which("unshare")
@@ -224,7 +263,7 @@ def test_disk_full_stops_with_a_clear_error_and_keeps_the_last_checkpoint(tmp_pa
     mnt, copy = tmp_path / "mnt", tmp_path / "copy"
     mnt.mkdir()
     script = (
-        f'mount -t tmpfs -o size=1300k tmpfs "{mnt}" || exit 99\n'
+        f'mount -t tmpfs -o size=1900k tmpfs "{mnt}" || exit 99\n'
         f'"{CLI}" --quiet run pipelines/smoke.toml --out "{mnt}/run" {" ".join(PPO_ARGS)} 2>"{tmp_path}/stderr"\n'
         f'echo $? >"{tmp_path}/rc"\n'
         f'ls -a "{mnt}/run/checkpoints" >"{tmp_path}/listing"\n'

@@ -719,6 +719,13 @@ fn load_resume_point(
         Ok(Some(m)) => match trainer.load_checkpoint(&run.checkpoint(name)) {
             Ok(()) => {
                 tracing::info!(checkpoint = name, iteration = m.iteration, "resuming");
+                if bigrasp_store::is_portable_only(&run.checkpoint(name)) {
+                    tracing::warn!(
+                        checkpoint = name,
+                        "portable checkpoint (no state.npz): networks, optimisers, keys and counters \
+                         resume; env states start afresh and any replay buffer starts empty"
+                    );
+                }
                 return Ok(Some(m));
             }
             Err(e) => e.message,

@@ -357,6 +357,16 @@ impl RunDir {
 
 /// Written last into a checkpoint directory: its presence marks it complete.
 pub const CHECKPOINT_MANIFEST: &str = "manifest.json";
+/// A checkpoint's whole training state (written by the kernels).
+pub const CHECKPOINT_STATE: &str = "state.npz";
+/// The same without env states and replay buffer (a few MB; written beside it).
+pub const PORTABLE_CHECKPOINT_STATE: &str = "portable.npz";
+
+/// Whether checkpoint `dir` holds only the portable state, as after a run directory was
+/// copied without its `state.npz` files: resuming from it starts the envs afresh.
+pub fn is_portable_only(dir: &Path) -> bool {
+    !dir.join(CHECKPOINT_STATE).is_file() && dir.join(PORTABLE_CHECKPOINT_STATE).is_file()
+}
 
 /// Save a checkpoint directory atomically: `fill` writes into a temporary
 /// directory, the manifest goes in last, then one rename publishes it
