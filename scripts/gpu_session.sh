@@ -7,8 +7,8 @@
 # then benchmarks physics of every task at 4096 envs until BENCH_SECONDS more have
 # passed (nothing else on the GPU by then, so the numbers are clean). LEARN_SECONDS 0:
 # no time limit; BENCH_SECONDS 0: no benchmark. Exit status: the first failed run's.
-# The run directories come back as one $OUT/runs.tgz without their checkpoints: the
-# device returns only a few files per call, and a cut-off file count loses metrics.
+# The run directories come back as $OUT/runs.tgz with portable checkpoints only
+# (scripts/pack_runs.sh): the device returns only a few files per call, of 16 MiB each.
 # RUNS_DIR (default $OUT/runs) keeps them elsewhere: a run directory there that holds a
 # checkpoint is resumed (`run --resume`), so a second call on the still-warm machine
 # with RUNS_DIR=runs (git-ignored, kept between calls) goes on where the first stopped.
