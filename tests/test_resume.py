@@ -167,6 +167,9 @@ def test_portable_checkpoints_evaluate_alike_and_resume(reference_ppo, tmp_path)
             assert int(portable["num_leaves"]) == sum(k.startswith("leaf_") for k in whole.files)
             assert all(np.array_equal(whole[k], portable[k]) for k in kept)
         state.unlink()
+    info = json.loads(cli("--json", "inspect", str(run)).stdout)
+    assert info["portable_only_checkpoints"] == info["checkpoints"] == ["best", "latest"]
+    assert json.loads(cli("--json", "inspect", str(reference_ppo)).stdout)["portable_only_checkpoints"] == []
     as_full = json.loads(cli("eval", str(reference_ppo), "--checkpoint", "best").stdout)
     as_portable = json.loads(cli("eval", str(run), "--checkpoint", "best").stdout)
     assert as_portable == as_full

@@ -444,6 +444,9 @@ fn cmd_inspect(cli: &Cli, args: &InspectArgs) -> Result<i32> {
     let metrics = if run.metrics().exists() { read_table(&run.metrics())? } else { Vec::new() };
     let evals = if run.eval().exists() { read_table(&run.eval())? } else { Vec::new() };
     let checkpoints = run.list_checkpoints()?;
+    // Copied without their state.npz (scripts/pack_runs.sh): they resume with fresh envs.
+    let portable_only: Vec<&String> =
+        checkpoints.iter().filter(|name| bigrasp_store::is_portable_only(&run.checkpoint(name))).collect();
     let to_json = |row: &Vec<(String, Value)>| serde_json::Value::Object(row.iter().map(|(k, v)| (k.clone(), v.to_json())).collect());
     if cli.json {
         let out = serde_json::json!({
@@ -455,6 +458,7 @@ fn cmd_inspect(cli: &Cli, args: &InspectArgs) -> Result<i32> {
             "last_metrics": metrics.last().map(to_json),
             "evaluations": evals.iter().map(to_json).collect::<Vec<_>>(),
             "checkpoints": checkpoints,
+            "portable_only_checkpoints": portable_only,
         });
         println!("{out}");
         return Ok(0);
@@ -475,7 +479,11 @@ fn cmd_inspect(cli: &Cli, args: &InspectArgs) -> Result<i32> {
             println!("  {:>12}: {} / {} / {}", get("env_steps"), get("success_once"), get("success_at_end"), get("episode_return"));
         }
     }
-    println!("checkpoints {}", if checkpoints.is_empty() { "none".into() } else { checkpoints.join(", ") });
+    let listed: Vec<String> = checkpoints
+        .iter()
+        .map(|name| if portable_only.contains(&name) { format!("{name} (portable: resumes with fresh envs)") } else { name.clone() })
+        .collect();
+    println!("checkpoints {}", if listed.is_empty() { "none".into() } else { listed.join(", ") });
     Ok(0)
 }
 
