@@ -149,15 +149,14 @@ def _load_leaves(state, directory: str, shardings=None, counter_names: tuple = (
     portable = not os.path.exists(os.path.join(directory, CHECKPOINT_FILE)) and os.path.exists(
         os.path.join(directory, PORTABLE_CHECKPOINT_FILE)
     )
+    if portable and jax.process_count() > 1:
+        raise ValueError(
+            f"{directory}: holds only a portable checkpoint ({PORTABLE_CHECKPOINT_FILE}); "
+            f"a multi-process run resumes from a full one ({CHECKPOINT_FILE})"
+        )
     if portable:
-        if jax.process_count() > 1:
-            raise ValueError(
-                f"{directory}: holds only a portable checkpoint ({PORTABLE_CHECKPOINT_FILE}); "
-                "a multi-process run resumes from a full one (state.npz)"
-            )
         new, counters = _read_portable_leaves(leaves, portable_mask(state), directory)
-        return jax.device_put(jax.tree.unflatten(treedef, new), shardings), counters
-    if jax.process_count() > 1:
+    elif jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
         if jax.process_index() == 0:
