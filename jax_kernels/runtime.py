@@ -9,6 +9,10 @@ import contextlib
 import io
 import os
 
+# Overrides the config's `run.platform` for every command, e.g. BIGRASP_PLATFORM=cpu to
+# evaluate, report or export a GPU run on a laptop.
+PLATFORM_ENV = "BIGRASP_PLATFORM"
+
 _configured = False
 _stop_requested = False
 _barriers = 0
@@ -63,9 +67,14 @@ def configure(platform: str = "auto", compilation_cache_dir: str | None = None) 
         import mujoco.mjx  # noqa: F401
     import jax
 
+    platform = os.environ.get(PLATFORM_ENV) or platform
+    if platform not in ("auto", "cpu", "gpu"):
+        raise ValueError(f'{PLATFORM_ENV}={platform!r}: expected "auto", "cpu" or "gpu"')
     if platform != "auto":
         jax.config.update("jax_platforms", "cuda" if platform == "gpu" else platform)
     _initialize_distributed(jax, platform)
+    if platform == "gpu":
+        _require_gpu(jax)
     cache = compilation_cache_dir or os.environ.get("BIGRASP_JAX_CACHE")
     if cache is None:
         cache = os.path.join(os.path.expanduser("~"), ".cache", "bigrasp", "jax")
@@ -75,6 +84,19 @@ def configure(platform: str = "auto", compilation_cache_dir: str | None = None) 
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     _configured = True
+
+
+def _require_gpu(jax) -> None:
+    """Start the CUDA backend now, so that a GPU run directory opened on a machine without
+    one fails with what to do instead of an assertion deep inside the first array op."""
+    try:
+        jax.devices("cuda")
+    except Exception as err:  # jaxlib raises RuntimeError or AssertionError here
+        raise RuntimeError(
+            f'run.platform is "gpu" but JAX has no usable CUDA backend here ({type(err).__name__}: {err}). '
+            f'Use the CPU with `--set run.platform="cpu"` (run, eval) or {PLATFORM_ENV}=cpu (any command), '
+            'or install CUDA JAX (README, "GPU").'
+        ) from err
 
 
 def _initialize_distributed(jax, platform: str) -> None:

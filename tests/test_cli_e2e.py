@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -44,8 +46,8 @@ EVAL_COLUMNS = {
 }
 
 
-def cli(*args, check=True):
-    proc = subprocess.run([CLI, *args], cwd=ROOT, capture_output=True, text=True, timeout=900)
+def cli(*args, check=True, env=None):
+    proc = subprocess.run([CLI, *args], cwd=ROOT, capture_output=True, text=True, timeout=900, env=env)
     if check and proc.returncode != 0:
         raise AssertionError(f"{args} exited {proc.returncode}\nstdout:{proc.stdout}\nstderr:{proc.stderr}")
     return proc
@@ -128,6 +130,24 @@ def test_inspect_and_eval_read_the_run(smoke_run):
     result = json.loads(cli("--quiet", "--json", "eval", str(out), "--checkpoint", "latest").stdout)
     assert result["checkpoint"] == "latest" and result["num_envs"] == 8
     assert 0.0 <= result["success_once"] <= 1.0 and math.isfinite(result["episode_return"])
+
+
+def test_a_gpu_run_evaluated_without_a_gpu_says_how_to_use_the_cpu(smoke_run, tmp_path):
+    out, _ = smoke_run
+    moved = tmp_path / "gpu_run"
+    shutil.copytree(out, moved)
+    config = moved / "config.toml"
+    config.write_text(config.read_text().replace('platform = "cpu"', 'platform = "gpu"'))
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_PLATFORMS", "BIGRASP_PLATFORM")}
+    proc = cli("--quiet", "eval", str(moved), "--checkpoint", "latest", check=False, env=env)
+    if proc.returncode == 0:
+        pytest.skip("this machine has a CUDA GPU")
+    first = proc.stderr.splitlines()[0]
+    assert 'run.platform is "gpu" but JAX has no usable CUDA backend' in first, proc.stderr
+    assert "BIGRASP_PLATFORM=cpu" in first and first.count("run.platform is") == 1, first
+    env["BIGRASP_PLATFORM"] = "cpu"
+    result = json.loads(cli("--quiet", "--json", "eval", str(moved), "--checkpoint", "latest", env=env).stdout)
+    assert result["num_envs"] == 8 and math.isfinite(result["episode_return"])
 
 
 def test_tasks_lists_every_task_with_sizes():

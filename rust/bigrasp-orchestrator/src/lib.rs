@@ -31,8 +31,9 @@ impl KernelError {
 
 #[derive(Debug, thiserror::Error)]
 pub enum OrchestratorError {
+    // The message is in this line, so the error is not also a `source`: `{:#}` would print it twice.
     #[error("kernel failed: {0}")]
-    Kernel(#[from] KernelError),
+    Kernel(KernelError),
     #[error(transparent)]
     Store(#[from] StoreError),
     /// Bad input: a config or run directory the pipeline cannot use (exit code 2).
@@ -47,6 +48,12 @@ pub enum OrchestratorError {
     /// Non-finite losses that rollbacks did not cure (or `train.on_nonfinite = "stop"`).
     #[error("{0}")]
     Diverged(String),
+}
+
+impl From<KernelError> for OrchestratorError {
+    fn from(err: KernelError) -> Self {
+        Self::Kernel(err)
+    }
 }
 
 /// One array the kernels return: a scalar, or one value per env.
