@@ -356,7 +356,12 @@ fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Re
     };
     let quiet = cli.quiet || !std::io::stderr().is_terminal();
     let summary = run_pipeline(backend, &cfg, &run, RunOptions::new(quiet), args.resume.is_some())?;
-    tracing::info!(run_dir = %run.root.display(), env_steps_per_s = summary.base.env_steps_per_s as u64, "run finished");
+    let steps_per_s = summary.base.env_steps_per_s as u64;
+    if summary.interrupted {
+        tracing::info!(run_dir = %run.root.display(), env_steps_per_s = steps_per_s, "run stopped at a checkpoint; `run --resume` goes on");
+    } else {
+        tracing::info!(run_dir = %run.root.display(), env_steps_per_s = steps_per_s, "run finished");
+    }
     if cli.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
@@ -367,8 +372,9 @@ fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Re
             .and_then(|e| e.get("success_once"))
             .and_then(|v| v.as_f64())
             .map_or("n/a".to_string(), |v| format!("{v:.3}"));
+        let state = if summary.interrupted { "stopped; resume with `run --resume`" } else { "finished" };
         println!(
-            "results in {} ({} iterations, {} env steps, {:.0} env-steps/s, final eval success_once {eval})",
+            "results in {} ({state}: {} iterations, {} env steps, {:.0} env-steps/s, final eval success_once {eval})",
             run.root.display(),
             summary.base.iterations,
             summary.base.env_steps,
