@@ -8,10 +8,11 @@ stage. Prints one JSON line:
   - `stage_fraction`: share of env steps in each reward stage 1..6 (pick_cube_reward);
   - `reached_stage`: share of episodes that reached each stage at least once;
   - in stage 2 (cube pushed across, no grasp), the means of the right TCP's distance to
-    the cube and height above it, the right pad gap, the right gripper action (+1 opens)
+    the cube and height above it, the right pad-centre gap, the right gripper action (+1 opens)
     and the share of steps with one or both right pads touching the cube.
 A policy that hovers with open fingers next to the cube shows stage 2 near 1, a small
-distance, a gap near the open 0.08 and few pad contacts.
+distance, a gap near the open 0.08 and few pad contacts. The quantiles add `opening`, the
+finger opening the reward reads (pad-centre gap minus both 8 mm pad radii).
 """
 
 from __future__ import annotations
@@ -68,6 +69,7 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
             closing_axis_tilt_deg=jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(closing[2]) / (jnp.linalg.norm(closing) + 1e-9), 0, 1))),
             tcp_height=tcp[2] - cube[2],
             gap=jnp.linalg.norm(pad_pos[0] - pad_pos[1]),
+            opening=env.finger_opening(data, env.right),
             grip_action=action[-1],
             pads_touching=touching[0].astype(jnp.int32) + touching[1].astype(jnp.int32),
         )
@@ -112,6 +114,7 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
                 "tcp_xy_distance",
                 "tcp_height",
                 "gap",
+                "opening",
                 "grip_action",
                 "yaw_misalign_deg",
                 "closing_axis_tilt_deg",

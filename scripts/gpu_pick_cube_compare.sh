@@ -17,7 +17,8 @@ cfg=pipelines/two_robot_pick_cube_ppo.toml
 # grasp_shaping is explicit on both sides: the committed config turns it on.
 common=(--set task.num_envs=4096)
 # mujoco prints an import note on stdout: keep the JSON line only.
-stages() { python bench/pick_cube_stages.py "$runs/$1" --checkpoint latest 2>>"$out/stages.err" | grep "^{" >>"$out/stages.jsonl"; }
+# No preallocation: the other run may still hold its share of the GPU.
+stages() { XLA_PYTHON_CLIENT_PREALLOCATE=false python bench/pick_cube_stages.py "$runs/$1" --checkpoint latest 2>>"$out/stages.err" | grep "^{" >>"$out/stages.jsonl"; }
 frac=0.45; [ "$base_steps" -gt 0 ] || frac=0.9
 XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" \
   --out "$runs/shaped" "${common[@]}" --set task.grasp_shaping=true >"$out/shaped.log" 2>&1 &

@@ -10,7 +10,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from jax_kernels.envs.pick_cube import CLOSED_PAD_GAP, GOAL_THRESHOLD, pick_cube_reward
+from jax_kernels.envs.pick_cube import (
+    CLOSED_FINGER_OPENING,
+    CUBE_HALF,
+    GOAL_THRESHOLD,
+    OPEN_FINGER_OPENING,
+    pick_cube_reward,
+)
 from jax_kernels.envs.scripted import GRASP_GOAL, scripted_grasp
 from jax_kernels.envs.two_panda import contact_impulse
 from mjx_scenes.panda import ARM_HOME, TCP_OFFSET
@@ -126,7 +132,7 @@ def _reward(**overrides):
         left_tcp=jnp.array([0.0, -0.15, 0.17]),
         right_tcp=jnp.array([0.0, 0.15, 0.17]),
         right_pad_z=jnp.array([0.1, 0.1]),
-        right_gap=jnp.array(0.08),
+        right_opening=jnp.array(OPEN_FINGER_OPENING),
         right_grasping=jnp.array(False),
         left_arm_q=jnp.asarray(ARM_HOME),
         left_arm_init=jnp.asarray(ARM_HOME),
@@ -172,9 +178,9 @@ def test_grasp_shaping_pays_the_grasp_posture_and_closing_there():
     cube = jnp.array([0.0, 0.03, 0.02])
     pushed = dict(cube_pos=cube, left_tcp=jnp.array([0.0, -0.2, 0.17]))
     posture = lambda dz, gap, **kw: dict(  # noqa: E731  (right TCP dz above the cube, pads level)
-        pushed, right_tcp=cube + jnp.array([0.0, 0.0, dz]), right_gap=jnp.array(gap), **kw
+        pushed, right_tcp=cube + jnp.array([0.0, 0.0, dz]), right_opening=jnp.array(gap), **kw
     )
-    open_gap, closed_gap = 0.08, CLOSED_PAD_GAP
+    open_gap, closed_gap = OPEN_FINGER_OPENING, CLOSED_FINGER_OPENING
     plain = {k: _reward(**posture(*k)) for k in [(0.03, open_gap), (0.0, open_gap), (0.0, closed_gap)]}
     shaped = {k: _reward(**posture(*k, grasp_shaping=True)) for k in plain}
     # FACTS' reward barely tells hovering 3 cm above the cube from the grasp posture and
@@ -182,7 +188,8 @@ def test_grasp_shaping_pays_the_grasp_posture_and_closing_there():
     assert plain[(0.0, open_gap)][0] - plain[(0.03, open_gap)][0] < 0.15
     assert plain[(0.0, closed_gap)][0] < plain[(0.0, open_gap)][0]
     assert shaped[(0.0, open_gap)][0] - shaped[(0.03, open_gap)][0] > 0.3
-    assert shaped[(0.0, closed_gap)][0] > shaped[(0.0, open_gap)][0] + 0.1
+    # 0.5 (1 - tanh(5 x 0.03)) = 0.074 of 21 at ManiSkill's scale 5.
+    assert shaped[(0.0, closed_gap)][0] > shaped[(0.0, open_gap)][0] + 0.07
     # Closing above the grasp box (pads over the cube, not around it) still pays nothing.
     assert _reward(**posture(0.03, closed_gap, grasp_shaping=True))[0] < shaped[(0.03, open_gap)][0]
     # Still stage 2 and inside its band; the grasp itself leads on to stage 3 or 4 as before.
@@ -190,6 +197,31 @@ def test_grasp_shaping_pays_the_grasp_posture_and_closing_there():
         assert stage == 2 and 2.0 <= r <= 5.0 + 1e-5
     grasped = _reward(**posture(0.0, closed_gap, grasp_shaping=True, right_grasping=jnp.array(True)))
     assert grasped[1] >= 3 and grasped[0] >= 8.0
+
+
+def test_the_rewarded_finger_opening_is_the_pad_clearance_and_clears_a_yawed_cube(pick_cube_env):
+    """The finger-alignment term reads the distance between the finger frames (ManiSkill's
+    measure): it must equal the gap between the pads' inner surfaces, and its target must
+    let an open hand straddle the cube at any yaw (the widest footprint is at 45 deg)."""
+    from types import SimpleNamespace
+
+    from mjx_scenes.panda import PAD_RADIUS
+
+    model = pick_cube_env.model.mj_model
+    data = mujoco.MjData(model)
+    arm = pick_cube_env.right
+    for q in (0.02, 0.035, 0.04):
+        data.qpos[arm.qpos[7]] = data.qpos[arm.qpos[8]] = q
+        mujoco.mj_kinematics(model, data)
+        pads = data.geom_xpos[list(arm.pad_geoms)]
+        inner_gap = np.linalg.norm(pads[0] - pads[1]) - 2 * PAD_RADIUS
+        opening = float(pick_cube_env.finger_opening(SimpleNamespace(qpos=jnp.asarray(data.qpos)), arm))
+        assert opening == pytest.approx(2 * q, abs=1e-6)
+        assert inner_gap == pytest.approx(opening, abs=1e-4), (q, inner_gap, opening)
+    widest_footprint = 2 * math.sqrt(2) * CUBE_HALF
+    assert OPEN_FINGER_OPENING >= widest_footprint + 0.01
+    # The pad-centre gap the term read before: its 0.07 left less than the footprint.
+    assert 0.07 - 2 * PAD_RADIUS < widest_footprint
 
 
 def test_episodes_auto_reset_and_counters_restart(pick_cube_env, batched):

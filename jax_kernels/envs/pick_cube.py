@@ -51,8 +51,15 @@ START_NOISE = 0.02
 # right TCP is within this box of the cube centre (xy radius, |dz|), the pads straddle it.
 GRASP_BOX_XY = 0.015
 GRASP_BOX_Z = 0.015
-# Pad-centre gap (m) of fingers closed on a 4 cm cube face (inner faces 4 cm apart, pad radius 8 mm).
-CLOSED_PAD_GAP = 2 * CUBE_HALF + 0.016
+# Finger opening (m): the distance between the two finger frames, which is also the gap
+# between the pads' inner surfaces (each capsule pad sits one radius inside its frame).
+# ManiSkill's finger-alignment term pays an opening of 0.07 measured this way (between its
+# finger links). Up to the thirteenth session it was measured between the pad centres, so
+# 0.07 paid a 5.4 cm opening: narrower than a 4 cm cube yawed by more than 22 deg
+# (4 (cos + sin) cm), which an open hand could then not straddle from above.
+OPEN_FINGER_OPENING = 0.07
+# Fingers closed on a 4 cm cube face.
+CLOSED_FINGER_OPENING = 2 * CUBE_HALF
 
 
 @struct.dataclass
@@ -71,7 +78,7 @@ def pick_cube_reward(
     left_tcp,
     right_tcp,
     right_pad_z,
-    right_gap,
+    right_opening,
     right_grasping,
     left_arm_q,
     left_arm_init,
@@ -87,8 +94,9 @@ def pick_cube_reward(
     the right reach becomes the mean of reach(d) and the sharper 1 - tanh(30 d), so the last
     centimetres to the grasp point pay (with reach(d) alone, hovering 3 cm above the cube
     earns within 0.1 of 21 of a TCP at its centre); and inside the grasp box around the cube
-    the finger-gap term rewards a gap closed on the cube instead of the open 0.07, so
-    closing there pays before the grasp does.
+    the finger-opening term rewards fingers closed on the cube instead of the open 0.07, so
+    closing there pays before the grasp does. `right_opening` is the distance between the
+    right fingers (their frames, as ManiSkill's links; = the pads' inner gap).
     """
     stage1 = 0.5 * (
         reach(jnp.linalg.norm(cube_pos - left_tcp)) + 1.0 - jnp.tanh(5.0 * jnp.maximum(0.05 - cube_pos[1], 0.0))
@@ -96,15 +104,14 @@ def pick_cube_reward(
     pushed = cube_pos[1] >= 0.0
     right_offset = cube_pos - right_tcp
     right_dist = jnp.linalg.norm(right_offset)
-    gap_target = 0.07
+    opening_target = OPEN_FINGER_OPENING
     right_reach = reach(right_dist)
     if grasp_shaping:
         in_grasp_box = (jnp.linalg.norm(right_offset[:2]) <= GRASP_BOX_XY) & (jnp.abs(right_offset[2]) <= GRASP_BOX_Z)
-        gap_target = jnp.where(in_grasp_box, CLOSED_PAD_GAP, gap_target)
+        opening_target = jnp.where(in_grasp_box, CLOSED_FINGER_OPENING, opening_target)
         right_reach = 0.5 * (right_reach + 1.0 - jnp.tanh(30.0 * right_dist))
-    finger_align = 0.5 * (1.0 - jnp.tanh(10.0 * jnp.abs(right_pad_z[0] - right_pad_z[1]))) + 0.5 * (
-        1.0 - jnp.tanh(10.0 * jnp.abs(right_gap - gap_target))
-    )
+    # Both terms with ManiSkill's scale 5 (it was 10 here before the thirteenth session).
+    finger_align = 0.5 * (reach(jnp.abs(right_pad_z[0] - right_pad_z[1])) + reach(jnp.abs(right_opening - opening_target)))
     left_retreat = 1.0 - jnp.tanh(5.0 * jnp.abs(left_tcp[1] + 0.2))
     grasp = right_grasping.astype(jnp.float32)
     stage2 = 2.0 + right_reach + finger_align + left_retreat + 2.0 * grasp
@@ -272,6 +279,10 @@ class PickCubeEnv(ProprioHistory, SnapshotRendering):
             data, int(pads[1]), self.cube_geom
         )
 
+    def finger_opening(self, data: mjx.Data, arm) -> jax.Array:
+        """Distance (m) between `arm`'s two finger frames: the sum of the finger joints."""
+        return data.qpos[arm.qpos[7]] + data.qpos[arm.qpos[8]]
+
     def right_grasping(self, data: mjx.Data) -> jax.Array:
         return self.arm_grasping(data, self.right)
 
@@ -284,7 +295,7 @@ class PickCubeEnv(ProprioHistory, SnapshotRendering):
             left_tcp=data.site_xpos[self.left.tcp_site],
             right_tcp=data.site_xpos[self.right.tcp_site],
             right_pad_z=pad_pos[:, 2],
-            right_gap=jnp.linalg.norm(pad_pos[0] - pad_pos[1]),
+            right_opening=self.finger_opening(data, self.right),
             right_grasping=self.right_grasping(data),
             left_arm_q=data.qpos[self.left.qpos[:7]],
             left_arm_init=task.left_arm_init,

@@ -155,7 +155,7 @@ class PickYcbEnv(PickCubeEnv):
             left_tcp=data.site_xpos[self.left.tcp_site],
             right_tcp=data.site_xpos[self.right.tcp_site],
             right_pad_z=pad_pos[:, 2],
-            right_gap=jnp.linalg.norm(pad_pos[0] - pad_pos[1]),
+            right_opening=self.finger_opening(data, self.right),
             right_grasping=self.grasping(data, task, self.right),
             left_arm_q=data.qpos[self.left.qpos[:7]],
             left_arm_init=task.left_arm_init,
