@@ -90,7 +90,10 @@ def _require_gpu(jax) -> None:
     """Start the CUDA backend now, so that a GPU run directory opened on a machine without
     one fails with what to do instead of an assertion deep inside the first array op."""
     try:
-        jax.devices("cuda")
+        # jax_platforms is "cuda" by now, so the default backend is the only one started.
+        platforms = {d.platform for d in jax.devices()}
+        if platforms != {"gpu"}:
+            raise RuntimeError(f"devices on platform(s) {sorted(platforms)}")
     except Exception as err:  # jaxlib raises RuntimeError or AssertionError here
         raise RuntimeError(
             f'run.platform is "gpu" but JAX has no usable CUDA backend here ({type(err).__name__}: {err}). '
