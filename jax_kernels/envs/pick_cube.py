@@ -55,8 +55,9 @@ GRASP_BOX_Z = 0.015
 # between the pads' inner surfaces (each capsule pad sits one radius inside its frame).
 # ManiSkill's finger-alignment term pays an opening of 0.07 measured this way (between its
 # finger links). Up to the thirteenth session it was measured between the pad centres, so
-# 0.07 paid a 5.4 cm opening: narrower than a 4 cm cube yawed by more than 22 deg
-# (4 (cos + sin) cm), which an open hand could then not straddle from above.
+# 0.07 paid a 5.4 cm opening, narrower than a 4 cm cube yawed by more than 22 deg
+# (4 (cos + sin) cm): a scripted descent then grasps only when nearly centred
+# (bench/straddle_opening.py: 7 of 14 off-centre cases, against 11 at 0.07).
 OPEN_FINGER_OPENING = 0.07
 # Fingers closed on a 4 cm cube face.
 CLOSED_FINGER_OPENING = 2 * CUBE_HALF

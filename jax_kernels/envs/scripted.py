@@ -42,8 +42,11 @@ def right_arm_ik_action(m: mujoco.MjModel, d: mujoco.MjData, qpos, target, grip)
     return action
 
 
-def scripted_grasp(env, reset, step, yaw_degrees, key=None, plan=GRASP_PLAN) -> dict:
+def scripted_grasp(env, reset, step, yaw_degrees, key=None, plan=GRASP_PLAN, cube_offsets=None) -> dict:
     """Run `plan` (default GRASP_PLAN) on len(yaw_degrees) envs (batched `reset`/`step` of `env`), one cube yaw each.
+
+    `cube_offsets` ((n, 3) m, optional) moves each env's cube away from GRASP_CUBE while the
+    plan's targets stay: the hand then comes down off-centre.
 
     Returns per control step and env: `grasped` (both right pads touch the cube), `success`,
     `squeeze` (pad-cube normal impulse per physics step, N s), `tcp_distance` (cube to right
@@ -56,7 +59,8 @@ def scripted_grasp(env, reset, step, yaw_degrees, key=None, plan=GRASP_PLAN) -> 
     state = reset(jax.random.split(key, n))
     yaw = jnp.radians(jnp.asarray(yaw_degrees, jnp.float32))
     c = env.cube_qpos
-    qpos = state.data.qpos.at[:, c : c + 3].set(jnp.asarray(GRASP_CUBE, jnp.float32))
+    cube = np.broadcast_to(GRASP_CUBE, (n, 3)) + (0.0 if cube_offsets is None else np.asarray(cube_offsets))
+    qpos = state.data.qpos.at[:, c : c + 3].set(jnp.asarray(cube, jnp.float32))
     qpos = qpos.at[:, c + 3 : c + 7].set(jax.vmap(quat_from_yaw)(yaw))
     goal = jnp.broadcast_to(jnp.asarray(GRASP_GOAL, jnp.float32), (n, 3))
     state = state.replace(data=state.data.replace(qpos=qpos), task=state.task.replace(goal=goal))
