@@ -8,6 +8,8 @@
 # directories with portable checkpoints only (scripts/pack_runs.sh: the full ones hold
 # the 4,096 env states, over the device's 16 MiB a file) and stages.jsonl.
 # BASELINE_STEPS 0: the shaped run alone (the whole GPU), for a short call.
+# PICK_CUBE_ENVS (default 4096) and PICK_CUBE_SET (more `--set key=value` words for both
+# runs, e.g. "--set ppo.ent_coef=0.001") vary the PPO settings of both runs alike.
 set -uo pipefail
 base_steps=${1:?BASELINE_STEPS}; shaped_s=${2:?SHAPED_SECONDS}
 source .device/setup.sh >/dev/null || exit 1
@@ -15,7 +17,10 @@ nvidia-smi --query-gpu=name --format=csv,noheader
 out=${OUT:-/tmp/out}; runs=runs; mkdir -p "$runs"
 cfg=pipelines/two_robot_pick_cube_ppo.toml
 # grasp_shaping is explicit on both sides: the committed config turns it on.
-common=(--set task.num_envs=4096)
+common=(--set task.num_envs="${PICK_CUBE_ENVS:-4096}")
+# shellcheck disable=SC2206
+extra=(${PICK_CUBE_SET:-})
+common+=("${extra[@]}")
 # mujoco prints an import note on stdout: keep the JSON line only.
 # No preallocation: the other run may still hold its share of the GPU.
 stages() { XLA_PYTHON_CLIENT_PREALLOCATE=false python bench/pick_cube_stages.py "$runs/$1" --checkpoint latest 2>>"$out/stages.err" | grep "^{" >>"$out/stages.jsonl"; }
