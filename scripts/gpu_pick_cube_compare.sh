@@ -2,8 +2,8 @@
 # One GPU call comparing Pick Cube PPO without and with `task.grasp_shaping` (on the GPU
 # machine from the repo root, `.device` carried):
 #   bash scripts/gpu_pick_cube_compare.sh BASELINE_STEPS SHAPED_SECONDS
-# Trains both side by side at 4,096 envs (the baseline for BASELINE_STEPS env steps, the
-# shaped run until SHAPED_SECONDS pass), rolls each final policy out with
+# Trains both side by side at 4,096 envs (the baseline for BASELINE_STEPS env steps or until
+# SHAPED_SECONDS pass, the shaped run until SHAPED_SECONDS pass), rolls each final policy out with
 # bench/pick_cube_stages.py (mean actions, 512 envs) and returns, under $OUT, the run
 # directories with portable checkpoints only (scripts/pack_runs.sh: the full ones hold
 # the 4,096 env states, over the device's 16 MiB a file) and stages.jsonl.
@@ -30,7 +30,8 @@ XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout --signal=INT "$shaped_s" bigrasp-pi
 shaped=$!
 done_runs=(shaped)
 if [ "$base_steps" -gt 0 ]; then
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 bigrasp-pipeline --quiet run "$cfg" --out "$runs/baseline" "${common[@]}" \
+  # Also stopped at SHAPED_SECONDS, so a long baseline ends with the shaped run (resume both).
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" --out "$runs/baseline" "${common[@]}" \
     --set task.grasp_shaping=false --set train.total_env_steps="$base_steps" >"$out/baseline.log" 2>&1
   stages baseline
   done_runs+=(baseline)
