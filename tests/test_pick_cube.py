@@ -187,7 +187,13 @@ def test_grasp_shaping_pays_the_grasp_posture_and_closing_there():
     # pays less for closing there; the shaping pays both.
     assert plain[(0.0, open_gap)][0] - plain[(0.03, open_gap)][0] < 0.15
     assert plain[(0.0, closed_gap)][0] < plain[(0.0, open_gap)][0]
-    assert shaped[(0.0, open_gap)][0] - shaped[(0.03, open_gap)][0] > 0.3
+    assert shaped[(0.0, open_gap)][0] - shaped[(0.03, open_gap)][0] > 0.25
+    # Coming down beside the cube (TCP at its height, 2.6 cm off along the closing axis: a pad
+    # pushes it) must pay less than hovering centred above it, ready to descend. FACTS'
+    # reward pays the side posture more (it is nearer), which is where the 20M policy stood.
+    side = dict(pushed, right_tcp=cube + jnp.array([0.026, 0.0, 0.0]), right_opening=jnp.array(open_gap))
+    assert _reward(**side)[0] > plain[(0.03, open_gap)][0]
+    assert _reward(**side, grasp_shaping=True)[0] < shaped[(0.03, open_gap)][0] - 0.08
     # 0.5 (1 - tanh(5 x 0.03)) = 0.074 of 21 at ManiSkill's scale 5.
     assert shaped[(0.0, closed_gap)][0] > shaped[(0.0, open_gap)][0] + 0.07
     # Closing above the grasp box (pads over the cube, not around it) still pays nothing.

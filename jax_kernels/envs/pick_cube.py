@@ -92,9 +92,12 @@ def pick_cube_reward(
     Stage bands: 1 in [0, 1], 2 in [2, 7], 3 in [8, 11], 4 in [12, 18], 5 in [19, 20], 6 = 21.
 
     `grasp_shaping` changes two stage-2 terms, keeping their [0, 1] ranges and so the bands:
-    the right reach becomes the mean of reach(d) and the sharper 1 - tanh(30 d), so the last
-    centimetres to the grasp point pay (with reach(d) alone, hovering 3 cm above the cube
-    earns within 0.1 of 21 of a TCP at its centre); and inside the grasp box around the cube
+    the right reach becomes the mean of reach(d) and a sharp aligned-descent term
+    a_xy (1 + 3 a_z) / 4, with a_xy = 1 - tanh(40 |xy offset|) and a_z = 1 - tanh(30 |dz|),
+    so the last centimetres to the grasp point pay (with reach(d) alone, hovering 3 cm above
+    the cube earns within 0.1 of 21 of a TCP at its centre), and pay most where the TCP
+    comes down centred (coming down beside the cube pushes it); and inside the grasp box
+    around the cube
     the finger-opening term rewards fingers closed on the cube instead of the open 0.07, so
     closing there pays before the grasp does. `right_opening` is the distance between the
     right fingers (their frames, as ManiSkill's links; = the pads' inner gap).
@@ -110,7 +113,13 @@ def pick_cube_reward(
     if grasp_shaping:
         in_grasp_box = (jnp.linalg.norm(right_offset[:2]) <= GRASP_BOX_XY) & (jnp.abs(right_offset[2]) <= GRASP_BOX_Z)
         opening_target = jnp.where(in_grasp_box, CLOSED_FINGER_OPENING, opening_target)
-        right_reach = 0.5 * (right_reach + 1.0 - jnp.tanh(30.0 * right_dist))
+        # Aligned descent: height progress pays in proportion to the xy alignment, so the
+        # rewarded path is "centre over the cube, then come down", not "come down beside it".
+        # With a plain sharp reach, a TCP at cube height 2.6 cm off (a pad on the cube: it
+        # gets pushed) earned more than one centred 3 cm above it (the pre-grasp posture).
+        aligned = 1.0 - jnp.tanh(40.0 * jnp.linalg.norm(right_offset[:2]))
+        lowered = 1.0 - jnp.tanh(30.0 * jnp.abs(right_offset[2]))
+        right_reach = 0.5 * (right_reach + aligned * (0.25 + 0.75 * lowered))
     # Both terms with ManiSkill's scale 5 (it was 10 here before the thirteenth session).
     finger_align = 0.5 * (reach(jnp.abs(right_pad_z[0] - right_pad_z[1])) + reach(jnp.abs(right_opening - opening_target)))
     left_retreat = 1.0 - jnp.tanh(5.0 * jnp.abs(left_tcp[1] + 0.2))
