@@ -97,9 +97,8 @@ def pick_cube_reward(
     so the last centimetres to the grasp point pay (with reach(d) alone, hovering 3 cm above
     the cube earns within 0.1 of 21 of a TCP at its centre), and pay most where the TCP
     comes down centred (coming down beside the cube pushes it); and inside the grasp box
-    around the cube
-    the finger-opening term rewards fingers closed on the cube instead of the open 0.07, so
-    closing there pays before the grasp does. `right_opening` is the distance between the
+    around the cube the finger-opening term rewards fingers closed on the cube instead of the
+    open 0.07, so closing there pays before the grasp does. `right_opening` is the distance between the
     right fingers (their frames, as ManiSkill's links; = the pads' inner gap).
     """
     stage1 = 0.5 * (
