@@ -10,6 +10,8 @@ stage. Prints one JSON line:
   - in stage 2 (cube pushed across, no grasp), the means of the right TCP's distance to
     the cube and height above it, the right pad-centre gap, the right gripper action (+1 opens)
     and the share of steps with one or both right pads touching the cube.
+`episode_max_cube_speed_10_50_90` gives the fastest the cube moved in each episode (m/s), with
+the step and the stage where it did, and `final_cube_y_10_50_90` where the cube ended up.
 A policy that hovers with open fingers next to the cube shows stage 2 near 1, a small
 distance, a gap near the open 0.08 and few pad contacts. The quantiles add `opening`, the
 finger opening the reward reads (pad-centre gap minus both 8 mm pad radii).
@@ -65,6 +67,7 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
             left_tcp_distance=jnp.linalg.norm(cube - data.site_xpos[env.left.tcp_site]),
             cube_y=cube[1],
             cube_z=cube[2],
+            cube_speed=jnp.linalg.norm(data.qvel[env.cube_qvel : env.cube_qvel + 3]),
             yaw_misalign_deg=jnp.degrees(misalign),
             closing_axis_tilt_deg=jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(closing[2]) / (jnp.linalg.norm(closing) + 1e-9), 0, 1))),
             tcp_height=tcp[2] - cube[2],
@@ -89,6 +92,9 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
     f = jax.device_get(run(key))
     stage = np.asarray(f["stage"])
     in2 = stage == 2
+    speed = np.asarray(f["cube_speed"])
+    fastest = speed.argmax(axis=0)
+    stage_at_fastest = stage[fastest, np.arange(num_envs)]
     mean2 = lambda x: float(np.asarray(x)[in2].mean()) if in2.any() else float("nan")  # noqa: E731
 
     def quantiles2(x):
@@ -107,6 +113,16 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
         stage2_grip_action=mean2(f["grip_action"]),
         stage2_one_pad_touching=mean2(np.asarray(f["pads_touching"]) == 1),
         stage2_both_pads_touching=mean2(np.asarray(f["pads_touching"]) == 2),
+        # The fastest the cube moved in each episode: a cube squeezed out of closing pads or
+        # struck by a finger leaves at metres per second, a pushed one at centimetres.
+        episode_max_cube_speed_10_50_90=[float(q) for q in np.quantile(speed.max(axis=0), [0.1, 0.5, 0.9])],
+        # When (step) and in which stage that happened: a left-arm strike in stage 1 early on,
+        # or the right arm's approach in stage 2.
+        episode_max_cube_speed_step_10_50_90=[float(q) for q in np.quantile(fastest, [0.1, 0.5, 0.9])],
+        episode_max_cube_speed_stage_share=[
+            float(x) for x in np.bincount(stage_at_fastest, minlength=STAGES + 1)[1:] / num_envs
+        ],
+        final_cube_y_10_50_90=[float(q) for q in np.quantile(np.asarray(f["cube_y"])[-1], [0.1, 0.5, 0.9])],
         stage2_quantiles_10_50_90={
             k: quantiles2(f[k])
             for k in (
@@ -121,6 +137,7 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
                 "left_tcp_distance",
                 "cube_y",
                 "cube_z",
+                "cube_speed",
             )
         },
     )
