@@ -98,8 +98,8 @@ def pick_cube_reward(
     the cube earns within 0.1 of 21 of a TCP at its centre), and pay most where the TCP
     comes down centred (coming down beside the cube pushes it); and inside the grasp box
     around the cube the finger-opening term rewards fingers closed on the cube instead of the
-    open 0.07, so closing there pays before the grasp does. `right_opening` is the distance between the
-    right fingers (their frames, as ManiSkill's links; = the pads' inner gap).
+    open 0.07, so closing there pays before the grasp does. `right_opening` is the distance
+    between the right fingers (their frames, as ManiSkill's links; = the pads' inner gap).
     """
     stage1 = 0.5 * (
         reach(jnp.linalg.norm(cube_pos - left_tcp)) + 1.0 - jnp.tanh(5.0 * jnp.maximum(0.05 - cube_pos[1], 0.0))
@@ -110,13 +110,14 @@ def pick_cube_reward(
     opening_target = OPEN_FINGER_OPENING
     right_reach = reach(right_dist)
     if grasp_shaping:
-        in_grasp_box = (jnp.linalg.norm(right_offset[:2]) <= GRASP_BOX_XY) & (jnp.abs(right_offset[2]) <= GRASP_BOX_Z)
+        right_xy = jnp.linalg.norm(right_offset[:2])
+        in_grasp_box = (right_xy <= GRASP_BOX_XY) & (jnp.abs(right_offset[2]) <= GRASP_BOX_Z)
         opening_target = jnp.where(in_grasp_box, CLOSED_FINGER_OPENING, opening_target)
         # Aligned descent: height progress pays in proportion to the xy alignment, so the
         # rewarded path is "centre over the cube, then come down", not "come down beside it".
         # With a plain sharp reach, a TCP at cube height 2.6 cm off (a pad on the cube: it
         # gets pushed) earned more than one centred 3 cm above it (the pre-grasp posture).
-        aligned = 1.0 - jnp.tanh(40.0 * jnp.linalg.norm(right_offset[:2]))
+        aligned = 1.0 - jnp.tanh(40.0 * right_xy)
         lowered = 1.0 - jnp.tanh(30.0 * jnp.abs(right_offset[2]))
         right_reach = 0.5 * (right_reach + aligned * (0.25 + 0.75 * lowered))
     # Both terms with ManiSkill's scale 5 (it was 10 here before the thirteenth session).
