@@ -1,6 +1,7 @@
 """Where does a Pick Cube PPO policy get stuck? Stage occupancy of a checkpoint's rollouts.
 
   python bench/pick_cube_stages.py RUN_DIR [--checkpoint best|latest] [--envs 512] [--sample]
+                                    [--close-in-grasp-box]
 
 Loads the checkpoint into the trainer of the run's config and rolls out one episode per
 env (the mean action, or with --sample the policy's Gaussian), at the run's randomisation
@@ -14,7 +15,13 @@ stage. Prints one JSON line:
 the step and the stage where it did, and `final_cube_y_10_50_90` where the cube ended up.
 A policy that hovers with open fingers next to the cube shows stage 2 near 1, a small
 distance, a gap near the open 0.08 and few pad contacts. The quantiles add `opening`, the
-finger opening the reward reads (pad-centre gap minus both 8 mm pad radii).
+finger opening the reward reads (pad-centre gap minus both 8 mm pad radii), and
+`grip_mean` / `grip_std`, the policy's own gripper mean before the [-1, 1] clip and its std: a
+mean far above 1 means the policy's noise almost never closes the hand.
+--close-in-grasp-box is a counterfactual: the gripper action is overridden to -1 (close)
+whenever the right TCP is inside the grasp-shaping box around the cube (GRASP_BOX_XY, GRASP_BOX_Z),
+the arm still follows the policy. It tells whether the policy's posture is one closing away
+from a grasp (stage 3 reached) or would need a different approach.
 """
 
 from __future__ import annotations
@@ -29,13 +36,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax_kernels.api import make_trainer
+from jax_kernels.envs.pick_cube import GRASP_BOX_XY, GRASP_BOX_Z
 from jax_kernels.envs.two_panda import contact_touching
 from jax_kernels.rma.policy import network_input
 
 STAGES = 6
 
 
-def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
+def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box: bool = False) -> dict:
     env = trainer.env
     if env.spec.name != "two_robot_pick_cube":
         raise SystemExit(f"this diagnostic is for two_robot_pick_cube, the run's task is {env.spec.name}")
@@ -52,6 +60,9 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
         _, stage, _ = env.reward(data, state.task)
         cube = data.qpos[env.cube_qpos : env.cube_qpos + 3]
         tcp = data.site_xpos[env.right.tcp_site]
+        in_box = (jnp.linalg.norm((cube - tcp)[:2]) <= GRASP_BOX_XY) & (jnp.abs(cube[2] - tcp[2]) <= GRASP_BOX_Z)
+        if close_in_grasp_box:
+            action = action.at[-1].set(jnp.where(in_box, -1.0, action[-1]))
         pad_pos = data.geom_xpos[pads]
         touching = [contact_touching(data, int(p), env.cube_geom) for p in pads]
         quat = data.qpos[env.cube_qpos + 3 : env.cube_qpos + 7]
@@ -74,6 +85,9 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
             gap=jnp.linalg.norm(pad_pos[0] - pad_pos[1]),
             opening=env.finger_opening(data, env.right),
             grip_action=action[-1],
+            grip_mean=mean[-1],
+            grip_std=jnp.exp(log_std[-1]) * jnp.ones_like(mean[-1]),
+            in_grasp_box=in_box,
             pads_touching=touching[0].astype(jnp.int32) + touching[1].astype(jnp.int32),
         )
         return env.step(state, action), facts
@@ -105,6 +119,8 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
     return dict(
         num_envs=num_envs,
         sampled_actions=sample,
+        close_in_grasp_box=close_in_grasp_box,
+        stage2_in_grasp_box=mean2(f["in_grasp_box"]),
         stage_fraction=[float((stage == s).mean()) for s in range(1, STAGES + 1)],
         reached_stage=[float((stage >= s).any(axis=0).mean()) for s in range(1, STAGES + 1)],
         stage2_tcp_distance_m=mean2(f["tcp_distance"]),
@@ -132,6 +148,8 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key) -> dict:
                 "gap",
                 "opening",
                 "grip_action",
+                "grip_mean",
+                "grip_std",
                 "yaw_misalign_deg",
                 "closing_axis_tilt_deg",
                 "left_tcp_distance",
@@ -150,6 +168,11 @@ def main() -> None:
     parser.add_argument("--envs", type=int, default=512)
     parser.add_argument("--sample", action="store_true", help="sample actions instead of the mean")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--close-in-grasp-box",
+        action="store_true",
+        help="counterfactual: close the gripper whenever the right TCP is inside the grasp box",
+    )
     args = parser.parse_args()
     cfg = tomllib.loads((args.run_dir / "config.toml").read_text())
     checkpoint = args.run_dir / "checkpoints" / args.checkpoint
@@ -162,7 +185,7 @@ def main() -> None:
         checkpoint=args.checkpoint,
         global_env_steps=trainer.global_env_steps,
         device=jax.devices()[0].device_kind,
-        **rollout_stats(trainer, args.envs, args.sample, jax.random.PRNGKey(args.seed)),
+        **rollout_stats(trainer, args.envs, args.sample, jax.random.PRNGKey(args.seed), args.close_in_grasp_box),
     )
     print(json.dumps(line))
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax_kernels.agents.networks import Critic, GaussianActor
-from jax_kernels.agents.ppo import PpoConfig, compute_gae, gaussian_log_prob, ppo_loss
+from jax_kernels.agents.ppo import PpoConfig, action_bound_loss, compute_gae, gaussian_log_prob, ppo_loss
 
 
 def numpy_gae(rewards, values, next_values, dones, terminated, gamma, lam):
@@ -55,7 +55,7 @@ def numpy_mlp(params, x, final_tanh=False):
 def test_ppo_loss_matches_numpy():
     rng = np.random.default_rng(1)
     B, obs_dim, act_dim = 64, 7, 3
-    cfg = PpoConfig(hidden_sizes=(16, 16), clip_coef=0.2, vf_coef=0.5, ent_coef=0.01)
+    cfg = PpoConfig(hidden_sizes=(16, 16), clip_coef=0.2, vf_coef=0.5, ent_coef=0.01, action_bound_coef=0.3)
     actor, critic = GaussianActor(cfg.hidden_sizes, act_dim, -0.5), Critic(cfg.hidden_sizes)
     obs = rng.normal(size=(B, obs_dim)).astype(np.float32)
     a_params = actor.init(jax.random.PRNGKey(0), obs)
@@ -63,6 +63,10 @@ def test_ppo_loss_matches_numpy():
     # Perturb the log-std so the ratio moves away from 1 (clipping active on some samples).
     a_params = jax.tree.map(lambda x: x, a_params)
     a_params["params"]["log_std"] = jnp.asarray(rng.normal(scale=0.3, size=act_dim) - 0.5, jnp.float32)
+    # Scale the output layer so that some means leave the [-1, 1] action box (bound term active).
+    mlp = a_params["params"]["MLP_0"]
+    last = max(mlp, key=lambda k: int(k.split("_")[1]))
+    mlp[last]["kernel"] = mlp[last]["kernel"] * 100.0
     action = rng.normal(size=(B, act_dim)).astype(np.float32)
     old_log_prob = rng.normal(scale=0.5, size=B).astype(np.float32) - 4.0
     old_value = rng.normal(size=B).astype(np.float32)
@@ -82,7 +86,9 @@ def test_ppo_loss_matches_numpy():
     clipped = old_value + np.clip(value - old_value, -0.2, 0.2)
     v_loss = 0.5 * np.maximum((value - returns) ** 2, (clipped - returns) ** 2).mean()
     entropy = np.sum(log_std + 0.5 * (1 + np.log(2 * np.pi)))
-    ref_total = pg - 0.01 * entropy + 0.5 * v_loss
+    bound = np.sum(np.maximum(np.abs(mean) - 1.0, 0.0) ** 2, axis=-1).mean()
+    ref_total = pg - 0.01 * entropy + 0.5 * v_loss + 0.3 * bound
+    assert bound > 0, "test inputs should put some means outside the action box"
     assert 0 < float(aux["clip_frac"]) < 1, "test inputs should exercise clipping"
     np.testing.assert_allclose(float(aux["pg_loss"]), pg, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(float(aux["v_loss"]), v_loss, rtol=1e-4, atol=1e-5)
@@ -96,3 +102,13 @@ def test_gaussian_log_prob_matches_numpy():
     log_std = rng.normal(size=(10, 4)) * 0.3
     ref = np.sum(-0.5 * ((x - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi), axis=-1)
     np.testing.assert_allclose(np.asarray(gaussian_log_prob(mean, log_std, x)), ref, rtol=1e-5)
+
+
+def test_action_bound_loss_is_zero_inside_the_box_and_pulls_outside_means_back():
+    mean = jnp.array([[0.3, -0.99, 1.0], [1.5, -2.0, 0.0]])
+    # Only 1.5 and -2.0 are outside: (0.5^2 + 1.0^2) / 2 rows.
+    np.testing.assert_allclose(float(action_bound_loss(mean)), (0.25 + 1.0) / 2, rtol=1e-6)
+    grad = np.asarray(jax.grad(action_bound_loss)(mean))
+    assert np.all(grad[0] == 0) and grad[1, 2] == 0
+    # Gradient descent moves the outside means towards the box.
+    assert grad[1, 0] > 0 and grad[1, 1] < 0

@@ -37,6 +37,10 @@ class PpoConfig:
     update_epochs: int = 4
     num_minibatches: int = 32
     ent_coef: float = 0.0
+    # Penalty on the policy mean beyond the [-1, 1] box the env clips actions to: there every
+    # sample of a dimension clips to the same action, so nothing stops the mean drifting on
+    # and the noise stops exploring the other side (docs/config.md).
+    action_bound_coef: float = 0.0
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     target_kl: float = 0.1
@@ -110,6 +114,11 @@ def compute_gae(rewards, values, next_values, dones, terminated, gamma, lam):
     return advantages, advantages + values
 
 
+def action_bound_loss(mean):
+    """Mean over the batch of sum_j max(|mean_j| - 1, 0)^2: zero inside the action box."""
+    return jnp.sum(jnp.square(jnp.maximum(jnp.abs(mean) - 1.0, 0.0)), axis=-1).mean()
+
+
 def ppo_loss(actor_params, critic_params, actor, critic, batch, cfg: PpoConfig):
     """Clipped PPO loss; returns (total, aux dict)."""
     obs, action, old_log_prob, old_value, advantages, returns = batch
@@ -128,6 +137,8 @@ def ppo_loss(actor_params, critic_params, actor, critic, batch, cfg: PpoConfig):
         v_loss = 0.5 * ((value - returns) ** 2).mean()
     entropy = gaussian_entropy(log_std).mean()
     total = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
+    if cfg.action_bound_coef > 0:
+        total = total + cfg.action_bound_coef * action_bound_loss(mean)
     approx_kl = ((ratio - 1.0) - log_ratio).mean()
     clip_frac = (jnp.abs(ratio - 1.0) > cfg.clip_coef).mean()
     return total, dict(pg_loss=pg_loss, v_loss=v_loss, entropy=entropy, approx_kl=approx_kl, clip_frac=clip_frac)

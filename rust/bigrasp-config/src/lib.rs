@@ -300,6 +300,8 @@ pub struct PpoConfig {
     pub update_epochs: u32,
     pub num_minibatches: u32,
     pub ent_coef: f64,
+    /// Penalty on the policy mean beyond [-1, 1], the action box the env clips to.
+    pub action_bound_coef: f64,
     pub vf_coef: f64,
     pub max_grad_norm: f64,
     /// Stop the epoch loop once a minibatch's approximate KL exceeds this.
@@ -324,6 +326,7 @@ impl Default for PpoConfig {
             update_epochs: 4,
             num_minibatches: 32,
             ent_coef: 0.0,
+            action_bound_coef: 0.0,
             vf_coef: 0.5,
             max_grad_norm: 0.5,
             target_kl: 0.1,
@@ -573,6 +576,7 @@ impl PipelineConfig {
         check!("ppo.update_epochs", p.update_epochs, |v| (1..=100).contains(&v), "1 to 100");
         check!("ppo.num_minibatches", p.num_minibatches, |v| (1..=4096).contains(&v), "1 to 4096");
         check!("ppo.ent_coef", p.ent_coef, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
+        check!("ppo.action_bound_coef", p.action_bound_coef, |v: f64| (0.0..=100.0).contains(&v), "0 to 100");
         check!("ppo.vf_coef", p.vf_coef, |v: f64| v > 0.0 && v <= 10.0, "greater than 0, at most 10");
         check!("ppo.max_grad_norm", p.max_grad_norm, |v: f64| v > 0.0, "greater than 0");
         check!("ppo.target_kl", p.target_kl, |v: f64| v > 0.0, "greater than 0 (use a large value to disable)");
