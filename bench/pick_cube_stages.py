@@ -19,7 +19,7 @@ finger opening the reward reads (pad-centre gap minus both 8 mm pad radii), and
 `grip_mean` / `grip_std`, the policy's own gripper mean before the [-1, 1] clip and its std: a
 mean far above 1 means the policy's noise almost never closes the hand.
 --close-in-grasp-box is a counterfactual: the gripper action is overridden to -1 (close)
-whenever the right TCP is inside the grasp-shaping box around the cube (GRASP_BOX_XY, GRASP_BOX_Z),
+whenever the right TCP is inside the grasp-shaping box around the cube (`in_grasp_box`),
 the arm still follows the policy. It tells whether the policy's posture is one closing away
 from a grasp (stage 3 reached) or would need a different approach.
 """
@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax_kernels.api import make_trainer
-from jax_kernels.envs.pick_cube import GRASP_BOX_XY, GRASP_BOX_Z
+from jax_kernels.envs.pick_cube import in_grasp_box
 from jax_kernels.envs.two_panda import contact_touching
 from jax_kernels.rma.policy import network_input
 
@@ -60,7 +60,7 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
         _, stage, _ = env.reward(data, state.task)
         cube = data.qpos[env.cube_qpos : env.cube_qpos + 3]
         tcp = data.site_xpos[env.right.tcp_site]
-        in_box = (jnp.linalg.norm((cube - tcp)[:2]) <= GRASP_BOX_XY) & (jnp.abs(cube[2] - tcp[2]) <= GRASP_BOX_Z)
+        in_box = in_grasp_box(cube - tcp)
         if close_in_grasp_box:
             action = action.at[-1].set(jnp.where(in_box, -1.0, action[-1]))
         pad_pos = data.geom_xpos[pads]
@@ -86,7 +86,7 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
             opening=env.finger_opening(data, env.right),
             grip_action=action[-1],
             grip_mean=mean[-1],
-            grip_std=jnp.exp(log_std[-1]) * jnp.ones_like(mean[-1]),
+            grip_std=jnp.exp(log_std[-1]),
             in_grasp_box=in_box,
             pads_touching=touching[0].astype(jnp.int32) + touching[1].astype(jnp.int32),
         )

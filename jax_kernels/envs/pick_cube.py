@@ -73,6 +73,11 @@ def reach(d):
     return 1.0 - jnp.tanh(5.0 * d)
 
 
+def in_grasp_box(right_offset) -> jax.Array:
+    """The right TCP is inside the grasp-shaping box; `right_offset` = cube centre - TCP."""
+    return (jnp.linalg.norm(right_offset[:2]) <= GRASP_BOX_XY) & (jnp.abs(right_offset[2]) <= GRASP_BOX_Z)
+
+
 def pick_cube_reward(
     cube_pos,
     goal,
@@ -111,8 +116,7 @@ def pick_cube_reward(
     right_reach = reach(right_dist)
     if grasp_shaping:
         right_xy = jnp.linalg.norm(right_offset[:2])
-        in_grasp_box = (right_xy <= GRASP_BOX_XY) & (jnp.abs(right_offset[2]) <= GRASP_BOX_Z)
-        opening_target = jnp.where(in_grasp_box, CLOSED_FINGER_OPENING, opening_target)
+        opening_target = jnp.where(in_grasp_box(right_offset), CLOSED_FINGER_OPENING, opening_target)
         # Aligned descent: height progress pays in proportion to the xy alignment, so the
         # rewarded path is "centre over the cube, then come down", not "come down beside it".
         # With a plain sharp reach, a TCP at cube height 2.6 cm off (a pad on the cube: it
