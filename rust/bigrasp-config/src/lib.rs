@@ -689,7 +689,7 @@ impl PipelineConfig {
             }
         }
         let batch = self.steps_per_iteration();
-        if self.train.algorithm == Algorithm::Ppo && batch % u64::from(p.num_minibatches) != 0 {
+        if self.train.algorithm == Algorithm::Ppo && !batch.is_multiple_of(u64::from(p.num_minibatches)) {
             return Err(ConfigError::Inconsistent {
                 file: file.to_path_buf(),
                 message: format!(

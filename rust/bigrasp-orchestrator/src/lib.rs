@@ -67,6 +67,8 @@ pub enum KernelValue {
 
 /// Named arrays from one kernel call, in the kernels' order.
 pub type KernelOutput = Vec<(String, KernelValue)>;
+/// PNG bytes of the (first, second) image of each preference query.
+pub type QueryImagePairs = Vec<(Vec<u8>, Vec<u8>)>;
 
 /// What the task registry reports about one task.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -185,7 +187,7 @@ pub trait Trainer {
     }
     /// PNG images (first, second) of each pair the last `sample_queries` returned,
     /// rendered by the task's third-person camera at `width` x `height`.
-    fn query_images(&mut self, width: u32, height: u32) -> Result<Vec<(Vec<u8>, Vec<u8>)>, KernelError> {
+    fn query_images(&mut self, width: u32, height: u32) -> Result<QueryImagePairs, KernelError> {
         let _ = (width, height);
         Err(KernelError::new("this trainer renders no query images"))
     }

@@ -305,7 +305,7 @@ impl PreferenceLoop {
         if self.pending.as_ref().is_some_and(|h| h.is_finished()) {
             self.collect_pending(trainer)?;
         }
-        if iteration % self.query_every == 0 {
+        if iteration.is_multiple_of(self.query_every) {
             if self.pending.is_some() {
                 self.counts.rounds_deferred += 1;
             } else if let Some(handle) = self.start_round(trainer)? {

@@ -7,7 +7,7 @@
 
 use std::path::Path;
 
-use bigrasp_orchestrator::{Backend, KernelError, KernelOutput, KernelValue, MemoryEstimate, TaskInfo, Trainer};
+use bigrasp_orchestrator::{Backend, KernelError, KernelOutput, KernelValue, MemoryEstimate, QueryImagePairs, TaskInfo, Trainer};
 use bigrasp_orchestrator::export::{ColumnData, RowChunk, RowColumn, RowStream};
 use numpy::{PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods};
 use pyo3::prelude::*;
@@ -274,7 +274,7 @@ impl Trainer for PyTrainer {
         with_py(|py| kernel_output(&self.handle.bind(py).call_method0("train_reward")?))
     }
 
-    fn query_images(&mut self, width: u32, height: u32) -> Result<Vec<(Vec<u8>, Vec<u8>)>, KernelError> {
+    fn query_images(&mut self, width: u32, height: u32) -> Result<QueryImagePairs, KernelError> {
         with_py(|py| self.handle.bind(py).call_method1("query_images", (width, height))?.extract())
     }
 
