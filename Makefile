@@ -7,7 +7,7 @@ STAMP := $(VENV)/.deps-installed
 # Compiled XLA programs are cached here and shared by all test processes.
 export BIGRASP_JAX_CACHE ?= $(CURDIR)/.cache/jax
 
-.PHONY: run test build test-rust-build test-rust test-python install-cuda device-bundle clean
+.PHONY: run test build test-rust-build test-rust test-python lint install-cuda device-bundle clean
 
 $(STAMP): requirements-dev.txt
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,11 @@ test-python: build
 test:
 	$(MAKE) -j2 --output-sync=target $(STAMP) test-rust-build
 	$(MAKE) build test-rust test-python
+
+# Formatting (rustfmt.toml) and clippy, warnings as errors; not part of `make test`.
+lint:
+	cargo fmt --all -- --check
+	cargo clippy --release --workspace --all-targets -q -- -D warnings
 
 # Replace the CPU JAX with CUDA JAX (NVIDIA GPU machines with network access).
 install-cuda: build

@@ -408,7 +408,8 @@ fn process_run_dir(backend: &dyn Backend, cfg: &PipelineConfig, root: &Path) -> 
 /// The summary of a run that finished (not interrupted), if it did.
 fn finished_summary(run: &RunDir) -> Result<Option<serde_json::Value>> {
     let Ok(bytes) = std::fs::read(run.summary()) else { return Ok(None) };
-    let summary: serde_json::Value = serde_json::from_slice(&bytes).with_context(|| format!("reading {}", run.summary().display()))?;
+    let summary: serde_json::Value =
+        serde_json::from_slice(&bytes).with_context(|| format!("reading {}", run.summary().display()))?;
     let interrupted = summary.get("interrupted").and_then(serde_json::Value::as_bool).unwrap_or(true);
     Ok((!interrupted).then_some(summary))
 }
@@ -453,7 +454,9 @@ fn cmd_inspect(cli: &Cli, args: &InspectArgs) -> Result<i32> {
     // Copied without their state.npz (scripts/pack_runs.sh): they resume with fresh envs.
     let portable_only: Vec<&String> =
         checkpoints.iter().filter(|name| bigrasp_store::is_portable_only(&run.checkpoint(name))).collect();
-    let to_json = |row: &Vec<(String, Value)>| serde_json::Value::Object(row.iter().map(|(k, v)| (k.clone(), v.to_json())).collect());
+    let to_json = |row: &Vec<(String, Value)>| {
+        serde_json::Value::Object(row.iter().map(|(k, v)| (k.clone(), v.to_json())).collect())
+    };
     if cli.json {
         let out = serde_json::json!({
             "run_dir": run.root,
@@ -482,12 +485,24 @@ fn cmd_inspect(cli: &Cli, args: &InspectArgs) -> Result<i32> {
         println!("evaluations (env_steps: success_once / success_at_end / return):");
         for row in &evals {
             let get = |key: &str| row.iter().find(|(k, _)| k == key).map_or("-".into(), |(_, v)| fmt_value(v));
-            println!("  {:>12}: {} / {} / {}", get("env_steps"), get("success_once"), get("success_at_end"), get("episode_return"));
+            println!(
+                "  {:>12}: {} / {} / {}",
+                get("env_steps"),
+                get("success_once"),
+                get("success_at_end"),
+                get("episode_return")
+            );
         }
     }
     let listed: Vec<String> = checkpoints
         .iter()
-        .map(|name| if portable_only.contains(&name) { format!("{name} (portable: resumes with fresh envs)") } else { name.clone() })
+        .map(|name| {
+            if portable_only.contains(&name) {
+                format!("{name} (portable: resumes with fresh envs)")
+            } else {
+                name.clone()
+            }
+        })
         .collect();
     println!("checkpoints {}", if listed.is_empty() { "none".into() } else { listed.join(", ") });
     Ok(0)
@@ -500,7 +515,10 @@ fn cmd_tasks(cli: &Cli, backend: &dyn Backend) -> Result<i32> {
         println!("{}", serde_json::to_string(&tasks)?);
         return Ok(0);
     }
-    println!("{:<26} {:>8} {:>5} {:>5} {:>6} {:>8}  description", "task", "episode", "obs", "priv", "action", "control");
+    println!(
+        "{:<26} {:>8} {:>5} {:>5} {:>6} {:>8}  description",
+        "task", "episode", "obs", "priv", "action", "control"
+    );
     for t in tasks {
         println!(
             "{:<26} {:>8} {:>5} {:>5} {:>6} {:>6.0}Hz  {}",
@@ -529,7 +547,10 @@ fn cmd_bench(cli: &Cli, args: &BenchArgs, backend: &dyn Backend) -> Result<i32> 
     backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
     check_task(backend, &cfg, args.config.as_deref().unwrap_or(Path::new("(defaults)")))?;
     if !cli.quiet {
-        eprintln!("benchmarking {} at {} envs for {} iterations (compiling first)...", cfg.task.name, cfg.task.num_envs, args.iters);
+        eprintln!(
+            "benchmarking {} at {} envs for {} iterations (compiling first)...",
+            cfg.task.name, cfg.task.num_envs, args.iters
+        );
     }
     let result = backend.bench(&cfg.to_json(), args.iters, args.physics_only).map_err(OrchestratorError::from)?;
     println!("{}", if cli.json { result.to_string() } else { serde_json::to_string_pretty(&result)? });
@@ -541,10 +562,14 @@ fn cmd_vlm_check(cli: &Cli, args: &VlmCheckArgs, backend: &dyn Backend) -> Resul
     backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
     let task = check_task(backend, &cfg, &args.config)?;
     // A bad prompt file or a missing key variable is bad input (exit 2), before any request.
-    let teacher = bigrasp_orchestrator::preference::new_vlm_teacher(&cfg).map_err(|e| BadInput(format!("{}: {e}", args.config.display())))?;
+    let teacher = bigrasp_orchestrator::preference::new_vlm_teacher(&cfg)
+        .map_err(|e| BadInput(format!("{}: {e}", args.config.display())))?;
     let size = cfg.preference.image_size;
     if !cli.quiet {
-        eprintln!("rendering one {size}x{size} pair of {} and asking {} at {} ...", task.name, cfg.vlm_teacher.model, cfg.vlm_teacher.base_url);
+        eprintln!(
+            "rendering one {size}x{size} pair of {} and asking {} at {} ...",
+            task.name, cfg.vlm_teacher.model, cfg.vlm_teacher.base_url
+        );
     }
     let (first, second) = backend.render_pair(&cfg.to_json(), size).map_err(OrchestratorError::from)?;
     if let Some(dir) = &args.save_images {
@@ -552,9 +577,11 @@ fn cmd_vlm_check(cli: &Cli, args: &VlmCheckArgs, backend: &dyn Backend) -> Resul
         std::fs::write(dir.join("first.png"), &first)?;
         std::fs::write(dir.join("second.png"), &second)?;
     }
-    let query = bigrasp_teacher::Query::new(0, 0, 1, vec![0.0], vec![0.0], task.description.clone()).with_images(first, second);
+    let query =
+        bigrasp_teacher::Query::new(0, 0, 1, vec![0.0], vec![0.0], task.description.clone()).with_images(first, second);
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    let answers = runtime.block_on(teacher.label_detailed(std::slice::from_ref(&query))).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let answers =
+        runtime.block_on(teacher.label_detailed(std::slice::from_ref(&query))).map_err(|e| anyhow::anyhow!("{e}"))?;
     let (record, detail) = answers.into_iter().next().context("the teacher returned no answer")?;
     let outcome = serde_json::to_value(detail.outcome)?;
     let report = serde_json::json!({
@@ -576,7 +603,14 @@ fn cmd_vlm_check(cli: &Cli, args: &VlmCheckArgs, backend: &dyn Backend) -> Resul
     } else {
         println!("stage 1 answer:\n{}\n", record.raw_stage1.as_deref().unwrap_or("(none)"));
         println!("stage 2 answer:\n{}\n", record.raw_stage2.as_deref().unwrap_or("(none)"));
-        println!("label {} ({}), {} ms, {} attempt(s){}", record.label.as_i8(), outcome.as_str().unwrap_or("?"), detail.latency_ms, detail.attempts, if detail.cache_hit { ", from the cache" } else { "" });
+        println!(
+            "label {} ({}), {} ms, {} attempt(s){}",
+            record.label.as_i8(),
+            outcome.as_str().unwrap_or("?"),
+            detail.latency_ms,
+            detail.attempts,
+            if detail.cache_hit { ", from the cache" } else { "" }
+        );
         if let Some(reason) = &detail.reason {
             println!("reason: {reason}");
         }
@@ -586,7 +620,13 @@ fn cmd_vlm_check(cli: &Cli, args: &VlmCheckArgs, backend: &dyn Backend) -> Resul
 }
 
 fn cmd_report(cli: &Cli, args: &ReportArgs, backend: &dyn Backend) -> Result<i32> {
-    let bad = |e: bigrasp_report::ReportError| if e.is_bad_input() { anyhow::Error::new(BadInput(e.to_string())) } else { e.into() };
+    let bad = |e: bigrasp_report::ReportError| {
+        if e.is_bad_input() {
+            anyhow::Error::new(BadInput(e.to_string()))
+        } else {
+            e.into()
+        }
+    };
     // Every run directory and table is checked before anything is rendered or written.
     for dir in &args.run_dirs {
         bigrasp_report::RunData::load(dir).map_err(bad)?;
@@ -596,21 +636,37 @@ fn cmd_report(cli: &Cli, args: &ReportArgs, backend: &dyn Backend) -> Result<i32
     let mut opts = bigrasp_report::ReportOptions::default();
     if args.video > 0 {
         if args.video > 64 || !(16..=512).contains(&args.video_size) {
-            let msg = format!("--video {} --video-size {}: at most 64 envs of 16 to 512 px", args.video, args.video_size);
+            let msg =
+                format!("--video {} --video-size {}: at most 64 envs of 16 to 512 px", args.video, args.video_size);
             return Err(BadInput(msg).into());
         }
         let run = open_run(first)?;
         let cfg = load_run_config(&run, &[])?;
-        let (name, dir) = bigrasp_report::pick_checkpoint(&run.root, &args.checkpoint)
-            .ok_or_else(|| BadInput(format!("{}: no complete base checkpoint (best or latest) to render --video with", run.root.display())))?;
+        let (name, dir) = bigrasp_report::pick_checkpoint(&run.root, &args.checkpoint).ok_or_else(|| {
+            BadInput(format!(
+                "{}: no complete base checkpoint (best or latest) to render --video with",
+                run.root.display()
+            ))
+        })?;
         backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
         if !cli.quiet {
-            eprintln!("rendering one episode of {} envs with checkpoint `{name}` at {} px (compiling first)...", args.video, args.video_size);
+            eprintln!(
+                "rendering one episode of {} envs with checkpoint `{name}` at {} px (compiling first)...",
+                args.video, args.video_size
+            );
         }
-        let frames = backend.render_episode(&cfg.to_json(), &dir, args.video, args.video_size).map_err(OrchestratorError::from)?;
+        let frames = backend
+            .render_episode(&cfg.to_json(), &dir, args.video, args.video_size)
+            .map_err(OrchestratorError::from)?;
         std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
         let gif = out.join(bigrasp_report::GIF_NAME);
-        let (width, height) = bigrasp_report::write_gif(&gif, &frames, args.video, args.video_size, bigrasp_report::video::FRAME_DELAY_CS)?;
+        let (width, height) = bigrasp_report::write_gif(
+            &gif,
+            &frames,
+            args.video,
+            args.video_size,
+            bigrasp_report::video::FRAME_DELAY_CS,
+        )?;
         opts.video = Some(bigrasp_report::VideoEmbed {
             file: bigrasp_report::GIF_NAME.into(),
             run_dir: run.root.clone(),
@@ -627,7 +683,12 @@ fn cmd_report(cli: &Cli, args: &ReportArgs, backend: &dyn Backend) -> Result<i32
         println!("{}", serde_json::to_string(&summary)?);
     } else {
         let video = if summary.video.is_some() { format!(", {}", bigrasp_report::GIF_NAME) } else { String::new() };
-        println!("report in {} ({} plots, {} skipped{video})", summary.report.display(), summary.plots.len(), summary.skipped.len());
+        println!(
+            "report in {} ({} plots, {} skipped{video})",
+            summary.report.display(),
+            summary.plots.len(),
+            summary.skipped.len()
+        );
     }
     Ok(0)
 }
@@ -658,7 +719,13 @@ fn cmd_export(cli: &Cli, args: &ExportArgs, backend: &dyn Backend) -> Result<i32
     } else if summary.interrupted {
         println!("interrupted: nothing written to {}", summary.out.display());
     } else {
-        println!("{} rows ({} batches) of {} written to {}", summary.rows, summary.batches, args.what, summary.out.display());
+        println!(
+            "{} rows ({} batches) of {} written to {}",
+            summary.rows,
+            summary.batches,
+            args.what,
+            summary.out.display()
+        );
     }
     Ok(if summary.interrupted { EXIT_INTERRUPTED } else { 0 })
 }

@@ -537,7 +537,12 @@ impl PipelineConfig {
                 }
             };
         }
-        check!("run.name", &self.run.name, |n: &String| valid_name(n), "1-64 characters of letters, digits, '-', '_', '.'");
+        check!(
+            "run.name",
+            &self.run.name,
+            |n: &String| valid_name(n),
+            "1-64 characters of letters, digits, '-', '_', '.'"
+        );
         check!("task.name", &self.task.name, |n: &String| !n.is_empty(), "a task from `bigrasp-pipeline tasks`");
         check!("task.num_envs", self.task.num_envs, |v| (1..=262_144).contains(&v), "1 to 262144");
         if let Some(len) = self.task.episode_length {
@@ -588,20 +593,38 @@ impl PipelineConfig {
         check!("ppo.reward_scale", p.reward_scale, |v: f64| v > 0.0 && v.is_finite(), "greater than 0");
         check!("train.total_env_steps", self.train.total_env_steps, |v| v >= 1, "at least 1");
         check!("train.checkpoint_every", self.train.checkpoint_every, |v| v >= 1, "at least 1");
-        check!("train.rollback_lr_factor", self.train.rollback_lr_factor, |v: f64| v > 0.0 && v < 1.0, "greater than 0, less than 1");
+        check!(
+            "train.rollback_lr_factor",
+            self.train.rollback_lr_factor,
+            |v: f64| v > 0.0 && v < 1.0,
+            "greater than 0, less than 1"
+        );
         check!("eval.num_envs", self.eval.num_envs, |v| (1..=65_536).contains(&v), "1 to 65536");
         let r = &self.randomization;
         if r.end_step <= r.start_step {
-            return Err(range("randomization.end_step", r.end_step.to_string(), "greater than randomization.start_step"));
+            return Err(range(
+                "randomization.end_step",
+                r.end_step.to_string(),
+                "greater than randomization.start_step",
+            ));
         }
-        for (key, [lo, hi]) in [("randomization.scale", r.scale), ("randomization.density", r.density), ("randomization.friction", r.friction)] {
+        for (key, [lo, hi]) in [
+            ("randomization.scale", r.scale),
+            ("randomization.density", r.density),
+            ("randomization.friction", r.friction),
+        ] {
             if !(lo > 0.0 && lo <= hi && hi.is_finite()) {
                 return Err(range(key, format!("[{lo}, {hi}]"), "[low, high] with 0 < low <= high"));
             }
         }
         check!("randomization.disturbance_force", r.disturbance_force, |v: f64| (0.0..=100.0).contains(&v), "0 to 100");
         check!("randomization.disturbance_decay", r.disturbance_decay, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
-        check!("randomization.disturbance_probability", r.disturbance_probability, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
+        check!(
+            "randomization.disturbance_probability",
+            r.disturbance_probability,
+            |v: f64| (0.0..=1.0).contains(&v),
+            "0 to 1"
+        );
         check!("randomization.joint_noise", r.joint_noise, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
         check!("randomization.object_noise", r.object_noise, |v: f64| (0.0..=1.0).contains(&v), "0 to 1");
         check!("encoder.latent_size", self.encoder.latent_size, |v| (1..=1024).contains(&v), "1 to 1024");
@@ -624,9 +647,19 @@ impl PipelineConfig {
         check!("preference.queries_per_round", f.queries_per_round, |v| (1..=100_000).contains(&v), "1 to 100000");
         check!("preference.segment_length", f.segment_length, |v| (1..=1000).contains(&v), "1 to 1000");
         check!("preference.ensemble_size", f.ensemble_size, |v| (1..=16).contains(&v), "1 to 16");
-        check!("preference.reward_hidden_sizes", f.reward_hidden_sizes.len(), |n| (1..=8).contains(&n), "1 to 8 layers");
+        check!(
+            "preference.reward_hidden_sizes",
+            f.reward_hidden_sizes.len(),
+            |n| (1..=8).contains(&n),
+            "1 to 8 layers"
+        );
         check!("preference.reward_batch_size", f.reward_batch_size, |v| (1..=65_536).contains(&v), "1 to 65536");
-        check!("preference.reward_learning_rate", f.reward_learning_rate, |v: f64| v > 0.0 && v <= 1.0, "greater than 0, at most 1");
+        check!(
+            "preference.reward_learning_rate",
+            f.reward_learning_rate,
+            |v: f64| v > 0.0 && v <= 1.0,
+            "greater than 0, at most 1"
+        );
         check!("preference.reward_epochs", f.reward_epochs, |v| (1..=10_000).contains(&v), "1 to 10000");
         check!("preference.capacity", f.capacity, |v| (1..=10_000_000).contains(&v), "1 to 10000000");
         if let Err(e) = self.scripted_teacher.validate() {
@@ -640,20 +673,34 @@ impl PipelineConfig {
         if let Err(e) = self.vlm_teacher.validate() {
             let (value, allowed) = match &e {
                 VlmConfigError::Range { value, allowed, .. } => (value.clone(), (*allowed).to_string()),
-                VlmConfigError::Prompt { message, .. } => (self.vlm_teacher.prompt_file.display().to_string(), message.clone()),
+                VlmConfigError::Prompt { message, .. } => {
+                    (self.vlm_teacher.prompt_file.display().to_string(), message.clone())
+                }
             };
             return Err(range(&format!("vlm_teacher.{}", e.key()), value, &allowed));
         }
         if f.enabled {
             if self.train.algorithm != Algorithm::Sac {
-                return Err(range("preference.enabled", "true".into(), "true only with train.algorithm = \"sac\" (Bi-GRASP learns its reward off-policy)"));
+                return Err(range(
+                    "preference.enabled",
+                    "true".into(),
+                    "true only with train.algorithm = \"sac\" (Bi-GRASP learns its reward off-policy)",
+                ));
             }
             if f.capacity < f.reward_batch_size {
-                return Err(range("preference.capacity", f.capacity.to_string(), "at least preference.reward_batch_size"));
+                return Err(range(
+                    "preference.capacity",
+                    f.capacity.to_string(),
+                    "at least preference.reward_batch_size",
+                ));
             }
             let episode = self.task.episode_length.unwrap_or(u32::MAX);
             if f.segment_length > episode {
-                return Err(range("preference.segment_length", f.segment_length.to_string(), "at most task.episode_length"));
+                return Err(range(
+                    "preference.segment_length",
+                    f.segment_length.to_string(),
+                    "at most task.episode_length",
+                ));
             }
         }
         let a = &self.adaptation;
@@ -666,7 +713,11 @@ impl PipelineConfig {
         if a.enabled {
             // The adapter predicts the encoder's z: without an encoder there is nothing to adapt to.
             if !self.encoder.enabled {
-                return Err(range("adaptation.enabled", "true".into(), "true only with encoder.enabled = true (the adapter learns the encoder's z)"));
+                return Err(range(
+                    "adaptation.enabled",
+                    "true".into(),
+                    "true only with encoder.enabled = true (the adapter learns the encoder's z)",
+                ));
             }
             // The proprioception CNN's convolutions (kernels 9, 7, 5, 3; strides 2, 2, 1, 1) need 45+ steps.
             if self.task.history_length < 45 {
@@ -711,14 +762,16 @@ fn valid_name(name: &str) -> bool {
 
 /// Load a config file, apply `--set key=value` overrides, deserialize and validate.
 pub fn load(path: &Path, overrides: &[String]) -> Result<PipelineConfig, ConfigError> {
-    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { file: path.to_path_buf(), source })?;
+    let text =
+        std::fs::read_to_string(path).map_err(|source| ConfigError::Read { file: path.to_path_buf(), source })?;
     parse(&text, path, overrides)
 }
 
 /// Parse config text (named `file` in errors), apply overrides, validate.
 pub fn parse(text: &str, file: &Path, overrides: &[String]) -> Result<PipelineConfig, ConfigError> {
-    let mut table: toml::Table =
-        text.parse().map_err(|e: toml::de::Error| ConfigError::Syntax { file: file.to_path_buf(), message: e.to_string() })?;
+    let mut table: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| ConfigError::Syntax { file: file.to_path_buf(), message: e.to_string() })?;
     for arg in overrides {
         apply_override(&mut table, arg)?;
     }
@@ -738,25 +791,27 @@ pub fn parse(text: &str, file: &Path, overrides: &[String]) -> Result<PipelineCo
 /// `[64, 64]`, `"text"`), and bare words are taken as strings.
 pub fn apply_override(table: &mut toml::Table, arg: &str) -> Result<(), ConfigError> {
     let err = |message: String| ConfigError::Override { arg: arg.to_string(), message };
-    let (key, raw) = arg.split_once('=').ok_or_else(|| err("expected KEY=VALUE, e.g. ppo.learning_rate=1e-4".into()))?;
+    let (key, raw) =
+        arg.split_once('=').ok_or_else(|| err("expected KEY=VALUE, e.g. ppo.learning_rate=1e-4".into()))?;
     let key = key.trim();
     let parts: Vec<&str> = key.split('.').collect();
-    if key.is_empty() || parts.iter().any(|p| p.is_empty() || !p.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')) {
+    if key.is_empty() || parts.iter().any(|p| p.is_empty() || !p.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'))
+    {
         return Err(err("the key must be dotted names of letters, digits and '_', e.g. task.num_envs".into()));
     }
     let raw = raw.trim();
     let value = match format!("v = {raw}").parse::<toml::Table>() {
         Ok(mut t) => t.remove("v").ok_or_else(|| err("empty value".into()))?,
-        Err(_) if !raw.is_empty() && !raw.contains(['"', '\'', '[', ']', '{', '}', '\n']) => toml::Value::String(raw.into()),
+        Err(_) if !raw.is_empty() && !raw.contains(['"', '\'', '[', ']', '{', '}', '\n']) => {
+            toml::Value::String(raw.into())
+        }
         Err(e) => return Err(err(format!("value is not valid TOML: {}", e.message()))),
     };
     let (last, parents) = parts.split_last().expect("split of a non-empty key has a last part");
     let mut node = table;
     for (i, part) in parents.iter().enumerate() {
         let entry = node.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        node = entry
-            .as_table_mut()
-            .ok_or_else(|| err(format!("`{}` is not a table", parts[..=i].join("."))))?;
+        node = entry.as_table_mut().ok_or_else(|| err(format!("`{}` is not a table", parts[..=i].join("."))))?;
     }
     node.insert(last.to_string(), value);
     Ok(())
@@ -845,8 +900,11 @@ mod tests {
 
     #[test]
     fn overrides_are_typed_and_validated() {
-        let cfg = parse_str(MINIMAL, &["ppo.learning_rate=1e-4", "task.num_envs=64", "run.name=abc", "ppo.hidden_sizes=[32, 32]"])
-            .unwrap();
+        let cfg = parse_str(
+            MINIMAL,
+            &["ppo.learning_rate=1e-4", "task.num_envs=64", "run.name=abc", "ppo.hidden_sizes=[32, 32]"],
+        )
+        .unwrap();
         assert_eq!(cfg.ppo.learning_rate, 1e-4);
         assert_eq!(cfg.task.num_envs, 64);
         assert_eq!(cfg.run.name, "abc");
@@ -883,7 +941,8 @@ mod tests {
 
     #[test]
     fn sac_iterations_and_inconsistent_combinations() {
-        let cfg = parse_str(MINIMAL, &["train.algorithm=\"sac\"", "task.num_envs=8", "sac.steps_per_iteration=5"]).unwrap();
+        let cfg =
+            parse_str(MINIMAL, &["train.algorithm=\"sac\"", "task.num_envs=8", "sac.steps_per_iteration=5"]).unwrap();
         assert_eq!(cfg.steps_per_iteration(), 40);
         // bi-RMA SAC: the encoder with SAC is a valid combination.
         parse_str(MINIMAL, &["train.algorithm=\"sac\"", "encoder.enabled=true"]).unwrap();
@@ -911,7 +970,8 @@ mod tests {
     fn randomization_ranges_are_checked() {
         let err = parse_str(MINIMAL, &["randomization.density=[2.0, 1.0]"]).unwrap_err().to_string();
         assert!(err.contains("key `randomization.density` = [2, 1]"), "{err}");
-        let err = parse_str(MINIMAL, &["randomization.start_step=5", "randomization.end_step=5"]).unwrap_err().to_string();
+        let err =
+            parse_str(MINIMAL, &["randomization.start_step=5", "randomization.end_step=5"]).unwrap_err().to_string();
         assert!(err.contains("randomization.end_step"), "{err}");
         let cfg = parse_str(MINIMAL, &["randomization.enabled=true", "randomization.scale=[0.8, 1.1]"]).unwrap();
         assert!(cfg.randomization.enabled);
@@ -932,10 +992,16 @@ mod tests {
         for (section, table) in value.as_table().unwrap() {
             for (key, default) in table.as_table().unwrap() {
                 let dotted = format!("`{section}.{key}`");
-                let line = docs.lines().find(|l| l.contains(&dotted)).unwrap_or_else(|| panic!("{dotted} missing from docs/config.md"));
+                let line = docs
+                    .lines()
+                    .find(|l| l.contains(&dotted))
+                    .unwrap_or_else(|| panic!("{dotted} missing from docs/config.md"));
                 if section != "task" || key != "name" {
                     let shown = default.to_string().replace('"', "");
-                    assert!(line.contains(&shown), "docs/config.md row for {dotted} should show default {shown}: {line}");
+                    assert!(
+                        line.contains(&shown),
+                        "docs/config.md row for {dotted} should show default {shown}: {line}"
+                    );
                 }
             }
         }

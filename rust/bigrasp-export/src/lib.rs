@@ -139,7 +139,12 @@ pub fn default_run_id(run: &RunDir) -> String {
 
 /// Write the export `opts` asks for. Bad input (the output exists, no such table or
 /// checkpoint, depth from a task without cameras) is `ExportError::BadInput`, before anything is written.
-pub fn export(backend: &dyn Backend, cfg: &PipelineConfig, run: &RunDir, opts: &ExportOptions) -> Result<ExportSummary, ExportError> {
+pub fn export(
+    backend: &dyn Backend,
+    cfg: &PipelineConfig,
+    run: &RunDir,
+    opts: &ExportOptions,
+) -> Result<ExportSummary, ExportError> {
     if opts.out.exists() {
         return Err(ExportError::BadInput(format!(
             "{}: the output already exists; remove it or pick another --out",
@@ -164,7 +169,11 @@ pub fn export(backend: &dyn Backend, cfg: &PipelineConfig, run: &RunDir, opts: &
     };
     match opts.what {
         What::Metrics | What::Eval => {
-            let (list, kind) = if opts.what == What::Metrics { (&schema::METRICS_TABLES, "metrics") } else { (&schema::EVAL_TABLES, "evaluation") };
+            let (list, kind) = if opts.what == What::Metrics {
+                (&schema::METRICS_TABLES, "metrics")
+            } else {
+                (&schema::EVAL_TABLES, "evaluation")
+            };
             let phases = tables::read_phase_tables(run, list)?;
             if phases.is_empty() {
                 let names: Vec<&str> = list.iter().map(|(_, f)| *f).collect();
@@ -293,7 +302,12 @@ fn export_trajectories(
         metadata.insert(schema::META_DEPTH_SHAPE.to_string(), text("depth_shape"));
     }
     let schema = schema::with_metadata(schema::trajectory_schema(opts.depth), metadata);
-    let constants = trajectories::Constants { run_id: summary.run_id.clone(), phase: phase.into(), checkpoint: name.into(), iteration };
+    let constants = trajectories::Constants {
+        run_id: summary.run_id.clone(),
+        phase: phase.into(),
+        checkpoint: name.into(),
+        iteration,
+    };
     let steps = info.get("steps").and_then(serde_json::Value::as_u64);
     let mut w = ExportWriter::create(&opts.out, opts.format, schema.clone())?;
     summary.phases = vec![phase.into()];

@@ -26,11 +26,8 @@ pub const METRICS_TABLES: [(&str, &str); 3] = [
 ];
 
 /// (phase, file) of the evaluation tables.
-pub const EVAL_TABLES: [(&str, &str); 3] = [
-    (PHASE_PRETRAIN, "pretrain_eval.arrow"),
-    (PHASE_BASE, "eval.arrow"),
-    (PHASE_ADAPTATION, "adaptation_eval.arrow"),
-];
+pub const EVAL_TABLES: [(&str, &str); 3] =
+    [(PHASE_PRETRAIN, "pretrain_eval.arrow"), (PHASE_BASE, "eval.arrow"), (PHASE_ADAPTATION, "adaptation_eval.arrow")];
 
 pub const PREFERENCES_TABLE: &str = "preferences.arrow";
 

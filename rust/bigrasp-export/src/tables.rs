@@ -87,7 +87,11 @@ fn get<'a>(row: &'a Row, name: &str) -> Option<&'a Value> {
 
 /// Rows of phases' tables (phase name, rows) as one schema and one batch per phase:
 /// `run_id`, `phase`, then the union of the columns (first appearance order), nullable.
-pub fn phase_batches(run_id: &str, phases: &[(String, Vec<Row>)], source: &Path) -> Result<(SchemaRef, Vec<RecordBatch>), ExportError> {
+pub fn phase_batches(
+    run_id: &str,
+    phases: &[(String, Vec<Row>)],
+    source: &Path,
+) -> Result<(SchemaRef, Vec<RecordBatch>), ExportError> {
     let mut columns: Vec<(String, DataType)> = Vec::new();
     for (phase, rows) in phases {
         for row in rows {
@@ -112,10 +116,8 @@ pub fn phase_batches(run_id: &str, phases: &[(String, Vec<Row>)], source: &Path)
             continue;
         }
         let n = rows.len();
-        let mut arrays: Vec<ArrayRef> = vec![
-            Arc::new(StringArray::from(vec![run_id; n])),
-            Arc::new(StringArray::from(vec![phase.as_str(); n])),
-        ];
+        let mut arrays: Vec<ArrayRef> =
+            vec![Arc::new(StringArray::from(vec![run_id; n])), Arc::new(StringArray::from(vec![phase.as_str(); n]))];
         for (name, t) in &columns {
             let cells: Vec<Option<&Value>> = rows.iter().map(|r| get(r, name)).collect();
             let array = column_array(t, &cells).map_err(|message| ExportError::Table {
@@ -175,7 +177,10 @@ pub fn preference_batch(run_id: &str, rows: &[Row], path: &Path) -> Result<(Sche
     for (name, t) in names {
         let cells: Vec<Option<&Value>> = rows.iter().map(|r| get(r, &name)).collect();
         if cells.iter().any(Option::is_none) {
-            return Err(ExportError::Table { path: path.to_path_buf(), message: format!("column `{name}` is missing in some rows") });
+            return Err(ExportError::Table {
+                path: path.to_path_buf(),
+                message: format!("column `{name}` is missing in some rows"),
+            });
         }
         arrays.push(column_array(&t, &cells).map_err(|message| ExportError::Table {
             path: path.to_path_buf(),

@@ -37,26 +37,62 @@ fn synthetic_chunk(envs: usize, t0: usize, steps: usize, with_ids: bool, depth: 
     let (obs, act, params) = (3, 2, 2);
     let idx = |r: usize| (t0 + r / envs, r % envs);
     let mut columns = vec![
-        RowColumn { name: "env".into(), width: None, data: ColumnData::I64((0..rows).map(|r| idx(r).1 as i64).collect()) },
-        RowColumn { name: "t".into(), width: None, data: ColumnData::I64((0..rows).map(|r| idx(r).0 as i64).collect()) },
-        RowColumn { name: "episode".into(), width: None, data: ColumnData::I64((0..rows).map(|r| (idx(r).0 / 4) as i64).collect()) },
+        RowColumn {
+            name: "env".into(),
+            width: None,
+            data: ColumnData::I64((0..rows).map(|r| idx(r).1 as i64).collect()),
+        },
+        RowColumn {
+            name: "t".into(),
+            width: None,
+            data: ColumnData::I64((0..rows).map(|r| idx(r).0 as i64).collect()),
+        },
+        RowColumn {
+            name: "episode".into(),
+            width: None,
+            data: ColumnData::I64((0..rows).map(|r| (idx(r).0 / 4) as i64).collect()),
+        },
         RowColumn {
             name: "observation".into(),
             width: Some(obs),
             data: ColumnData::F32((0..rows * obs).map(|i| i as f32 * 0.5).collect()),
         },
-        RowColumn { name: "action".into(), width: Some(act), data: ColumnData::F32((0..rows * act).map(|i| -(i as f32)).collect()) },
-        RowColumn { name: "reward".into(), width: None, data: ColumnData::F32((0..rows).map(|r| r as f32 / 10.0).collect()) },
-        RowColumn { name: "done".into(), width: None, data: ColumnData::Bool((0..rows).map(|r| idx(r).0 % 4 == 3).collect()) },
-        RowColumn { name: "success".into(), width: None, data: ColumnData::Bool((0..rows).map(|r| r % 3 == 0).collect()) },
-        RowColumn { name: "randomized_parameters".into(), width: Some(params), data: ColumnData::F32(vec![1.0; rows * params]) },
+        RowColumn {
+            name: "action".into(),
+            width: Some(act),
+            data: ColumnData::F32((0..rows * act).map(|i| -(i as f32)).collect()),
+        },
+        RowColumn {
+            name: "reward".into(),
+            width: None,
+            data: ColumnData::F32((0..rows).map(|r| r as f32 / 10.0).collect()),
+        },
+        RowColumn {
+            name: "done".into(),
+            width: None,
+            data: ColumnData::Bool((0..rows).map(|r| idx(r).0 % 4 == 3).collect()),
+        },
+        RowColumn {
+            name: "success".into(),
+            width: None,
+            data: ColumnData::Bool((0..rows).map(|r| r % 3 == 0).collect()),
+        },
+        RowColumn {
+            name: "randomized_parameters".into(),
+            width: Some(params),
+            data: ColumnData::F32(vec![1.0; rows * params]),
+        },
     ];
     if with_ids {
         columns.push(RowColumn { name: "object_id".into(), width: None, data: ColumnData::I64(vec![7; rows]) });
         columns.push(RowColumn { name: "category_id".into(), width: None, data: ColumnData::I64(vec![2; rows]) });
     }
     if depth > 0 {
-        columns.push(RowColumn { name: "depth".into(), width: Some(depth), data: ColumnData::F32(vec![0.25; rows * depth]) });
+        columns.push(RowColumn {
+            name: "depth".into(),
+            width: Some(depth),
+            data: ColumnData::F32(vec![0.25; rows * depth]),
+        });
     }
     RowChunk { rows, columns }
 }
@@ -76,7 +112,8 @@ fn trajectory_batches_round_trip_in_both_formats() {
             let schema = schema::with_metadata(schema::trajectory_schema(depth > 0), meta);
             let mut w = ExportWriter::create(&out, format, schema.clone()).unwrap();
             let chunks = [synthetic_chunk(3, 0, 4, with_ids, depth), synthetic_chunk(3, 4, 2, with_ids, depth)];
-            let written: Vec<RecordBatch> = chunks.iter().map(|c| trajectories::chunk_batch(&schema, c, &constants()).unwrap()).collect();
+            let written: Vec<RecordBatch> =
+                chunks.iter().map(|c| trajectories::chunk_batch(&schema, c, &constants()).unwrap()).collect();
             for b in &written {
                 w.write(b).unwrap();
             }
@@ -86,7 +123,10 @@ fn trajectory_batches_round_trip_in_both_formats() {
             assert!(!dir.path().join("sub").join(".traj.out.partial").exists());
             let (read_schema, batches) = read_back(&out, format);
             assert_eq!(read_schema.fields(), schema.fields(), "{format:?}");
-            assert_eq!(read_schema.metadata().get(schema::META_RANDOMIZED_PARAMETERS).map(String::as_str), Some("density,friction"));
+            assert_eq!(
+                read_schema.metadata().get(schema::META_RANDOMIZED_PARAMETERS).map(String::as_str),
+                Some("density,friction")
+            );
             let all = arrow_select_concat(&batches);
             let expected = arrow_select_concat(&written);
             assert_eq!(all.num_rows(), 18);
@@ -144,7 +184,13 @@ fn phase_tables_union_with_nulls_in_both_formats() {
     let phases = vec![
         ("pretrain".to_string(), vec![metrics_row(1, None), metrics_row(2, None)]),
         ("base".to_string(), vec![metrics_row(1, Some(("critic_loss", Value::F64(0.5))))]),
-        ("adaptation".to_string(), vec![metrics_row(1, Some(("adaptation_loss", Value::F64(0.1)))), metrics_row(2, Some(("adaptation_loss", Value::F64(0.2))))]),
+        (
+            "adaptation".to_string(),
+            vec![
+                metrics_row(1, Some(("adaptation_loss", Value::F64(0.1)))),
+                metrics_row(2, Some(("adaptation_loss", Value::F64(0.2)))),
+            ],
+        ),
     ];
     let (schema, batches) = tables::phase_batches("run-7", &phases, Path::new("run")).unwrap();
     let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
@@ -163,7 +209,10 @@ fn phase_tables_union_with_nulls_in_both_formats() {
         assert_eq!(read_schema.fields(), schema.fields());
         let all = arrow_select_concat(&read);
         let phase = all.column_by_name("phase").unwrap().as_string::<i32>();
-        assert_eq!((0..5).map(|i| phase.value(i)).collect::<Vec<_>>(), ["pretrain", "pretrain", "base", "adaptation", "adaptation"]);
+        assert_eq!(
+            (0..5).map(|i| phase.value(i)).collect::<Vec<_>>(),
+            ["pretrain", "pretrain", "base", "adaptation", "adaptation"]
+        );
         let critic = all.column_by_name("critic_loss").unwrap().as_primitive::<arrow_array::types::Float64Type>();
         assert_eq!(critic.null_count(), 4);
         assert_eq!(critic.value(2), 0.5);
@@ -257,8 +306,14 @@ impl Backend for FakeBackend {
     fn export_trajectories(&self, request_json: &str) -> Result<Box<dyn RowStream>, KernelError> {
         let req: serde_json::Value = serde_json::from_str(request_json).unwrap();
         let envs = req["num_envs"].as_u64().unwrap() as usize;
-        let steps = match req["steps"].as_u64().unwrap() { 0 => 16, s => s as usize };
-        let chunk = match req["chunk_steps"].as_u64().unwrap() { 0 => steps, c => c as usize };
+        let steps = match req["steps"].as_u64().unwrap() {
+            0 => 16,
+            s => s as usize,
+        };
+        let chunk = match req["chunk_steps"].as_u64().unwrap() {
+            0 => steps,
+            c => c as usize,
+        };
         *self.request.borrow_mut() = Some(req);
         Ok(Box::new(FakeStream { envs, steps, chunk, t: 0 }))
     }

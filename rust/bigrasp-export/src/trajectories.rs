@@ -2,7 +2,9 @@
 
 use std::sync::Arc;
 
-use arrow_array::{new_null_array, ArrayRef, BooleanArray, Float32Array, Int32Array, Int64Array, ListArray, RecordBatch, StringArray};
+use arrow_array::{
+    new_null_array, ArrayRef, BooleanArray, Float32Array, Int32Array, Int64Array, ListArray, RecordBatch, StringArray,
+};
 use arrow_buffer::OffsetBuffer;
 use arrow_schema::{DataType, Field, SchemaRef};
 use bigrasp_orchestrator::export::{ColumnData, RowChunk, RowColumn};
@@ -32,7 +34,8 @@ fn scalar_column<'a>(chunk: &'a RowChunk, field: &Field) -> Result<Option<&'a Co
 }
 
 fn list_column(chunk: &RowChunk, col: &RowColumn) -> Result<ArrayRef, String> {
-    let width = col.width.ok_or_else(|| format!("column `{}` has one value per row; the schema has a list", col.name))?;
+    let width =
+        col.width.ok_or_else(|| format!("column `{}` has one value per row; the schema has a list", col.name))?;
     let ColumnData::F32(values) = &col.data else {
         return Err(format!("column `{}` is {}; the schema has list<float32>", col.name, col.data.kind()));
     };
@@ -41,7 +44,8 @@ fn list_column(chunk: &RowChunk, col: &RowColumn) -> Result<ArrayRef, String> {
     }
     let item = Arc::new(Field::new_list_field(DataType::Float32, true));
     let offsets = OffsetBuffer::from_lengths(std::iter::repeat_n(width, chunk.rows));
-    let list = ListArray::try_new(item, offsets, Arc::new(Float32Array::from(values.clone())), None).map_err(|e| e.to_string())?;
+    let list = ListArray::try_new(item, offsets, Arc::new(Float32Array::from(values.clone())), None)
+        .map_err(|e| e.to_string())?;
     Ok(Arc::new(list))
 }
 
@@ -60,8 +64,13 @@ fn constant(field: &Field, rows: usize, c: &Constants) -> Option<ArrayRef> {
 /// (`object_id` of a task without objects) is all null.
 pub fn chunk_batch(schema: &SchemaRef, chunk: &RowChunk, c: &Constants) -> Result<RecordBatch, String> {
     for col in &chunk.columns {
-        if schema::TRAJECTORY_CONSTANT_COLUMNS.contains(&col.name.as_str()) || schema.field_with_name(&col.name).is_err() {
-            return Err(format!("the kernels returned a column `{}` that the trajectory schema does not have", col.name));
+        if schema::TRAJECTORY_CONSTANT_COLUMNS.contains(&col.name.as_str())
+            || schema.field_with_name(&col.name).is_err()
+        {
+            return Err(format!(
+                "the kernels returned a column `{}` that the trajectory schema does not have",
+                col.name
+            ));
         }
     }
     let rows = chunk.rows;
@@ -81,7 +90,9 @@ pub fn chunk_batch(schema: &SchemaRef, chunk: &RowChunk, c: &Constants) -> Resul
                 (_, None) => return Err(format!("the kernels returned no column `{}`", field.name())),
                 (DataType::Int32, Some(ColumnData::I64(v))) => Arc::new(
                     v.iter()
-                        .map(|&x| i32::try_from(x).map_err(|_| format!("column `{}`: {x} does not fit int32", field.name())))
+                        .map(|&x| {
+                            i32::try_from(x).map_err(|_| format!("column `{}`: {x} does not fit int32", field.name()))
+                        })
                         .collect::<Result<Int32Array, _>>()?,
                 ),
                 (DataType::Float32, Some(ColumnData::F32(v))) => Arc::new(Float32Array::from(v.clone())),

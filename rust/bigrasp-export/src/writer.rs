@@ -87,7 +87,9 @@ impl ExportWriter {
                     .set_compression(Compression::SNAPPY)
                     .set_max_row_group_size(PARQUET_ROW_GROUP)
                     .build();
-                Inner::Parquet(ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| ExportError::parquet(out, e))?)
+                Inner::Parquet(
+                    ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| ExportError::parquet(out, e))?,
+                )
             }
         };
         Ok(Self { inner: Some(inner), tmp, out: out.to_path_buf(), rows: 0, batches: 0 })

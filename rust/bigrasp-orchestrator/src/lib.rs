@@ -11,7 +11,9 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use bigrasp_config::PipelineConfig;
-use bigrasp_store::{previous_checkpoint, publish_checkpoint_with, write_atomic, RunDir, StoreError, TableWriter, Value};
+use bigrasp_store::{
+    previous_checkpoint, publish_checkpoint_with, write_atomic, RunDir, StoreError, TableWriter, Value,
+};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
@@ -145,7 +147,13 @@ pub trait Backend {
     /// `report --video`: one deterministic evaluation episode of `num_envs` fresh envs acting
     /// with the base checkpoint in `checkpoint`, seen by the task's third-person camera at
     /// `size` x `size`. One entry per frame: the raw RGB bytes of an (N, H, W, 3) uint8 array.
-    fn render_episode(&self, config_json: &str, checkpoint: &Path, num_envs: u32, size: u32) -> Result<Vec<Vec<u8>>, KernelError> {
+    fn render_episode(
+        &self,
+        config_json: &str,
+        checkpoint: &Path,
+        num_envs: u32,
+        size: u32,
+    ) -> Result<Vec<Vec<u8>>, KernelError> {
         let _ = (config_json, checkpoint, num_envs, size);
         Err(KernelError::new("this backend renders no episodes"))
     }
@@ -372,13 +380,17 @@ pub fn run_pipeline(
     resume: bool,
 ) -> Result<RunSummary, OrchestratorError> {
     let mut cfg = cfg.clone();
-    let mut opts = RunOptions { inject_nonfinite_at: (cfg.train.inject_nonfinite_at > 0).then_some(cfg.train.inject_nonfinite_at), ..opts };
+    let mut opts = RunOptions {
+        inject_nonfinite_at: (cfg.train.inject_nonfinite_at > 0).then_some(cfg.train.inject_nonfinite_at),
+        ..opts
+    };
     let mut resume = resume;
     let mut rollbacks = 0;
     loop {
         match run_training(backend, &cfg, run, opts, resume) {
             Err(OrchestratorError::NonFinite { phase, iteration, metric, value })
-                if cfg.train.on_nonfinite == bigrasp_config::NonFinitePolicy::Rollback && rollbacks < cfg.train.max_rollbacks =>
+                if cfg.train.on_nonfinite == bigrasp_config::NonFinitePolicy::Rollback
+                    && rollbacks < cfg.train.max_rollbacks =>
             {
                 rollbacks += 1;
                 cfg = cfg.with_learning_rates_scaled(cfg.train.rollback_lr_factor);
@@ -462,7 +474,15 @@ pub struct PhaseSummary {
 
 impl PhaseSummary {
     fn empty() -> Self {
-        Self { iterations: 0, env_steps: 0, wall_time_s: 0.0, env_steps_per_s: 0.0, final_eval: None, best_success_once: None, best_checkpoint: None }
+        Self {
+            iterations: 0,
+            env_steps: 0,
+            wall_time_s: 0.0,
+            env_steps_per_s: 0.0,
+            final_eval: None,
+            best_success_once: None,
+            best_checkpoint: None,
+        }
     }
 }
 
@@ -505,7 +525,10 @@ impl CheckpointManifest {
         }
         let bytes = std::fs::read(&path).map_err(|e| OrchestratorError::Invalid(format!("{}: {e}", path.display())))?;
         let manifest: Self = serde_json::from_slice(&bytes).map_err(|e| {
-            OrchestratorError::Invalid(format!("{}: not a checkpoint manifest this version can resume from ({e})", path.display()))
+            OrchestratorError::Invalid(format!(
+                "{}: not a checkpoint manifest this version can resume from ({e})",
+                path.display()
+            ))
         })?;
         if manifest.format != MANIFEST_FORMAT {
             return Err(OrchestratorError::Invalid(format!(
@@ -619,9 +642,18 @@ pub fn run_training(
         let base_resume = load_resume_point(trainer.as_mut(), run, "latest", checkpoint("latest"))?;
         let mut preference_loop = None;
         if cfg.preference.enabled {
-            let task = backend.tasks()?.into_iter().find(|t| t.name == cfg.task.name).map_or_else(|| cfg.task.name.clone(), |t| t.description);
+            let task = backend
+                .tasks()?
+                .into_iter()
+                .find(|t| t.name == cfg.task.name)
+                .map_or_else(|| cfg.task.name.clone(), |t| t.description);
             let state = base_resume.as_ref().and_then(|m| m.preference.clone());
-            let mut prefs = preference::PreferenceLoop::new(cfg, run.root.join("preferences.arrow"), task, resume.then_some(state.unwrap_or_default()))?;
+            let mut prefs = preference::PreferenceLoop::new(
+                cfg,
+                run.root.join("preferences.arrow"),
+                task,
+                resume.then_some(state.unwrap_or_default()),
+            )?;
             if base_resume.is_none() {
                 let steps = trainer.env_steps_per_iteration()?.max(1);
                 let pretrain_iterations = cfg.preference.pretrain_env_steps.div_ceil(steps);
@@ -637,7 +669,8 @@ pub fn run_training(
                         eval_every: 0,
                         best_after_env_steps: u64::MAX,
                     };
-                    let start = load_resume_point(trainer.as_mut(), run, "pretrain_latest", checkpoint("pretrain_latest"))?;
+                    let start =
+                        load_resume_point(trainer.as_mut(), run, "pretrain_latest", checkpoint("pretrain_latest"))?;
                     let outcome = run_phase(backend, cfg, run, opts, trainer.as_mut(), &phase, None, start)?;
                     interrupted = finished.record(run, &mut cut, "pretrain", outcome)?;
                 } else if pretrain_iterations > 0 {
@@ -669,12 +702,18 @@ pub fn run_training(
         if let Some(prefs) = preference_loop.as_mut() {
             prefs.finish(trainer.as_mut())?;
             let accuracy = prefs.teacher_accuracy();
-            preference = Some(PreferenceSummary { queries: prefs.queries_total(), teacher_accuracy: accuracy.is_finite().then_some(accuracy) });
+            preference = Some(PreferenceSummary {
+                queries: prefs.queries_total(),
+                teacher_accuracy: accuracy.is_finite().then_some(accuracy),
+            });
         }
     } else if cfg.preference.enabled {
         let state = CheckpointManifest::read(run, "latest")?.and_then(|m| m.preference).unwrap_or_default();
         let accuracy = state.teacher_accuracy();
-        preference = Some(PreferenceSummary { queries: state.queries_total, teacher_accuracy: accuracy.is_finite().then_some(accuracy) });
+        preference = Some(PreferenceSummary {
+            queries: state.queries_total,
+            teacher_accuracy: accuracy.is_finite().then_some(accuracy),
+        });
     }
 
     if cfg.adaptation.enabled && !interrupted && finished.adaptation.is_none() {
@@ -824,7 +863,12 @@ fn run_phase(
                     })
                     .collect();
                 tracing::warn!(phase = phase.name, iteration = it, metrics = %all.join(" "), "non-finite iteration");
-                return Err(OrchestratorError::NonFinite { phase: phase.name.into(), iteration: it, metric: name.clone(), value: x });
+                return Err(OrchestratorError::NonFinite {
+                    phase: phase.name.into(),
+                    iteration: it,
+                    metric: name.clone(),
+                    value: x,
+                });
             }
         }
         let env_steps = it * steps_per_iter;
@@ -858,7 +902,14 @@ fn run_phase(
         progress.set_position(it);
         progress.set_message(format!("{:.0} steps/s  train success_once {:.3}", sps, train_success));
         if last_log.elapsed() > Duration::from_secs(30) || it == first + 1 {
-            tracing::info!(phase = phase.name, iteration = it, env_steps, env_steps_per_s = sps as u64, success_once = train_success, "progress");
+            tracing::info!(
+                phase = phase.name,
+                iteration = it,
+                env_steps,
+                env_steps_per_s = sps as u64,
+                success_once = train_success,
+                "progress"
+            );
             last_log = Instant::now();
         }
 
@@ -876,12 +927,26 @@ fn run_phase(
             row.extend(summarise_eval(&out));
             evals.append(&row)?;
             let s = get_f64(&row, "success_once").unwrap_or(0.0);
-            tracing::info!(phase = phase.name, iteration = it, eval_success_once = s, eval_success_at_end = get_f64(&row, "success_at_end"), "evaluation");
+            tracing::info!(
+                phase = phase.name,
+                iteration = it,
+                eval_success_once = s,
+                eval_success_at_end = get_f64(&row, "success_at_end"),
+                "evaluation"
+            );
             progress.println(format!("{} eval @ {env_steps} steps: success_once {s:.3}", phase.name));
             final_eval = Some(row_json(&row));
             if env_steps >= phase.best_after_env_steps && best.as_ref().is_none_or(|(b, _)| s > *b) {
                 best = Some((s, best_name.clone()));
-                let manifest = manifest(phase, it, env_steps, &best, &final_eval, (earlier_wall_s + start.elapsed().as_secs_f64(), train_time_s, timed_iterations), None);
+                let manifest = manifest(
+                    phase,
+                    it,
+                    env_steps,
+                    &best,
+                    &final_eval,
+                    (earlier_wall_s + start.elapsed().as_secs_f64(), train_time_s, timed_iterations),
+                    None,
+                );
                 save_checkpoint(trainer, run, &best_name, &manifest)?;
             }
         }
@@ -891,7 +956,15 @@ fn run_phase(
                 Some(p) => Some(p.settle(trainer)?),
                 None => None,
             };
-            let manifest = manifest(phase, it, env_steps, &best, &final_eval, (earlier_wall_s + start.elapsed().as_secs_f64(), train_time_s, timed_iterations), prefs);
+            let manifest = manifest(
+                phase,
+                it,
+                env_steps,
+                &best,
+                &final_eval,
+                (earlier_wall_s + start.elapsed().as_secs_f64(), train_time_s, timed_iterations),
+                prefs,
+            );
             save_checkpoint(trainer, run, &latest_name, &manifest)?;
         }
         if stop {
@@ -946,7 +1019,12 @@ fn manifest(
     }
 }
 
-fn save_checkpoint(trainer: &mut dyn Trainer, run: &RunDir, name: &str, manifest: &CheckpointManifest) -> Result<(), OrchestratorError> {
+fn save_checkpoint(
+    trainer: &mut dyn Trainer,
+    run: &RunDir,
+    name: &str,
+    manifest: &CheckpointManifest,
+) -> Result<(), OrchestratorError> {
     let manifest = serde_json::to_value(manifest).expect("manifest serialises");
     let mut kernel_error = None;
     // The `latest` checkpoints keep their previous version: a resume falls back to it.
@@ -1010,7 +1088,9 @@ mod tests {
 
     #[test]
     fn train_success_skips_iterations_without_an_ended_episode() {
-        let row = |done: f64, success: f64| vec![("episodes_done".to_string(), Value::F64(done)), ("success_once".to_string(), Value::F64(success))];
+        let row = |done: f64, success: f64| {
+            vec![("episodes_done".to_string(), Value::F64(done)), ("success_once".to_string(), Value::F64(success))]
+        };
         assert_eq!(latest_train_success(&row(256.0, 0.97)), Some(0.97));
         assert_eq!(latest_train_success(&row(0.0, 0.0)), None);
         assert_eq!(latest_train_success(&[("success_once".to_string(), Value::F64(0.5))]), Some(0.5));
@@ -1044,7 +1124,8 @@ mod tests {
         let memory = MemoryEstimate { per_env_bytes: 1, device_bytes: 1 << 30, device_count: 3 };
         let err = check_memory(&cfg, memory, Path::new("p.toml")).unwrap_err().to_string();
         assert!(
-            err.contains("key `task.num_envs` = 2048 is not divisible by the 3 devices") && err.contains("a multiple of 3, e.g. 2049"),
+            err.contains("key `task.num_envs` = 2048 is not divisible by the 3 devices")
+                && err.contains("a multiple of 3, e.g. 2049"),
             "{err}"
         );
         check_memory(&cfg, MemoryEstimate { device_count: 8, ..memory }, Path::new("p.toml")).unwrap();

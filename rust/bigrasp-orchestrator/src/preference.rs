@@ -15,12 +15,12 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use bigrasp_config::PipelineConfig;
+use bigrasp_store::StoreError;
 use bigrasp_store::{Row, TableWriter, Value};
-use serde::{Deserialize, Serialize};
 use bigrasp_teacher::scripted::{bpref_margin, ScriptedTeacher};
 use bigrasp_teacher::{Label, LabelRecord, Query, Teacher, TeacherError};
-use bigrasp_store::StoreError;
 use bigrasp_vlm::{QueryDetail, QueryOutcome, VlmHandle, VlmTeacher};
+use serde::{Deserialize, Serialize};
 use tokio::runtime::Runtime;
 use tokio::task::JoinHandle;
 
@@ -52,7 +52,8 @@ mod nan_as_null {
     use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
     pub fn serialize<S: Serializer>(values: &[(String, f64)], s: S) -> Result<S::Ok, S::Error> {
-        let v: Vec<(&str, Option<f64>)> = values.iter().map(|(k, x)| (k.as_str(), x.is_finite().then_some(*x))).collect();
+        let v: Vec<(&str, Option<f64>)> =
+            values.iter().map(|(k, x)| (k.as_str(), x.is_finite().then_some(*x))).collect();
         v.serialize(s)
     }
 
@@ -112,7 +113,9 @@ fn warn_if_discarded(metrics: &[(String, f64)]) {
             .map(|(k, v)| format!("{k}={v}"))
             .collect::<Vec<_>>()
             .join(" ");
-        tracing::warn!("the reward-model fit went non-finite and was discarded (the previous model is kept): {details}");
+        tracing::warn!(
+            "the reward-model fit went non-finite and was discarded (the previous model is kept): {details}"
+        );
     }
 }
 
@@ -176,7 +179,11 @@ fn queries_from(out: &KernelOutput, first_id: u64, task: &str) -> Result<Vec<Que
     let first_rewards = values(out, "first_rewards")?;
     let second_rewards = values(out, "second_rewards")?;
     let len = scalar(out, "segment_length")? as usize;
-    if len == 0 || second.len() != first.len() || first_rewards.len() != first.len() * len || second_rewards.len() != first_rewards.len() {
+    if len == 0
+        || second.len() != first.len()
+        || first_rewards.len() != first.len() * len
+        || second_rewards.len() != first_rewards.len()
+    {
         return Err(KernelError::new(format!(
             "sample_queries returned inconsistent shapes: {} / {} pairs, {} / {} rewards for segments of {len}",
             first.len(),
@@ -187,7 +194,16 @@ fn queries_from(out: &KernelOutput, first_id: u64, task: &str) -> Result<Vec<Que
     }
     let seg = |xs: &[f64], i: usize| xs[i * len..(i + 1) * len].iter().map(|&r| r as f32).collect::<Vec<f32>>();
     Ok((0..first.len())
-        .map(|i| Query::new(first_id + i as u64, first[i] as u64, second[i] as u64, seg(&first_rewards, i), seg(&second_rewards, i), task))
+        .map(|i| {
+            Query::new(
+                first_id + i as u64,
+                first[i] as u64,
+                second[i] as u64,
+                seg(&first_rewards, i),
+                seg(&second_rewards, i),
+                task,
+            )
+        })
         .collect())
 }
 
@@ -199,7 +215,10 @@ fn hints_from(out: &KernelOutput) -> Result<Vec<String>, KernelError> {
         return Err(KernelError::new(format!("sample_queries returned {} / {} facts", a.len(), b.len())));
     }
     let state = |f: &[f64]| format!("object centre {:.3} m above the table, {:.3} m from the goal", f[0], f[1]);
-    Ok(a.chunks(2).zip(b.chunks(2)).map(|(fa, fb)| format!("in Image 1 the {}; in Image 2 the {}.", state(fa), state(fb))).collect())
+    Ok(a.chunks(2)
+        .zip(b.chunks(2))
+        .map(|(fa, fb)| format!("in Image 1 the {}; in Image 2 the {}.", state(fa), state(fb)))
+        .collect())
 }
 
 /// The learner's target for a label: 0 (first preferred), 1 (second), 0.5 (equal); None: dropped.
@@ -244,7 +263,11 @@ impl PreferenceLoop {
                 // Only a paying teacher's answers are reused: the scripted teacher, its
                 // random stream restored, answers a repeated query exactly as before.
                 let prepaid = if vlm.is_some() {
-                    later.into_iter().filter_map(|row| Some((query_id(&row)?, (record_from_row(&row)?, row)))).map(|(id, (rec, row))| (id, (row, rec))).collect()
+                    later
+                        .into_iter()
+                        .filter_map(|row| Some((query_id(&row)?, (record_from_row(&row)?, row))))
+                        .map(|(id, (rec, row))| (id, (row, rec)))
+                        .collect()
                 } else {
                     HashMap::new()
                 };
@@ -293,7 +316,10 @@ impl PreferenceLoop {
     /// queries, relabel, then train the policy on it); always synchronous.
     pub fn initial_round(&mut self, trainer: &mut dyn Trainer) -> Result<(), OrchestratorError> {
         if let Some(handle) = self.start_round(trainer)? {
-            let result = self.runtime.block_on(handle).map_err(|e| OrchestratorError::Teacher(format!("teacher task panicked: {e}")))?;
+            let result = self
+                .runtime
+                .block_on(handle)
+                .map_err(|e| OrchestratorError::Teacher(format!("teacher task panicked: {e}")))?;
             self.fold_in(trainer, result)?;
         }
         Ok(())
@@ -301,7 +327,11 @@ impl PreferenceLoop {
 
     /// After base iteration `iteration`: fold in finished labels, start a round when due.
     /// Returns the loop's metrics columns for this iteration's row.
-    pub fn after_iteration(&mut self, trainer: &mut dyn Trainer, iteration: u64) -> Result<Vec<(String, Value)>, OrchestratorError> {
+    pub fn after_iteration(
+        &mut self,
+        trainer: &mut dyn Trainer,
+        iteration: u64,
+    ) -> Result<Vec<(String, Value)>, OrchestratorError> {
         if self.pending.as_ref().is_some_and(|h| h.is_finished()) {
             self.collect_pending(trainer)?;
         }
@@ -312,7 +342,10 @@ impl PreferenceLoop {
                 if self.asynchronous {
                     self.pending = Some(handle);
                 } else {
-                    let result = self.runtime.block_on(handle).map_err(|e| OrchestratorError::Teacher(format!("teacher task panicked: {e}")))?;
+                    let result = self
+                        .runtime
+                        .block_on(handle)
+                        .map_err(|e| OrchestratorError::Teacher(format!("teacher task panicked: {e}")))?;
                     self.fold_in(trainer, result)?;
                 }
             }
@@ -331,7 +364,10 @@ impl PreferenceLoop {
 
     fn collect_pending(&mut self, trainer: &mut dyn Trainer) -> Result<(), OrchestratorError> {
         let handle = self.pending.take().expect("caller checked");
-        let result = self.runtime.block_on(handle).map_err(|e| OrchestratorError::Teacher(format!("teacher task panicked: {e}")))?;
+        let result = self
+            .runtime
+            .block_on(handle)
+            .map_err(|e| OrchestratorError::Teacher(format!("teacher task panicked: {e}")))?;
         self.fold_in(trainer, result)
     }
 
@@ -347,20 +383,26 @@ impl PreferenceLoop {
         if let Some(size) = self.image_size {
             let images = trainer.query_images(size, size)?;
             if images.len() != queries.len() {
-                return Err(OrchestratorError::Invalid(format!("query_images gave {} pairs for {} queries", images.len(), queries.len())));
+                return Err(OrchestratorError::Invalid(format!(
+                    "query_images gave {} pairs for {} queries",
+                    images.len(),
+                    queries.len()
+                )));
             }
             queries = queries.into_iter().zip(images).map(|(q, (a, b))| q.with_images(a, b)).collect();
         }
         // Answers stored before a resume, for the same pair under the same id, are reused.
         let mut reused = Vec::new();
         for q in &queries {
-            let same_pair = |(_, r): &(Row, LabelRecord)| r.first_index == q.first_index && r.second_index == q.second_index;
+            let same_pair =
+                |(_, r): &(Row, LabelRecord)| r.first_index == q.first_index && r.second_index == q.second_index;
             if let Some((row, record)) = self.prepaid.remove(&q.query_id).filter(same_pair) {
                 lock(&self.store).append(&row)?;
                 reused.push(record);
             }
         }
-        let ask: Vec<Query> = queries.iter().filter(|q| !reused.iter().any(|r| r.query_id == q.query_id)).cloned().collect();
+        let ask: Vec<Query> =
+            queries.iter().filter(|q| !reused.iter().any(|r| r.query_id == q.query_id)).cloned().collect();
         if let (true, Some(vlm)) = (self.privileged_hint, &self.vlm) {
             for (query, hint) in queries.iter().zip(hints_from(&out)?) {
                 if ask.iter().any(|a| a.query_id == query.query_id) {
@@ -374,7 +416,8 @@ impl PreferenceLoop {
         let episode_return = scalar(&out, "recent_episode_return")?;
         let episode_length = scalar(&out, "episode_length")? as usize;
         let segment_length = queries.first().map_or(1, |q| q.segment_len());
-        if let Some(margin) = bpref_margin(&[episode_return], segment_length, episode_length).filter(|m| m.is_finite()) {
+        if let Some(margin) = bpref_margin(&[episode_return], segment_length, episode_length).filter(|m| m.is_finite())
+        {
             teacher.set_margin(margin).map_err(teacher_error)?;
         }
         let (store, vlm) = (Arc::clone(&self.store), self.vlm.clone());
@@ -405,14 +448,22 @@ impl PreferenceLoop {
     }
 
     /// Count a round's stored records, hand its labels to the kernels, train the reward model.
-    fn fold_in(&mut self, trainer: &mut dyn Trainer, (teacher, queries, result, log): RoundResult) -> Result<(), OrchestratorError> {
+    fn fold_in(
+        &mut self,
+        trainer: &mut dyn Trainer,
+        (teacher, queries, result, log): RoundResult,
+    ) -> Result<(), OrchestratorError> {
         self.teacher = Some(teacher);
         if let Some(e) = log.store_error {
             return Err(e.into());
         }
         let records = result.map_err(teacher_error)?;
         if records.len() != queries.len() {
-            return Err(OrchestratorError::Teacher(format!("teacher answered {} of {} queries", records.len(), queries.len())));
+            return Err(OrchestratorError::Teacher(format!(
+                "teacher answered {} of {} queries",
+                records.len(),
+                queries.len()
+            )));
         }
         if self.vlm.is_some() && log.asked > 0 && log.failed == log.asked {
             let reason = log.first_failure.unwrap_or_else(|| "no reason given".into());
@@ -438,7 +489,8 @@ impl PreferenceLoop {
         if !labels.is_empty() {
             trainer.add_preferences(&first, &second, &labels)?;
             let out = trainer.train_reward()?;
-            self.counts.last_reward = out.iter().filter_map(|(k, v)| Some((k.clone(), crate::scalar(v).as_f64()?))).collect();
+            self.counts.last_reward =
+                out.iter().filter_map(|(k, v)| Some((k.clone(), crate::scalar(v).as_f64()?))).collect();
             warn_if_discarded(&self.counts.last_reward);
         }
         Ok(())
@@ -458,7 +510,15 @@ impl PreferenceLoop {
         ];
         if let Some(vlm) = &self.vlm {
             let s = vlm.stats();
-            let counts = [s.requests, s.retries, s.cache_hits, s.unparsed, s.no_preference, s.failed, s.prompt_tokens + s.completion_tokens];
+            let counts = [
+                s.requests,
+                s.retries,
+                s.cache_hits,
+                s.unparsed,
+                s.no_preference,
+                s.failed,
+                s.prompt_tokens + s.completion_tokens,
+            ];
             columns.extend(VLM_COLUMNS.iter().zip(counts).map(|(k, v)| (k.to_string(), Value::I64(v as i64))));
             columns.push((VLM_COLUMNS[7].into(), Value::F64(s.cost_usd)));
             columns.push((VLM_COLUMNS[8].into(), Value::F64(s.latency_ms_mean)));
@@ -501,7 +561,13 @@ fn outcome_name(o: QueryOutcome) -> &'static str {
 /// One `preferences.arrow` row: the record, both images (empty for a scripted teacher)
 /// and the VLM's per-query details (defaults for a scripted teacher).
 fn query_id(row: &Row) -> Option<u64> {
-    row.iter().find(|(k, _)| k == "query_id").and_then(|(_, v)| if let Value::I64(i) = v { u64::try_from(*i).ok() } else { None })
+    row.iter().find(|(k, _)| k == "query_id").and_then(|(_, v)| {
+        if let Value::I64(i) = v {
+            u64::try_from(*i).ok()
+        } else {
+            None
+        }
+    })
 }
 
 /// The label record a stored row ([`record_row`]) was written from.
@@ -587,7 +653,11 @@ mod tests {
     fn saved_state_with_non_finite_reward_metrics_reads_back() {
         let state = PreferenceState {
             labels_total: 350,
-            last_reward: vec![("reward_loss".into(), 0.61), ("reward_bad_loss".into(), f64::NAN), ("absmax".into(), f64::INFINITY)],
+            last_reward: vec![
+                ("reward_loss".into(), 0.61),
+                ("reward_bad_loss".into(), f64::NAN),
+                ("absmax".into(), f64::INFINITY),
+            ],
             ..Default::default()
         };
         let json = serde_json::to_string(&state).unwrap();

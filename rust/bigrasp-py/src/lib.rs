@@ -7,8 +7,10 @@
 
 use std::path::Path;
 
-use bigrasp_orchestrator::{Backend, KernelError, KernelOutput, KernelValue, MemoryEstimate, QueryImagePairs, TaskInfo, Trainer};
 use bigrasp_orchestrator::export::{ColumnData, RowChunk, RowColumn, RowStream};
+use bigrasp_orchestrator::{
+    Backend, KernelError, KernelOutput, KernelValue, MemoryEstimate, QueryImagePairs, TaskInfo, Trainer,
+};
 use numpy::{PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyIterator};
@@ -131,10 +133,18 @@ impl Backend for PyBackend {
         with_py(|py| py.import(API)?.call_method1("render_pair", (config_json, size))?.extract())
     }
 
-    fn render_episode(&self, config_json: &str, checkpoint: &Path, num_envs: u32, size: u32) -> Result<Vec<Vec<u8>>, KernelError> {
+    fn render_episode(
+        &self,
+        config_json: &str,
+        checkpoint: &Path,
+        num_envs: u32,
+        size: u32,
+    ) -> Result<Vec<Vec<u8>>, KernelError> {
         with_py(|py| {
             let dir = checkpoint.to_string_lossy().into_owned();
-            py.import("jax_kernels.video")?.call_method1("episode_frames", (config_json, dir, num_envs, size))?.extract()
+            py.import("jax_kernels.video")?
+                .call_method1("episode_frames", (config_json, dir, num_envs, size))?
+                .extract()
         })
     }
 
@@ -142,7 +152,8 @@ impl Backend for PyBackend {
         // Runs the pending signal handlers, which only set the runtime's stop flag.
         Python::attach(|py| {
             let raised = py.check_signals().is_err();
-            let asked = py.import(RUNTIME).and_then(|m| m.call_method0("stop_requested")).and_then(|v| v.extract::<bool>());
+            let asked =
+                py.import(RUNTIME).and_then(|m| m.call_method0("stop_requested")).and_then(|v| v.extract::<bool>());
             raised || asked.unwrap_or(false)
         })
     }
@@ -151,7 +162,8 @@ impl Backend for PyBackend {
         with_py(|py| {
             let export = py.import(EXPORT)?.getattr("TrajectoryExport")?.call1((request_json,))?;
             let json = py.import("json")?.call_method1("dumps", (export.getattr("info")?,))?.extract::<String>()?;
-            let info = serde_json::from_str(&json).map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))?;
+            let info =
+                serde_json::from_str(&json).map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))?;
             let chunks = export.try_iter()?;
             Ok(Box::new(PyRowStream { info, chunks: chunks.unbind() }) as Box<dyn RowStream>)
         })
@@ -205,7 +217,9 @@ fn row_chunk(dict: &Bound<'_, PyAny>) -> PyResult<RowChunk> {
             )));
         }
         let data = match array.dtype().kind() {
-            b'b' => ColumnData::Bool(value.downcast::<PyArrayDyn<bool>>()?.readonly().as_array().iter().copied().collect()),
+            b'b' => {
+                ColumnData::Bool(value.downcast::<PyArrayDyn<bool>>()?.readonly().as_array().iter().copied().collect())
+            }
             b'i' | b'u' => {
                 let cast = value.call_method1("astype", ("int64",))?;
                 ColumnData::I64(cast.downcast::<PyArrayDyn<i64>>()?.readonly().as_array().iter().copied().collect())
@@ -265,7 +279,9 @@ impl Trainer for PyTrainer {
 
     fn add_preferences(&mut self, first: &[i64], second: &[i64], targets: &[f64]) -> Result<(), KernelError> {
         with_py(|py| {
-            self.handle.bind(py).call_method1("add_preferences", (first.to_vec(), second.to_vec(), targets.to_vec()))?;
+            self.handle
+                .bind(py)
+                .call_method1("add_preferences", (first.to_vec(), second.to_vec(), targets.to_vec()))?;
             Ok(())
         })
     }

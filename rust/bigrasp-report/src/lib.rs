@@ -147,15 +147,18 @@ impl RunData {
             return Err(input(format!("not a run directory: no {}", bigrasp_store::RunDir::CONFIG)));
         }
         let text = std::fs::read_to_string(&config_path).map_err(io_err(&config_path))?;
-        let config: toml::Table =
-            toml::from_str(&text).map_err(|e| ReportError::Input { path: config_path.clone(), message: format!("not valid TOML: {e}") })?;
+        let config: toml::Table = toml::from_str(&text)
+            .map_err(|e| ReportError::Input { path: config_path.clone(), message: format!("not valid TOML: {e}") })?;
         let section = |name: &str, key: &str| config.get(name).and_then(|s| s.get(key)).cloned();
         let task = section("task", "name").and_then(|v| v.as_str().map(str::to_string));
         let seed = section("run", "seed").and_then(|v| v.as_integer());
         let summary_path = root.join(bigrasp_store::RunDir::SUMMARY);
         let summary = if summary_path.is_file() {
             let bytes = std::fs::read(&summary_path).map_err(io_err(&summary_path))?;
-            Some(serde_json::from_slice(&bytes).map_err(|e| ReportError::Input { path: summary_path.clone(), message: format!("not valid JSON: {e}") })?)
+            Some(serde_json::from_slice(&bytes).map_err(|e| ReportError::Input {
+                path: summary_path.clone(),
+                message: format!("not valid JSON: {e}"),
+            })?)
         } else {
             None
         };
@@ -166,7 +169,8 @@ impl RunData {
                 tables.insert(name, read_table(&path)?);
             }
         }
-        let dir_name = root.file_name().map_or_else(|| root.display().to_string(), |n| n.to_string_lossy().into_owned());
+        let dir_name =
+            root.file_name().map_or_else(|| root.display().to_string(), |n| n.to_string_lossy().into_owned());
         let label = match seed {
             Some(s) => format!("{dir_name} (seed {s})"),
             None => dir_name,
@@ -210,7 +214,8 @@ struct Keep {
 
 const ALL: Keep = Keep { test: |_| true, what: "rows" };
 /// Train rows report 0 when no episode ended in the rollout: not a measurement.
-const EPISODES_ENDED: Keep = Keep { test: |row| bigrasp_store::episode_ended(get(row, "episodes_done")), what: "row in which an episode ended" };
+const EPISODES_ENDED: Keep =
+    Keep { test: |row| bigrasp_store::episode_ended(get(row, "episodes_done")), what: "row in which an episode ended" };
 
 /// (x, y) of every row with finite x and y that `keep` accepts; Err names what a run lacks.
 fn run_curve(run: &RunData, file: &str, x: &str, y: &str, keep: &Keep) -> Result<Vec<(f64, f64)>, String> {
@@ -256,7 +261,8 @@ fn agreement_curve(run: &RunData) -> Result<Vec<(f64, f64)>, String> {
     if !has_column(rows, "agrees") || !has_column(rows, "query_id") {
         return Err(format!("{PREFERENCES} of {} lacks the `query_id` or `agrees` column", run.label));
     }
-    let mut by_id: Vec<(f64, f64)> = rows.iter().filter_map(|r| Some((get(r, "query_id")?, get(r, "agrees")?))).collect();
+    let mut by_id: Vec<(f64, f64)> =
+        rows.iter().filter_map(|r| Some((get(r, "query_id")?, get(r, "agrees")?))).collect();
     by_id.sort_by(|a, b| a.0.total_cmp(&b.0));
     let (mut verdicts, mut agreed) = (0u64, 0u64);
     let mut out = Vec::new();
@@ -340,11 +346,19 @@ fn plan(runs: &[RunData]) -> Vec<Planned> {
     let sfx = suffix(runs);
     let mut out = Vec::new();
     for phase in &PHASES {
-        for (metric, y_label, y_range) in [("success_once", "success_once", Some((0.0, 1.0))), ("episode_return", "mean episode return", None)] {
+        for (metric, y_label, y_range) in
+            [("success_once", "success_once", Some((0.0, 1.0))), ("episode_return", "mean episode return", None)]
+        {
             let mut series = Vec::new();
             let mut notes = Vec::new();
             let mut reasons = Vec::new();
-            let mut add = |color: usize, label: &str, style: plot::Style, file: &str, column: &str, keep: &Keep, required: bool| {
+            let mut add = |color: usize,
+                           label: &str,
+                           style: plot::Style,
+                           file: &str,
+                           column: &str,
+                           keep: &Keep,
+                           required: bool| {
                 match curve(runs, file, "env_steps", column, keep) {
                     Ok(points) => series.push(plot::Series { label: format!("{label}{sfx}"), style, color, points }),
                     Err(reason) => {
@@ -390,8 +404,22 @@ fn plan(runs: &[RunData]) -> Vec<Planned> {
         });
         (chart, section)
     };
-    let (chart, section) = single(ADAPT_METRICS, "adaptation_loss", "adaptation loss: MSE(z_hat, z)", "adaptation_loss", None, "RMA adaptation", "adaptation_loss");
-    out.push(Planned { file: "adaptation_loss.png".into(), title: "adaptation loss".into(), section, chart, notes: Vec::new() });
+    let (chart, section) = single(
+        ADAPT_METRICS,
+        "adaptation_loss",
+        "adaptation loss: MSE(z_hat, z)",
+        "adaptation_loss",
+        None,
+        "RMA adaptation",
+        "adaptation_loss",
+    );
+    out.push(Planned {
+        file: "adaptation_loss.png".into(),
+        title: "adaptation loss".into(),
+        section,
+        chart,
+        notes: Vec::new(),
+    });
     let (chart, section) = single(
         METRICS,
         "teacher_accuracy",
@@ -401,7 +429,13 @@ fn plan(runs: &[RunData]) -> Vec<Planned> {
         "Bi-GRASP preferences",
         "teacher_accuracy",
     );
-    out.push(Planned { file: "teacher_accuracy.png".into(), title: "teacher accuracy".into(), section, chart, notes: Vec::new() });
+    out.push(Planned {
+        file: "teacher_accuracy.png".into(),
+        title: "teacher accuracy".into(),
+        section,
+        chart,
+        notes: Vec::new(),
+    });
     let (chart, section) = single(
         METRICS,
         "reward_correlation",
@@ -411,7 +445,13 @@ fn plan(runs: &[RunData]) -> Vec<Planned> {
         "Bi-GRASP preferences",
         "learned vs env reward on fresh transitions",
     );
-    out.push(Planned { file: "reward_correlation.png".into(), title: "learned vs true reward".into(), section, chart, notes: Vec::new() });
+    out.push(Planned {
+        file: "reward_correlation.png".into(),
+        title: "learned vs true reward".into(),
+        section,
+        chart,
+        notes: Vec::new(),
+    });
     let agreement = if runs.iter().all(|r| r.table(PREFERENCES).is_none()) {
         Err(format!("no run has {PREFERENCES}"))
     } else {
@@ -425,7 +465,12 @@ fn plan(runs: &[RunData]) -> Vec<Planned> {
                     x_label: "query id".into(),
                     y_label: "fraction of verdicts that agree".into(),
                     y_range: Some((0.0, 1.0)),
-                    series: vec![plot::Series { label: format!("agreement so far{sfx}"), style: plot::Style::Line, color: 0, points }],
+                    series: vec![plot::Series {
+                        label: format!("agreement so far{sfx}"),
+                        style: plot::Style::Line,
+                        color: 0,
+                        points,
+                    }],
                 })
             }
         })
@@ -462,10 +507,26 @@ fn last_eval(run: &RunData, file: &str, key: &str, summary_phase: Option<&str>) 
 }
 
 const NUMBERS: &[NumberSpec] = &[
-    NumberSpec { name: "base: final eval success_once", fmt: Fmt::Fixed(3), get: |r| last_eval(r, EVAL, "success_once", None) },
-    NumberSpec { name: "base: final eval success_at_end", fmt: Fmt::Fixed(3), get: |r| last_eval(r, EVAL, "success_at_end", None) },
-    NumberSpec { name: "base: final eval episode_return", fmt: Fmt::Fixed(3), get: |r| last_eval(r, EVAL, "episode_return", None) },
-    NumberSpec { name: "base: best eval success_once", fmt: Fmt::Fixed(3), get: |r| r.summary_f64(&["best_success_once"]) },
+    NumberSpec {
+        name: "base: final eval success_once",
+        fmt: Fmt::Fixed(3),
+        get: |r| last_eval(r, EVAL, "success_once", None),
+    },
+    NumberSpec {
+        name: "base: final eval success_at_end",
+        fmt: Fmt::Fixed(3),
+        get: |r| last_eval(r, EVAL, "success_at_end", None),
+    },
+    NumberSpec {
+        name: "base: final eval episode_return",
+        fmt: Fmt::Fixed(3),
+        get: |r| last_eval(r, EVAL, "episode_return", None),
+    },
+    NumberSpec {
+        name: "base: best eval success_once",
+        fmt: Fmt::Fixed(3),
+        get: |r| r.summary_f64(&["best_success_once"]),
+    },
     NumberSpec {
         name: "base: env steps",
         fmt: Fmt::Int,
@@ -476,15 +537,27 @@ const NUMBERS: &[NumberSpec] = &[
     NumberSpec {
         name: "pretraining: env steps",
         fmt: Fmt::Int,
-        get: |r| r.summary_f64(&["pretraining", "env_steps"]).or_else(|| last_finite(r.table(PRETRAIN_METRICS), "env_steps")),
+        get: |r| {
+            r.summary_f64(&["pretraining", "env_steps"]).or_else(|| last_finite(r.table(PRETRAIN_METRICS), "env_steps"))
+        },
     },
     NumberSpec {
         name: "adaptation: env steps",
         fmt: Fmt::Int,
-        get: |r| r.summary_f64(&["adaptation", "env_steps"]).or_else(|| last_finite(r.table(ADAPT_METRICS), "env_steps")),
+        get: |r| {
+            r.summary_f64(&["adaptation", "env_steps"]).or_else(|| last_finite(r.table(ADAPT_METRICS), "env_steps"))
+        },
     },
-    NumberSpec { name: "adaptation: final adaptation_loss", fmt: Fmt::Fixed(4), get: |r| last_finite(r.table(ADAPT_METRICS), "adaptation_loss") },
-    NumberSpec { name: "deployment: success_once", fmt: Fmt::Fixed(3), get: |r| last_eval(r, ADAPT_EVAL, "success_once", Some("adaptation")) },
+    NumberSpec {
+        name: "adaptation: final adaptation_loss",
+        fmt: Fmt::Fixed(4),
+        get: |r| last_finite(r.table(ADAPT_METRICS), "adaptation_loss"),
+    },
+    NumberSpec {
+        name: "deployment: success_once",
+        fmt: Fmt::Fixed(3),
+        get: |r| last_eval(r, ADAPT_EVAL, "success_once", Some("adaptation")),
+    },
     NumberSpec {
         name: "deployment: async_success_once",
         fmt: Fmt::Fixed(3),
@@ -503,7 +576,10 @@ const NUMBERS: &[NumberSpec] = &[
     NumberSpec {
         name: "Bi-GRASP: teacher accuracy",
         fmt: Fmt::Fixed(3),
-        get: |r| r.summary_f64(&["preference", "teacher_accuracy"]).or_else(|| last_finite(r.table(METRICS), "teacher_accuracy")),
+        get: |r| {
+            r.summary_f64(&["preference", "teacher_accuracy"])
+                .or_else(|| last_finite(r.table(METRICS), "teacher_accuracy"))
+        },
     },
     NumberSpec {
         name: "Bi-GRASP: queries",
@@ -524,7 +600,10 @@ fn numbers(runs: &[RunData]) -> Vec<(Number, Fmt)> {
             let values: Vec<Option<f64>> = runs.iter().map(|r| (spec.get)(r).filter(|v| v.is_finite())).collect();
             let present: Vec<f64> = values.iter().flatten().copied().collect();
             let (mean, std) = stats::mean_std(&present)?;
-            Some((Number { name: spec.name.to_string(), values, mean: Some(mean), std: Some(std), n: present.len() }, spec.fmt))
+            Some((
+                Number { name: spec.name.to_string(), values, mean: Some(mean), std: Some(std), n: present.len() },
+                spec.fmt,
+            ))
         })
         .collect()
 }
@@ -562,7 +641,11 @@ pub fn write_report(run_dirs: &[PathBuf], out: &Path, opts: &ReportOptions) -> R
                 if path.is_file() {
                     std::fs::remove_file(&path).map_err(io_err(&path))?;
                 }
-                skipped.push(Skipped { file: planned.file.clone(), title: planned.title.clone(), reason: reason.clone() });
+                skipped.push(Skipped {
+                    file: planned.file.clone(),
+                    title: planned.title.clone(),
+                    reason: reason.clone(),
+                });
             }
         }
     }
@@ -587,7 +670,13 @@ fn md_escape(s: &str) -> String {
     s.replace('|', "\\|")
 }
 
-fn render_markdown(runs: &[RunData], drawn: &[(Planned, Vec<String>)], skipped: &[Skipped], numbers: &[(Number, Fmt)], opts: &ReportOptions) -> String {
+fn render_markdown(
+    runs: &[RunData],
+    drawn: &[(Planned, Vec<String>)],
+    skipped: &[Skipped],
+    numbers: &[(Number, Fmt)],
+    opts: &ReportOptions,
+) -> String {
     let mut md = String::new();
     let tasks: Vec<&str> = {
         let mut t: Vec<&str> = runs.iter().filter_map(|r| r.task.as_deref()).collect();
@@ -596,7 +685,12 @@ fn render_markdown(runs: &[RunData], drawn: &[(Planned, Vec<String>)], skipped: 
     };
     let task = if tasks.is_empty() { "unknown task".to_string() } else { tasks.join(", ") };
     let _ = writeln!(md, "# Report: {task}\n");
-    let _ = writeln!(md, "Made by `bigrasp-pipeline report` from {} run director{}.", runs.len(), if runs.len() == 1 { "y" } else { "ies" });
+    let _ = writeln!(
+        md,
+        "Made by `bigrasp-pipeline report` from {} run director{}.",
+        runs.len(),
+        if runs.len() == 1 { "y" } else { "ies" }
+    );
     if runs.len() > 1 {
         let _ = writeln!(
             md,
@@ -651,7 +745,12 @@ fn render_markdown(runs: &[RunData], drawn: &[(Planned, Vec<String>)], skipped: 
             if runs.len() > 1 {
                 let (mean, std) = (number.mean.unwrap_or(f64::NAN), number.std.unwrap_or(f64::NAN));
                 let of = if number.n < runs.len() { format!(" (n = {})", number.n) } else { String::new() };
-                let _ = write!(line, " {} ± {}{of} |", fmt_number(mean, *fmt), fmt_number(std, if let Fmt::Int = fmt { Fmt::Fixed(1) } else { *fmt }));
+                let _ = write!(
+                    line,
+                    " {} ± {}{of} |",
+                    fmt_number(mean, *fmt),
+                    fmt_number(std, if let Fmt::Int = fmt { Fmt::Fixed(1) } else { *fmt })
+                );
             }
             let _ = writeln!(md, "{line}");
         }

@@ -5,9 +5,9 @@ use std::ops::Range;
 use std::path::Path;
 use std::sync::Once;
 
+use ab_glyph::FontRef;
 use plotters::coord::Shift;
 use plotters::prelude::*;
-use ab_glyph::FontRef;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::{register_font, FontStyle};
 
@@ -119,7 +119,10 @@ pub fn draw(path: &Path, chart: &Chart) -> Result<(), ReportError> {
     Ok(())
 }
 
-fn draw_on<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, chart: &Chart) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+fn draw_on<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    chart: &Chart,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     root.fill(&WHITE)?;
     let (main, legend) = root.split_vertically(PLOT_HEIGHT - LEGEND_HEIGHT);
     let points = chart.series.iter().flat_map(|s| s.points.iter());
@@ -164,16 +167,19 @@ fn draw_on<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, chart: &Chart) -> 
                 if let [p] = s.points.as_slice() {
                     // One point: no line to draw; a marker, and its error bar.
                     if aggregated {
-                        ctx.draw_series(std::iter::once(PathElement::new(vec![(p.x, p.mean - p.std), (p.x, p.mean + p.std)], color.stroke_width(2))))?;
+                        ctx.draw_series(std::iter::once(PathElement::new(
+                            vec![(p.x, p.mean - p.std), (p.x, p.mean + p.std)],
+                            color.stroke_width(2),
+                        )))?;
                     }
                     ctx.draw_series(std::iter::once(Circle::new((p.x, p.mean), 3, color.filled())))?;
                 }
             }
             Style::Points | Style::Crosses => {
                 if aggregated {
-                    ctx.draw_series(
-                        s.points.iter().map(|p| PathElement::new(vec![(p.x, p.mean - p.std), (p.x, p.mean + p.std)], color.stroke_width(2))),
-                    )?;
+                    ctx.draw_series(s.points.iter().map(|p| {
+                        PathElement::new(vec![(p.x, p.mean - p.std), (p.x, p.mean + p.std)], color.stroke_width(2))
+                    }))?;
                 }
                 if s.style == Style::Points {
                     ctx.draw_series(s.points.iter().map(|p| Circle::new((p.x, p.mean), 5, color.filled())))?;
@@ -187,10 +193,16 @@ fn draw_on<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, chart: &Chart) -> 
 }
 
 /// One row of entries (sample, label) centred in the strip under the chart.
-fn draw_legend<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, series: &[Series]) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+fn draw_legend<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    series: &[Series],
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     let style = TextStyle::from((FAMILY, 15).into_font()).color(&BLACK).pos(Pos::new(HPos::Left, VPos::Center));
     let (sample, gap, spacing) = (24, 6, 28);
-    let widths: Vec<i32> = series.iter().map(|s| area.estimate_text_size(&s.label, &style).map(|(w, _)| w as i32)).collect::<Result<_, _>>()?;
+    let widths: Vec<i32> = series
+        .iter()
+        .map(|s| area.estimate_text_size(&s.label, &style).map(|(w, _)| w as i32))
+        .collect::<Result<_, _>>()?;
     let total: i32 = widths.iter().map(|w| sample + gap + w).sum::<i32>() + spacing * (series.len() as i32 - 1).max(0);
     let (width, height) = area.dim_in_pixel();
     let y = height as i32 / 2;

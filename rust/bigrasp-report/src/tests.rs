@@ -20,7 +20,11 @@ fn i(name: &str, v: i64) -> (String, Value) {
 /// A fake Bi-GRASP + RMA run directory; `offset` shifts every metric so runs differ.
 fn fake_run(root: &Path, seed: i64, offset: f64, with_preferences: bool) {
     std::fs::create_dir_all(root).unwrap();
-    std::fs::write(root.join("config.toml"), format!("[run]\nseed = {seed}\n\n[task]\nname = \"two_robot_push_box\"\n")).unwrap();
+    std::fs::write(
+        root.join("config.toml"),
+        format!("[run]\nseed = {seed}\n\n[task]\nname = \"two_robot_push_box\"\n"),
+    )
+    .unwrap();
     let metrics: Vec<Row> = (1..=4)
         .map(|it| {
             vec![
@@ -39,11 +43,28 @@ fn fake_run(root: &Path, seed: i64, offset: f64, with_preferences: bool) {
     write(&root.join(METRICS), &metrics);
     let evals: Vec<Row> = [2, 4]
         .iter()
-        .map(|&it| vec![i("iteration", it), i("env_steps", it * 32), i("num_envs", 8), f("success_once", 0.25 * it as f64 / 4.0 + offset), f("episode_return", 2.0 + offset)])
+        .map(|&it| {
+            vec![
+                i("iteration", it),
+                i("env_steps", it * 32),
+                i("num_envs", 8),
+                f("success_once", 0.25 * it as f64 / 4.0 + offset),
+                f("episode_return", 2.0 + offset),
+            ]
+        })
         .collect();
     write(&root.join(EVAL), &evals);
     let adapt: Vec<Row> = (1..=3)
-        .map(|it| vec![i("iteration", it), i("env_steps", it * 16), f("adaptation_loss", 1.0 / it as f64 + offset), f("episodes_done", 4.0), f("success_once", 0.2), f("episode_return", 1.0)])
+        .map(|it| {
+            vec![
+                i("iteration", it),
+                i("env_steps", it * 16),
+                f("adaptation_loss", 1.0 / it as f64 + offset),
+                f("episodes_done", 4.0),
+                f("success_once", 0.2),
+                f("episode_return", 1.0),
+            ]
+        })
         .collect();
     write(&root.join(ADAPT_METRICS), &adapt);
     let deploy = vec![vec![
@@ -58,7 +79,8 @@ fn fake_run(root: &Path, seed: i64, offset: f64, with_preferences: bool) {
     write(&root.join(ADAPT_EVAL), &deploy);
     if with_preferences {
         let agrees = [1, -1, 0, 1];
-        let prefs: Vec<Row> = agrees.iter().enumerate().map(|(q, &a)| vec![i("query_id", q as i64), i("agrees", a)]).collect();
+        let prefs: Vec<Row> =
+            agrees.iter().enumerate().map(|(q, &a)| vec![i("query_id", q as i64), i("agrees", a)]).collect();
         write(&root.join(PREFERENCES), &prefs);
     }
     let summary = serde_json::json!({
@@ -112,7 +134,8 @@ fn single_run_report_has_plots_of_the_stated_size_and_names_them() {
     assert_eq!(skipped, vec!["pretrain_success_once.png", "pretrain_episode_return.png"]);
     assert!(md.contains("## Not plotted") && md.contains("no run has pretrain_metrics.arrow"), "{md}");
     // Final numbers from summary.json and the last eval rows.
-    let number = |name: &str| summary.numbers.iter().find(|n| n.name == name).unwrap_or_else(|| panic!("{name}")).mean.unwrap();
+    let number =
+        |name: &str| summary.numbers.iter().find(|n| n.name == name).unwrap_or_else(|| panic!("{name}")).mean.unwrap();
     assert_eq!(number("base: final eval success_once"), 0.25);
     assert_eq!(number("deployment: async_success_once"), 0.25);
     assert_eq!(number("Bi-GRASP: teacher accuracy"), 0.9);
@@ -150,7 +173,8 @@ fn several_runs_give_mean_and_std_and_skip_what_one_lacks() {
     fake_run(&b, 1, 0.5, false);
     let out = dir.path().join("out");
     let summary = write_report(&[a.clone(), b.clone()], &out, &ReportOptions::default()).unwrap();
-    let number = |name: &str| summary.numbers.iter().find(|n| n.name == name).unwrap_or_else(|| panic!("{name}")).clone();
+    let number =
+        |name: &str| summary.numbers.iter().find(|n| n.name == name).unwrap_or_else(|| panic!("{name}")).clone();
     let success = number("base: final eval success_once");
     assert_eq!(success.values, vec![Some(0.25), Some(0.75)]);
     assert!((success.mean.unwrap() - 0.5).abs() < 1e-12);
@@ -186,8 +210,18 @@ fn video_is_embedded_when_given() {
     fake_run(&run, 0, 0.0, false);
     let out = dir.path().join("out");
     std::fs::create_dir_all(&out).unwrap();
-    let (width, height) = write_gif(&out.join(GIF_NAME), &[vec![10; 4 * 4 * 3], vec![200; 4 * 4 * 3]], 1, 4, 5).unwrap();
-    let video = VideoEmbed { file: GIF_NAME.into(), run_dir: run.clone(), checkpoint: "best".into(), num_envs: 1, size: 4, frames: 2, width, height };
+    let (width, height) =
+        write_gif(&out.join(GIF_NAME), &[vec![10; 4 * 4 * 3], vec![200; 4 * 4 * 3]], 1, 4, 5).unwrap();
+    let video = VideoEmbed {
+        file: GIF_NAME.into(),
+        run_dir: run.clone(),
+        checkpoint: "best".into(),
+        num_envs: 1,
+        size: 4,
+        frames: 2,
+        width,
+        height,
+    };
     write_report(&[run], &out, &ReportOptions { video: Some(video) }).unwrap();
     let md = std::fs::read_to_string(out.join(REPORT_NAME)).unwrap();
     assert!(md.contains("](./episode.gif)"), "{md}");
@@ -197,7 +231,8 @@ fn video_is_embedded_when_given() {
 fn bad_run_directories_are_bad_input_naming_the_path() {
     let dir = tempfile::tempdir().unwrap();
     let missing = dir.path().join("nope");
-    let err = write_report(std::slice::from_ref(&missing), &dir.path().join("out"), &ReportOptions::default()).unwrap_err();
+    let err =
+        write_report(std::slice::from_ref(&missing), &dir.path().join("out"), &ReportOptions::default()).unwrap_err();
     assert!(err.is_bad_input());
     assert!(err.to_string().contains(&missing.display().to_string()), "{err}");
     let empty = dir.path().join("empty");

@@ -34,7 +34,13 @@ pub fn grid(num_envs: u32) -> (u32, u32) {
 /// of an (N, H, W, 3) uint8 array) as a looping GIF, every frame shown `delay_cs`
 /// hundredths of a second. Tiles of a grid without env fill grey. Returns the GIF's
 /// (width, height).
-pub fn write_gif(path: &Path, frames: &[Vec<u8>], num_envs: u32, size: u32, delay_cs: u16) -> Result<(u32, u32), ReportError> {
+pub fn write_gif(
+    path: &Path,
+    frames: &[Vec<u8>],
+    num_envs: u32,
+    size: u32,
+    delay_cs: u16,
+) -> Result<(u32, u32), ReportError> {
     let bad = |message: String| ReportError::Video { path: path.to_path_buf(), message };
     if frames.is_empty() {
         return Err(bad("the kernels returned no frames".into()));
@@ -57,7 +63,10 @@ pub fn write_gif(path: &Path, frames: &[Vec<u8>], num_envs: u32, size: u32, dela
     let side = size as usize;
     for (t, frame) in frames.iter().enumerate() {
         if frame.len() != expected {
-            return Err(bad(format!("frame {t} has {} bytes, expected {num_envs} x {size} x {size} x 3 = {expected}", frame.len())));
+            return Err(bad(format!(
+                "frame {t} has {} bytes, expected {num_envs} x {size} x {size} x 3 = {expected}",
+                frame.len()
+            )));
         }
         let mut canvas = vec![128u8; row_bytes * height as usize];
         for (env, image) in frame.chunks_exact(tile).enumerate() {

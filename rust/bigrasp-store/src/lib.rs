@@ -76,7 +76,9 @@ impl Value {
 
     pub fn to_json(&self) -> serde_json::Value {
         match self {
-            Value::F64(v) => serde_json::Number::from_f64(*v).map_or(serde_json::Value::Null, serde_json::Value::Number),
+            Value::F64(v) => {
+                serde_json::Number::from_f64(*v).map_or(serde_json::Value::Null, serde_json::Value::Number)
+            }
             Value::I64(v) => serde_json::Value::from(*v),
             Value::Bool(v) => serde_json::Value::from(*v),
             Value::Str(v) => serde_json::Value::from(v.as_str()),
@@ -132,7 +134,12 @@ impl TableWriter {
                 if field.name() != name || field.data_type() != &value.data_type() {
                     return Err(StoreError::Schema {
                         path: self.path.clone(),
-                        message: format!("column `{name}` ({}) where `{}` ({}) was expected", value.data_type(), field.name(), field.data_type()),
+                        message: format!(
+                            "column `{name}` ({}) where `{}` ({}) was expected",
+                            value.data_type(),
+                            field.name(),
+                            field.data_type()
+                        ),
                     });
                 }
             }
@@ -140,12 +147,30 @@ impl TableWriter {
         let column = |j: usize| -> ArrayRef {
             let cells = rows.iter().map(move |r| &r[j].1);
             match &first[j].1 {
-                Value::F64(_) => Arc::new(cells.map(|v| if let Value::F64(x) = v { *x } else { unreachable!("checked") }).collect::<Float64Array>()),
-                Value::I64(_) => Arc::new(cells.map(|v| if let Value::I64(x) = v { *x } else { unreachable!("checked") }).collect::<Int64Array>()),
-                Value::Bool(_) => Arc::new(cells.map(|v| Some(matches!(v, Value::Bool(true)))).collect::<BooleanArray>()),
-                Value::Str(_) => Arc::new(cells.map(|v| if let Value::Str(x) = v { x.as_str() } else { unreachable!("checked") }).map(Some).collect::<StringArray>()),
+                Value::F64(_) => Arc::new(
+                    cells
+                        .map(|v| if let Value::F64(x) = v { *x } else { unreachable!("checked") })
+                        .collect::<Float64Array>(),
+                ),
+                Value::I64(_) => Arc::new(
+                    cells
+                        .map(|v| if let Value::I64(x) = v { *x } else { unreachable!("checked") })
+                        .collect::<Int64Array>(),
+                ),
+                Value::Bool(_) => {
+                    Arc::new(cells.map(|v| Some(matches!(v, Value::Bool(true)))).collect::<BooleanArray>())
+                }
+                Value::Str(_) => Arc::new(
+                    cells
+                        .map(|v| if let Value::Str(x) = v { x.as_str() } else { unreachable!("checked") })
+                        .map(Some)
+                        .collect::<StringArray>(),
+                ),
                 Value::Bytes(_) => Arc::new(
-                    cells.map(|v| if let Value::Bytes(x) = v { x.as_slice() } else { unreachable!("checked") }).map(Some).collect::<BinaryArray>(),
+                    cells
+                        .map(|v| if let Value::Bytes(x) = v { x.as_slice() } else { unreachable!("checked") })
+                        .map(Some)
+                        .collect::<BinaryArray>(),
                 ),
             }
         };
@@ -184,7 +209,8 @@ impl TableWriter {
         if let Some(mut writer) = self.writer.take() {
             writer.finish().map_err(arrow_err(&self.path))?;
             let file = writer.into_inner().map_err(arrow_err(&self.path))?;
-            let file = file.into_inner().map_err(|e| StoreError::Io { path: self.path.clone(), source: e.into_error() })?;
+            let file =
+                file.into_inner().map_err(|e| StoreError::Io { path: self.path.clone(), source: e.into_error() })?;
             file.sync_all().map_err(io_err(&self.path))?;
         }
         Ok(())
@@ -259,7 +285,10 @@ fn cell(column: &dyn Array, i: usize, path: &Path) -> Result<Value, StoreError> 
     } else if let Some(a) = any.downcast_ref::<BinaryArray>() {
         Ok(Value::Bytes(a.value(i).to_vec()))
     } else {
-        Err(StoreError::Schema { path: path.to_path_buf(), message: format!("unsupported column type {}", column.data_type()) })
+        Err(StoreError::Schema {
+            path: path.to_path_buf(),
+            message: format!("unsupported column type {}", column.data_type()),
+        })
     }
 }
 

@@ -21,8 +21,8 @@ mod rng;
 pub mod scripted;
 
 pub use scripted::{
-    bpref_margin, discounted_return, myopic_weights, NoiseModel, Preset, ScriptedTeacher,
-    ScriptedTeacherConfig, TeacherConfigError,
+    bpref_margin, discounted_return, myopic_weights, NoiseModel, Preset, ScriptedTeacher, ScriptedTeacherConfig,
+    TeacherConfigError,
 };
 
 /// A teacher's answer to one query.
@@ -135,15 +135,7 @@ impl Query {
         second_rewards: Vec<f32>,
         task: impl Into<String>,
     ) -> Self {
-        Self {
-            query_id,
-            first_index,
-            second_index,
-            first_rewards,
-            second_rewards,
-            images: None,
-            task: task.into(),
-        }
+        Self { query_id, first_index, second_index, first_rewards, second_rewards, images: None, task: task.into() }
     }
 
     /// Attach both segments' encoded images.
@@ -169,14 +161,9 @@ impl Query {
 
     /// Both segments non-empty, of equal length, with finite rewards.
     pub fn validate(&self) -> Result<(), TeacherError> {
-        let invalid = |reason: String| TeacherError::InvalidQuery {
-            query_id: self.query_id,
-            reason,
-        };
+        let invalid = |reason: String| TeacherError::InvalidQuery { query_id: self.query_id, reason };
         if self.first_rewards.is_empty() || self.second_rewards.is_empty() {
-            return Err(invalid(
-                "a segment has no reward steps (need L >= 1)".into(),
-            ));
+            return Err(invalid("a segment has no reward steps (need L >= 1)".into()));
         }
         if self.first_rewards.len() != self.second_rewards.len() {
             return Err(invalid(format!(
@@ -187,14 +174,10 @@ impl Query {
         }
         let bad = |rs: &[f32]| rs.iter().position(|r| !r.is_finite());
         if let Some(t) = bad(&self.first_rewards) {
-            return Err(invalid(format!(
-                "first segment reward at step {t} is not finite"
-            )));
+            return Err(invalid(format!("first segment reward at step {t} is not finite")));
         }
         if let Some(t) = bad(&self.second_rewards) {
-            return Err(invalid(format!(
-                "second segment reward at step {t} is not finite"
-            )));
+            return Err(invalid(format!("second segment reward at step {t} is not finite")));
         }
         Ok(())
     }
@@ -257,9 +240,7 @@ impl LabelRecord {
 pub enum TeacherError {
     #[error("query {query_id}: {reason}")]
     InvalidQuery { query_id: u64, reason: String },
-    #[error(
-        "teacher `{teacher}`: `{key}` > 0 needs a return margin; call set_margin before labelling"
-    )]
+    #[error("teacher `{teacher}`: `{key}` > 0 needs a return margin; call set_margin before labelling")]
     MarginNotSet { teacher: String, key: &'static str },
     #[error("return margin {value} is not finite")]
     InvalidMargin { value: f64 },
@@ -271,8 +252,7 @@ pub enum TeacherError {
 }
 
 /// The future a [`Teacher`] returns: boxed, `Send`, borrowing the teacher and queries.
-pub type LabelFuture<'a> =
-    Pin<Box<dyn Future<Output = Result<Vec<LabelRecord>, TeacherError>> + Send + 'a>>;
+pub type LabelFuture<'a> = Pin<Box<dyn Future<Output = Result<Vec<LabelRecord>, TeacherError>> + Send + 'a>>;
 
 /// Something that labels preference queries.
 ///

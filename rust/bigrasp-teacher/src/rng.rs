@@ -35,9 +35,7 @@ impl Xoshiro256PlusPlus {
     /// State = four consecutive SplitMix64 outputs of `seed` (never all zero).
     pub(crate) fn seed_from_u64(seed: u64) -> Self {
         let mut sm = SplitMix64::new(seed);
-        Self {
-            s: [sm.next_u64(), sm.next_u64(), sm.next_u64(), sm.next_u64()],
-        }
+        Self { s: [sm.next_u64(), sm.next_u64(), sm.next_u64(), sm.next_u64()] }
     }
 
     /// The whole state, to checkpoint; `from_state` resumes the stream exactly.

@@ -48,11 +48,7 @@ use crate::{Label, LabelFuture, LabelRecord, Query, Teacher, TeacherError};
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TeacherConfigError {
     #[error("key `{key}` = {value} is out of range; allowed: {allowed}")]
-    Range {
-        key: &'static str,
-        value: String,
-        allowed: &'static str,
-    },
+    Range { key: &'static str, value: String, allowed: &'static str },
     #[error("key `preset` = \"{name}\" is not a preset; allowed: {}", Preset::NAMES.join(", "))]
     UnknownPreset { name: String },
 }
@@ -85,30 +81,16 @@ pub struct NoiseModel {
 
 impl NoiseModel {
     /// BPref's oracle: beta = inf (upstream -1), gamma 1, no mistakes, skips or equals.
-    pub const ORACLE: NoiseModel = NoiseModel {
-        beta: f64::INFINITY,
-        gamma: 1.0,
-        eps_mistake: 0.0,
-        eps_skip: 0.0,
-        eps_equal: 0.0,
-    };
+    pub const ORACLE: NoiseModel =
+        NoiseModel { beta: f64::INFINITY, gamma: 1.0, eps_mistake: 0.0, eps_skip: 0.0, eps_equal: 0.0 };
 
     /// Check every parameter; the error names the first bad key and its range.
     pub fn validate(&self) -> Result<(), TeacherConfigError> {
-        fn check(
-            key: &'static str,
-            v: f64,
-            ok: bool,
-            allowed: &'static str,
-        ) -> Result<(), TeacherConfigError> {
+        fn check(key: &'static str, v: f64, ok: bool, allowed: &'static str) -> Result<(), TeacherConfigError> {
             if ok {
                 Ok(())
             } else {
-                Err(TeacherConfigError::Range {
-                    key,
-                    value: format!("{v}"),
-                    allowed,
-                })
+                Err(TeacherConfigError::Range { key, value: format!("{v}"), allowed })
             }
         }
         let unit = |v: f64| (0.0..=1.0).contains(&v);
@@ -118,30 +100,10 @@ impl NoiseModel {
             self.beta > 0.0,
             "greater than 0, or inf for the perfectly rational teacher (BPref's beta <= 0)",
         )?;
-        check(
-            "gamma",
-            self.gamma,
-            self.gamma > 0.0 && self.gamma <= 1.0,
-            "greater than 0, at most 1",
-        )?;
-        check(
-            "eps_mistake",
-            self.eps_mistake,
-            unit(self.eps_mistake),
-            "0 to 1",
-        )?;
-        check(
-            "eps_skip",
-            self.eps_skip,
-            unit(self.eps_skip),
-            "0 to 1 (a fraction of the margin)",
-        )?;
-        check(
-            "eps_equal",
-            self.eps_equal,
-            unit(self.eps_equal),
-            "0 to 1 (a fraction of the margin)",
-        )?;
+        check("gamma", self.gamma, self.gamma > 0.0 && self.gamma <= 1.0, "greater than 0, at most 1")?;
+        check("eps_mistake", self.eps_mistake, unit(self.eps_mistake), "0 to 1")?;
+        check("eps_skip", self.eps_skip, unit(self.eps_skip), "0 to 1 (a fraction of the margin)")?;
+        check("eps_equal", self.eps_equal, unit(self.eps_equal), "0 to 1 (a fraction of the margin)")?;
         Ok(())
     }
 }
@@ -166,14 +128,8 @@ pub enum Preset {
 }
 
 impl Preset {
-    pub const ALL: [Preset; 6] = [
-        Preset::Oracle,
-        Preset::Mistake,
-        Preset::Noisy,
-        Preset::Skip,
-        Preset::Myopic,
-        Preset::Equal,
-    ];
+    pub const ALL: [Preset; 6] =
+        [Preset::Oracle, Preset::Mistake, Preset::Noisy, Preset::Skip, Preset::Myopic, Preset::Equal];
     pub const NAMES: [&'static str; 6] = ["oracle", "mistake", "noisy", "skip", "myopic", "equal"];
 
     pub fn name(self) -> &'static str {
@@ -185,17 +141,11 @@ impl Preset {
         let o = NoiseModel::ORACLE;
         match self {
             Preset::Oracle => o,
-            Preset::Mistake => NoiseModel {
-                eps_mistake: 0.1,
-                ..o
-            },
+            Preset::Mistake => NoiseModel { eps_mistake: 0.1, ..o },
             Preset::Noisy => NoiseModel { beta: 1.0, ..o },
             Preset::Skip => NoiseModel { eps_skip: 0.1, ..o },
             Preset::Myopic => NoiseModel { gamma: 0.9, ..o },
-            Preset::Equal => NoiseModel {
-                eps_equal: 0.1,
-                ..o
-            },
+            Preset::Equal => NoiseModel { eps_equal: 0.1, ..o },
         }
     }
 }
@@ -213,9 +163,7 @@ impl FromStr for Preset {
         Preset::ALL
             .into_iter()
             .find(|p| p.name() == s)
-            .ok_or_else(|| TeacherConfigError::UnknownPreset {
-                name: s.to_string(),
-            })
+            .ok_or_else(|| TeacherConfigError::UnknownPreset { name: s.to_string() })
     }
 }
 
@@ -250,11 +198,7 @@ pub struct ScriptedTeacherConfig {
 impl ScriptedTeacherConfig {
     /// A preset without overrides.
     pub fn preset(preset: Preset, seed: u64) -> Self {
-        Self {
-            preset,
-            seed,
-            ..Self::default()
-        }
+        Self { preset, seed, ..Self::default() }
     }
 
     /// The preset's parameters with the overrides applied, validated.
@@ -308,19 +252,13 @@ pub fn myopic_weights(gamma: f64, len: usize) -> Vec<f64> {
 /// `sum_t gamma^(L-1-t) r_t` (Horner's scheme; with gamma = 1 bit-identical to the
 /// plain f64 sum of [`Query::first_return`]).
 pub fn discounted_return(rewards: &[f32], gamma: f64) -> f64 {
-    rewards
-        .iter()
-        .fold(0.0, |acc, &r| acc * gamma + f64::from(r))
+    rewards.iter().fold(0.0, |acc, &r| acc * gamma + f64::from(r))
 }
 
 /// BPref's margin: the mean of recent training episodes' true returns (upstream: the
 /// last 10) scaled to a segment, `mean * segment_len / episode_len`. None without
 /// returns or with a zero episode length.
-pub fn bpref_margin(
-    recent_episode_returns: &[f64],
-    segment_len: usize,
-    episode_len: usize,
-) -> Option<f64> {
+pub fn bpref_margin(recent_episode_returns: &[f64], segment_len: usize, episode_len: usize) -> Option<f64> {
     if recent_episode_returns.is_empty() || episode_len == 0 {
         return None;
     }
@@ -395,15 +333,9 @@ impl ScriptedTeacher {
 
     /// Label a batch synchronously (what [`Teacher::label`] resolves to).
     pub fn label_batch(&mut self, queries: &[Query]) -> Result<Vec<LabelRecord>, TeacherError> {
-        for (key, eps) in [
-            ("eps_skip", self.noise.eps_skip),
-            ("eps_equal", self.noise.eps_equal),
-        ] {
+        for (key, eps) in [("eps_skip", self.noise.eps_skip), ("eps_equal", self.noise.eps_equal)] {
             if eps > 0.0 && self.margin.is_none() {
-                return Err(TeacherError::MarginNotSet {
-                    teacher: self.name.clone(),
-                    key,
-                });
+                return Err(TeacherError::MarginNotSet { teacher: self.name.clone(), key });
             }
         }
         for q in queries {
@@ -479,8 +411,9 @@ mod state_tests {
 
     #[test]
     fn saved_state_resumes_the_label_stream_exactly() {
-        let queries: Vec<Query> =
-            (0..40).map(|i| Query::new(i, 2 * i, 2 * i + 1, vec![1.0], vec![1.0 + (i % 3) as f32 * 0.01], "t")).collect();
+        let queries: Vec<Query> = (0..40)
+            .map(|i| Query::new(i, 2 * i, 2 * i + 1, vec![1.0], vec![1.0 + (i % 3) as f32 * 0.01], "t"))
+            .collect();
         let mut whole = ScriptedTeacher::from_preset(Preset::Mistake, 3);
         let all = whole.label_batch(&queries).unwrap();
         let mut first = ScriptedTeacher::from_preset(Preset::Mistake, 3);
@@ -503,10 +436,7 @@ mod tests {
     struct Lcg(u64);
     impl Lcg {
         fn uniform(&mut self) -> f64 {
-            self.0 = self
-                .0
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             (self.0 >> 11) as f64 / (1u64 << 53) as f64
         }
     }
@@ -539,52 +469,21 @@ mod tests {
     fn presets_have_bpref_values() {
         let m = |p: Preset| p.noise_model();
         let o = m(Preset::Oracle);
-        assert_eq!(
-            o,
-            NoiseModel {
-                beta: f64::INFINITY,
-                gamma: 1.0,
-                eps_mistake: 0.0,
-                eps_skip: 0.0,
-                eps_equal: 0.0
-            }
-        );
-        assert_eq!(
-            m(Preset::Mistake),
-            NoiseModel {
-                eps_mistake: 0.1,
-                ..o
-            }
-        );
+        assert_eq!(o, NoiseModel { beta: f64::INFINITY, gamma: 1.0, eps_mistake: 0.0, eps_skip: 0.0, eps_equal: 0.0 });
+        assert_eq!(m(Preset::Mistake), NoiseModel { eps_mistake: 0.1, ..o });
         assert_eq!(m(Preset::Noisy), NoiseModel { beta: 1.0, ..o });
         assert_eq!(m(Preset::Skip), NoiseModel { eps_skip: 0.1, ..o });
         assert_eq!(m(Preset::Myopic), NoiseModel { gamma: 0.9, ..o });
-        assert_eq!(
-            m(Preset::Equal),
-            NoiseModel {
-                eps_equal: 0.1,
-                ..o
-            }
-        );
+        assert_eq!(m(Preset::Equal), NoiseModel { eps_equal: 0.1, ..o });
         for p in Preset::ALL {
             assert_eq!(p.name().parse::<Preset>().unwrap(), p);
-            assert_eq!(
-                serde_json::to_string(&p).unwrap(),
-                format!("\"{}\"", p.name())
-            );
+            assert_eq!(serde_json::to_string(&p).unwrap(), format!("\"{}\"", p.name()));
             p.noise_model().validate().unwrap();
-            assert_eq!(
-                ScriptedTeacher::from_preset(p, 0).name(),
-                format!("scripted:{p}")
-            );
+            assert_eq!(ScriptedTeacher::from_preset(p, 0).name(), format!("scripted:{p}"));
         }
         let err = "perfect".parse::<Preset>().unwrap_err();
         assert_eq!(err.key(), "preset");
-        assert!(
-            err.to_string()
-                .contains("oracle, mistake, noisy, skip, myopic, equal"),
-            "{err}"
-        );
+        assert!(err.to_string().contains("oracle, mistake, noisy, skip, myopic, equal"), "{err}");
     }
 
     #[test]
@@ -608,16 +507,13 @@ mod tests {
         assert_eq!(m.eps_mistake, 0.2);
         assert_eq!(c.teacher_name(), "scripted:noisy+beta=inf,eps_mistake=0.2");
         // An override equal to the preset's value does not change the name.
-        let same = ScriptedTeacherConfig {
-            eps_mistake: Some(0.1),
-            ..ScriptedTeacherConfig::preset(Preset::Mistake, 0)
-        };
+        let same =
+            ScriptedTeacherConfig { eps_mistake: Some(0.1), ..ScriptedTeacherConfig::preset(Preset::Mistake, 0) };
         assert_eq!(same.teacher_name(), "scripted:mistake");
 
         let err = toml::from_str::<ScriptedTeacherConfig>("eps_mistakes = 0.1").unwrap_err();
         assert!(err.to_string().contains("eps_mistakes"), "{err}");
-        let err =
-            serde_json::from_str::<ScriptedTeacherConfig>(r#"{"preset":"oracel"}"#).unwrap_err();
+        let err = serde_json::from_str::<ScriptedTeacherConfig>(r#"{"preset":"oracel"}"#).unwrap_err();
         assert!(err.to_string().contains("oracel"), "{err}");
     }
 
@@ -625,161 +521,66 @@ mod tests {
     fn validation_errors_name_the_key_and_range() {
         let base = ScriptedTeacherConfig::default();
         let cases: [(ScriptedTeacherConfig, &str, &str); 8] = [
-            (
-                ScriptedTeacherConfig {
-                    beta: Some(0.0),
-                    ..base.clone()
-                },
-                "beta",
-                "greater than 0",
-            ),
-            (
-                ScriptedTeacherConfig {
-                    beta: Some(-1.0),
-                    ..base.clone()
-                },
-                "beta",
-                "inf",
-            ),
-            (
-                ScriptedTeacherConfig {
-                    beta: Some(f64::NAN),
-                    ..base.clone()
-                },
-                "beta",
-                "greater than 0",
-            ),
-            (
-                ScriptedTeacherConfig {
-                    gamma: Some(1.5),
-                    ..base.clone()
-                },
-                "gamma",
-                "at most 1",
-            ),
-            (
-                ScriptedTeacherConfig {
-                    gamma: Some(0.0),
-                    ..base.clone()
-                },
-                "gamma",
-                "greater than 0",
-            ),
-            (
-                ScriptedTeacherConfig {
-                    eps_mistake: Some(-0.1),
-                    ..base.clone()
-                },
-                "eps_mistake",
-                "0 to 1",
-            ),
-            (
-                ScriptedTeacherConfig {
-                    eps_skip: Some(2.0),
-                    ..base.clone()
-                },
-                "eps_skip",
-                "0 to 1",
-            ),
-            (
-                ScriptedTeacherConfig {
-                    eps_equal: Some(f64::INFINITY),
-                    ..base.clone()
-                },
-                "eps_equal",
-                "0 to 1",
-            ),
+            (ScriptedTeacherConfig { beta: Some(0.0), ..base.clone() }, "beta", "greater than 0"),
+            (ScriptedTeacherConfig { beta: Some(-1.0), ..base.clone() }, "beta", "inf"),
+            (ScriptedTeacherConfig { beta: Some(f64::NAN), ..base.clone() }, "beta", "greater than 0"),
+            (ScriptedTeacherConfig { gamma: Some(1.5), ..base.clone() }, "gamma", "at most 1"),
+            (ScriptedTeacherConfig { gamma: Some(0.0), ..base.clone() }, "gamma", "greater than 0"),
+            (ScriptedTeacherConfig { eps_mistake: Some(-0.1), ..base.clone() }, "eps_mistake", "0 to 1"),
+            (ScriptedTeacherConfig { eps_skip: Some(2.0), ..base.clone() }, "eps_skip", "0 to 1"),
+            (ScriptedTeacherConfig { eps_equal: Some(f64::INFINITY), ..base.clone() }, "eps_equal", "0 to 1"),
         ];
         for (config, key, allowed) in cases {
             let err = config.validate().unwrap_err();
             assert_eq!(err.key(), key);
             let msg = err.to_string();
-            assert!(
-                msg.contains(&format!("key `{key}`")) && msg.contains(allowed),
-                "{msg}"
-            );
+            assert!(msg.contains(&format!("key `{key}`")) && msg.contains(allowed), "{msg}");
             assert!(ScriptedTeacher::new(&config).is_err());
         }
-        ScriptedTeacherConfig {
-            beta: Some(0.5),
-            gamma: Some(1.0),
-            eps_skip: Some(1.0),
-            ..base
-        }
-        .validate()
-        .unwrap();
+        ScriptedTeacherConfig { beta: Some(0.5), gamma: Some(1.0), eps_skip: Some(1.0), ..base }.validate().unwrap();
     }
 
     #[test]
     fn oracle_prefers_the_larger_return() {
         let qs = clear_margin_queries(2000);
-        let records = ScriptedTeacher::from_preset(Preset::Oracle, 1)
-            .label_batch(&qs)
-            .unwrap();
+        let records = ScriptedTeacher::from_preset(Preset::Oracle, 1).label_batch(&qs).unwrap();
         assert_eq!(records.len(), qs.len());
         for (q, r) in qs.iter().zip(&records) {
-            assert_eq!(
-                (r.query_id, r.first_index, r.second_index),
-                (q.query_id, q.first_index, q.second_index)
-            );
+            assert_eq!((r.query_id, r.first_index, r.second_index), (q.query_id, q.first_index, q.second_index));
             assert_eq!(r.agrees, Some(true));
             assert_eq!(r.label, r.ground_truth);
             assert_eq!(r.teacher, "scripted:oracle");
-            assert_eq!(
-                (r.raw_stage1.as_deref(), r.raw_stage2.as_deref()),
-                (None, None)
-            );
+            assert_eq!((r.raw_stage1.as_deref(), r.raw_stage2.as_deref()), (None, None));
         }
         // Ties go to First (BPref: label = 1 * (R1 < R2)); no ground truth to agree with.
         let tie = ScriptedTeacher::from_preset(Preset::Oracle, 1)
             .label_batch(&[query(0, vec![0.0, 0.0], vec![0.0, 0.0])])
             .unwrap();
-        assert_eq!(
-            (tie[0].label, tie[0].ground_truth, tie[0].agrees),
-            (Label::First, Label::Equal, None)
-        );
+        assert_eq!((tie[0].label, tie[0].ground_truth, tie[0].agrees), (Label::First, Label::Equal, None));
     }
 
     #[test]
     fn mistake_flips_ten_percent() {
         let qs = clear_margin_queries(5000);
-        let records = ScriptedTeacher::from_preset(Preset::Mistake, 7)
-            .label_batch(&qs)
-            .unwrap();
+        let records = ScriptedTeacher::from_preset(Preset::Mistake, 7).label_batch(&qs).unwrap();
         let wrong = records.iter().filter(|r| r.agrees == Some(false)).count();
         assert!(records.iter().all(|r| r.agrees.is_some()));
         let rate = wrong as f64 / records.len() as f64;
         assert!((rate - 0.1).abs() <= 0.02, "flip rate {rate}");
         // Every disagreement is exactly a flip of the ground truth.
-        assert!(records
-            .iter()
-            .filter(|r| r.agrees == Some(false))
-            .all(|r| r.label == r.ground_truth.flipped()));
+        assert!(records.iter().filter(|r| r.agrees == Some(false)).all(|r| r.label == r.ground_truth.flipped()));
     }
 
     #[test]
     fn equal_exactly_below_threshold() {
         let mut t = teacher(ScriptedTeacherConfig::preset(Preset::Equal, 0));
         let qs = [query(0, vec![0.0], vec![0.0])];
-        assert!(matches!(
-            t.label_batch(&qs),
-            Err(TeacherError::MarginNotSet {
-                key: "eps_equal",
-                ..
-            })
-        ));
+        assert!(matches!(t.label_batch(&qs), Err(TeacherError::MarginNotSet { key: "eps_equal", .. })));
         t.set_margin(10.0).unwrap(); // threshold 0.1 * 10 = 1
         assert_eq!(t.equal_threshold(), 1.0);
         let mut g = Lcg(5);
-        let mut qs: Vec<Query> = (0..3000)
-            .map(|i| {
-                query(
-                    i,
-                    vec![(g.uniform() * 4.0) as f32],
-                    vec![(g.uniform() * 4.0) as f32],
-                )
-            })
-            .collect();
+        let mut qs: Vec<Query> =
+            (0..3000).map(|i| query(i, vec![(g.uniform() * 4.0) as f32], vec![(g.uniform() * 4.0) as f32])).collect();
         // Exactly at the threshold is not equal (strict <), just below is.
         qs.push(query(9000, vec![3.0], vec![2.0]));
         qs.push(query(9001, vec![2.0], vec![3.0]));
@@ -807,10 +608,7 @@ mod tests {
         let mut t = teacher(ScriptedTeacherConfig::preset(Preset::Skip, 0));
         assert!(matches!(
             t.label_batch(&[query(0, vec![0.0], vec![0.0])]),
-            Err(TeacherError::MarginNotSet {
-                key: "eps_skip",
-                ..
-            })
+            Err(TeacherError::MarginNotSet { key: "eps_skip", .. })
         ));
         t.set_margin(20.0).unwrap(); // threshold 0.1 * 20 = 2
         assert_eq!(t.skip_threshold(), 2.0);
@@ -861,11 +659,7 @@ mod tests {
         let mut g = Lcg(3);
         for len in 1..12 {
             let r: Vec<f32> = (0..len).map(|_| (g.uniform() * 2.0 - 1.0) as f32).collect();
-            let weighted: f64 = r
-                .iter()
-                .zip(myopic_weights(0.9, len))
-                .map(|(&x, w)| f64::from(x) * w)
-                .sum();
+            let weighted: f64 = r.iter().zip(myopic_weights(0.9, len)).map(|(&x, w)| f64::from(x) * w).sum();
             let mut bpref: Vec<f64> = r.iter().map(|&x| f64::from(x)).collect();
             for index in 0..len.saturating_sub(1) {
                 for x in &mut bpref[..=index] {
@@ -879,61 +673,29 @@ mod tests {
         }
 
         // The myopic teacher prefers the late reward; ground truth the early one.
-        let q = query(
-            0,
-            vec![1.0, 0.0, 0.0, 0.0, 0.0],
-            vec![0.0, 0.0, 0.0, 0.0, 0.8],
-        );
-        let oracle = ScriptedTeacher::from_preset(Preset::Oracle, 0)
-            .label_batch(std::slice::from_ref(&q))
-            .unwrap();
-        let myopic = ScriptedTeacher::from_preset(Preset::Myopic, 0)
-            .label_batch(&[q])
-            .unwrap();
+        let q = query(0, vec![1.0, 0.0, 0.0, 0.0, 0.0], vec![0.0, 0.0, 0.0, 0.0, 0.8]);
+        let oracle = ScriptedTeacher::from_preset(Preset::Oracle, 0).label_batch(std::slice::from_ref(&q)).unwrap();
+        let myopic = ScriptedTeacher::from_preset(Preset::Myopic, 0).label_batch(&[q]).unwrap();
         assert_eq!(oracle[0].label, Label::First);
-        assert_eq!(
-            (myopic[0].label, myopic[0].agrees),
-            (Label::Second, Some(false))
-        );
-        assert_eq!(
-            (myopic[0].first_return, myopic[0].second_return),
-            (1.0, f64::from(0.8f32))
-        );
+        assert_eq!((myopic[0].label, myopic[0].agrees), (Label::Second, Some(false)));
+        assert_eq!((myopic[0].first_return, myopic[0].second_return), (1.0, f64::from(0.8f32)));
     }
 
     #[test]
     fn finite_beta_gives_bradley_terry_probabilities() {
         let n = 5000;
-        for (beta, d) in [
-            (1.0, 0.0f32),
-            (1.0, 1.0),
-            (1.0, -2.0),
-            (2.5, 0.4),
-            (0.3, 3.0),
-        ] {
-            let config = ScriptedTeacherConfig {
-                beta: Some(beta),
-                ..ScriptedTeacherConfig::preset(Preset::Noisy, 11)
-            };
+        for (beta, d) in [(1.0, 0.0f32), (1.0, 1.0), (1.0, -2.0), (2.5, 0.4), (0.3, 3.0)] {
+            let config = ScriptedTeacherConfig { beta: Some(beta), ..ScriptedTeacherConfig::preset(Preset::Noisy, 11) };
             let qs: Vec<Query> = (0..n).map(|i| query(i, vec![1.0 + d], vec![1.0])).collect();
             let records = teacher(config).label_batch(&qs).unwrap();
-            let first =
-                records.iter().filter(|r| r.label == Label::First).count() as f64 / n as f64;
+            let first = records.iter().filter(|r| r.label == Label::First).count() as f64 / n as f64;
             let r1_minus_r2 = f64::from(1.0 + d) - 1.0;
             let p = 1.0 / (1.0 + (-beta * r1_minus_r2).exp());
-            assert!(
-                (first - p).abs() < 0.025,
-                "beta {beta} d {d}: {first} vs {p}"
-            );
+            assert!((first - p).abs() < 0.025, "beta {beta} d {d}: {first} vs {p}");
         }
         // Bradley-Terry uses the myopic returns when gamma < 1.
-        let config = ScriptedTeacherConfig {
-            gamma: Some(0.5),
-            ..ScriptedTeacherConfig::preset(Preset::Noisy, 2)
-        };
-        let qs: Vec<Query> = (0..n)
-            .map(|i| query(i, vec![2.0, 0.0], vec![0.0, 1.0]))
-            .collect();
+        let config = ScriptedTeacherConfig { gamma: Some(0.5), ..ScriptedTeacherConfig::preset(Preset::Noisy, 2) };
+        let qs: Vec<Query> = (0..n).map(|i| query(i, vec![2.0, 0.0], vec![0.0, 1.0])).collect();
         let records = teacher(config).label_batch(&qs).unwrap();
         let first = records.iter().filter(|r| r.label == Label::First).count() as f64 / n as f64;
         assert!((first - 0.5).abs() < 0.025, "{first}"); // D1 = 1 = D2
@@ -942,11 +704,7 @@ mod tests {
     #[test]
     fn deterministic_given_seed() {
         let qs: Vec<Query> = (0..500).map(|i| query(i, vec![1.0], vec![1.2])).collect();
-        let run = |seed| {
-            teacher(ScriptedTeacherConfig::preset(Preset::Noisy, seed))
-                .label_batch(&qs)
-                .unwrap()
-        };
+        let run = |seed| teacher(ScriptedTeacherConfig::preset(Preset::Noisy, seed)).label_batch(&qs).unwrap();
         assert_eq!(run(4), run(4));
         assert_ne!(run(4), run(5));
         // Two batches continue one stream: same as one batch of both.
@@ -967,14 +725,9 @@ mod tests {
             query(7, vec![1.0], vec![f32::INFINITY]),
         ] {
             let err = t.label_batch(&[good.clone(), bad]).unwrap_err();
-            assert!(
-                matches!(err, TeacherError::InvalidQuery { query_id: 7, .. }),
-                "{err}"
-            );
+            assert!(matches!(err, TeacherError::InvalidQuery { query_id: 7, .. }), "{err}");
         }
-        let fresh = ScriptedTeacher::from_preset(Preset::Noisy, 0)
-            .label_batch(std::slice::from_ref(&good))
-            .unwrap();
+        let fresh = ScriptedTeacher::from_preset(Preset::Noisy, 0).label_batch(std::slice::from_ref(&good)).unwrap();
         assert_eq!(t.label_batch(&[good]).unwrap(), fresh);
     }
 
@@ -988,19 +741,9 @@ mod tests {
 
     #[test]
     fn labels_and_records_serialize() {
-        assert_eq!(
-            [Label::First, Label::Second, Label::Equal, Label::Skip].map(Label::as_i8),
-            [0, 1, -1, -1]
-        );
-        let r = LabelRecord::new(
-            &query(3, vec![1.0, 2.0], vec![0.5, 0.5]),
-            Label::Equal,
-            "scripted:equal",
-        );
-        assert_eq!(
-            (r.first_return, r.second_return, r.ground_truth, r.agrees),
-            (3.0, 1.0, Label::First, None)
-        );
+        assert_eq!([Label::First, Label::Second, Label::Equal, Label::Skip].map(Label::as_i8), [0, 1, -1, -1]);
+        let r = LabelRecord::new(&query(3, vec![1.0, 2.0], vec![0.5, 0.5]), Label::Equal, "scripted:equal");
+        assert_eq!((r.first_return, r.second_return, r.ground_truth, r.agrees), (3.0, 1.0, Label::First, None));
         let json = serde_json::to_string(&r).unwrap();
         assert!(json.contains(r#""label":"equal""#), "{json}");
         assert_eq!(serde_json::from_str::<LabelRecord>(&json).unwrap(), r);

@@ -4,18 +4,7 @@
 use bigrasp_teacher::{Label, Preset, Query, ScriptedTeacher, ScriptedTeacherConfig, Teacher};
 
 fn queries() -> Vec<Query> {
-    (0..100)
-        .map(|i| {
-            Query::new(
-                i,
-                i,
-                i + 100,
-                vec![1.0, 2.0],
-                vec![0.0, i as f32 * 0.1],
-                "stack the cubes",
-            )
-        })
-        .collect()
+    (0..100).map(|i| Query::new(i, i, i + 100, vec![1.0, 2.0], vec![0.0, i as f32 * 0.1], "stack the cubes")).collect()
 }
 
 fn make(preset: &str) -> Box<dyn Teacher> {
@@ -25,9 +14,7 @@ fn make(preset: &str) -> Box<dyn Teacher> {
 
 #[test]
 fn boxed_teacher_in_a_tokio_task() {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .build()
-        .unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
     let records = rt.block_on(async {
         let mut teacher = make("equal");
         teacher.set_margin(5.0).unwrap(); // equal threshold 0.5
@@ -61,13 +48,8 @@ fn boxed_teacher_in_a_tokio_task() {
 
 #[test]
 fn teachers_in_a_vec_of_trait_objects() {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .build()
-        .unwrap();
-    let mut teachers: Vec<Box<dyn Teacher>> = ["oracle", "mistake", "noisy", "myopic"]
-        .into_iter()
-        .map(make)
-        .collect();
+    let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
+    let mut teachers: Vec<Box<dyn Teacher>> = ["oracle", "mistake", "noisy", "myopic"].into_iter().map(make).collect();
     let qs = queries();
     rt.block_on(async {
         for t in &mut teachers {

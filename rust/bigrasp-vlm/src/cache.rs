@@ -88,10 +88,7 @@ pub struct Cache {
 impl Cache {
     /// A cache in `dir` (created on the first write).
     pub fn new(dir: impl Into<PathBuf>) -> Self {
-        Self {
-            dir: dir.into(),
-            tmp_counter: AtomicU64::new(0),
-        }
+        Self { dir: dir.into(), tmp_counter: AtomicU64::new(0) }
     }
 
     pub fn dir(&self) -> &Path {
@@ -119,16 +116,10 @@ impl Cache {
     pub fn put(&self, entry: &CacheEntry) -> std::io::Result<()> {
         std::fs::create_dir_all(&self.dir)?;
         let n = self.tmp_counter.fetch_add(1, Ordering::Relaxed);
-        let tmp = self
-            .dir
-            .join(format!(".{}.{}.{n}.tmp", entry.key, std::process::id()));
+        let tmp = self.dir.join(format!(".{}.{}.{n}.tmp", entry.key, std::process::id()));
         let result = (|| {
             let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(
-                serde_json::to_string_pretty(entry)
-                    .map_err(std::io::Error::other)?
-                    .as_bytes(),
-            )?;
+            f.write_all(serde_json::to_string_pretty(entry).map_err(std::io::Error::other)?.as_bytes())?;
             f.write_all(b"\n")?;
             f.sync_all()?;
             drop(f);
@@ -148,21 +139,13 @@ mod tests {
 
     #[test]
     fn key_depends_on_every_field_and_entries_round_trip() {
-        let p = PromptTemplates::load(
-            &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../pipelines/prompts/rl_vlm_f.toml"),
-        )
-        .unwrap();
+        let p =
+            PromptTemplates::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../pipelines/prompts/rl_vlm_f.toml"))
+                .unwrap();
         let r = p.render("push", None);
         let r2 = p.render("pull", None);
         let k = |endpoint, model, prompts, a: &[u8], b: &[u8]| {
-            cache_key(&KeyInput {
-                endpoint,
-                model,
-                generation: "g",
-                prompts,
-                first_image: a,
-                second_image: b,
-            })
+            cache_key(&KeyInput { endpoint, model, generation: "g", prompts, first_image: a, second_image: b })
         };
         let base = k("u", "m", &r, b"a", b"b");
         assert_eq!(base.len(), 64);
@@ -189,14 +172,8 @@ mod tests {
         };
         cache.put(&e).unwrap();
         assert_eq!(cache.get(&base), Some(e));
-        let names: Vec<_> = std::fs::read_dir(cache.dir())
-            .unwrap()
-            .map(|d| d.unwrap().file_name())
-            .collect();
-        assert_eq!(
-            names,
-            vec![std::ffi::OsString::from(format!("{base}.json"))]
-        );
+        let names: Vec<_> = std::fs::read_dir(cache.dir()).unwrap().map(|d| d.unwrap().file_name()).collect();
+        assert_eq!(names, vec![std::ffi::OsString::from(format!("{base}.json"))]);
         std::fs::write(cache.path(&base), "{not json").unwrap();
         assert!(cache.get(&base).is_none());
     }

@@ -46,10 +46,7 @@ enum Class {
 
 impl Class {
     fn retryable(self) -> bool {
-        matches!(
-            self,
-            Class::Timeout | Class::Connection | Class::RateLimited | Class::ServerError
-        )
+        matches!(self, Class::Timeout | Class::Connection | Class::RateLimited | Class::ServerError)
     }
 
     fn name(self) -> &'static str {
@@ -156,16 +153,11 @@ fn parse_http_date(s: &str) -> Option<i64> {
     let [_, day, month, year, time, "GMT"] = parts.as_slice() else {
         return None;
     };
-    const MONTHS: [&str; 12] = [
-        "Jan", "Feb", "Mar", "Apr", "May", "Jun", "Jul", "Aug", "Sep", "Oct", "Nov", "Dec",
-    ];
+    const MONTHS: [&str; 12] = ["Jan", "Feb", "Mar", "Apr", "May", "Jun", "Jul", "Aug", "Sep", "Oct", "Nov", "Dec"];
     let m = MONTHS.iter().position(|x| x == month)? as u32 + 1;
     let d: u32 = day.parse().ok().filter(|d| (1..=31).contains(d))?;
     let y: i64 = year.parse().ok()?;
-    let hms: Vec<i64> = time
-        .split(':')
-        .map(|x| x.parse().ok())
-        .collect::<Option<_>>()?;
+    let hms: Vec<i64> = time.split(':').map(|x| x.parse().ok()).collect::<Option<_>>()?;
     let [h, mi, sec] = hms.as_slice() else {
         return None;
     };
@@ -175,12 +167,7 @@ fn parse_http_date(s: &str) -> Option<i64> {
 /// `retry-after-ms` (milliseconds), else `retry-after`: delay-seconds (decimals
 /// accepted) or an HTTP-date.
 fn retry_after(headers: &HeaderMap) -> Option<Duration> {
-    let text = |name: &str| {
-        headers
-            .get(name)
-            .and_then(|v| v.to_str().ok())
-            .map(str::trim)
-    };
+    let text = |name: &str| headers.get(name).and_then(|v| v.to_str().ok()).map(str::trim);
     if let Some(ms) = text("retry-after-ms").and_then(|v| v.parse::<f64>().ok()) {
         if ms.is_finite() && ms >= 0.0 {
             return Some(Duration::from_secs_f64(ms / 1000.0));
@@ -197,8 +184,7 @@ fn retry_after(headers: &HeaderMap) -> Option<Duration> {
 
 /// `choices[0].message.content` (a string, or an array of text parts) and `usage`.
 fn parse_completion(body: &[u8]) -> Result<(String, Option<(u64, u64)>), String> {
-    let v: Value =
-        serde_json::from_slice(body).map_err(|e| format!("response body is not JSON: {e}"))?;
+    let v: Value = serde_json::from_slice(body).map_err(|e| format!("response body is not JSON: {e}"))?;
     let message = v
         .get("choices")
         .and_then(|c| c.get(0))
@@ -206,24 +192,16 @@ fn parse_completion(body: &[u8]) -> Result<(String, Option<(u64, u64)>), String>
         .ok_or_else(|| "response has no choices[0].message".to_string())?;
     let content = match message.get("content") {
         Some(Value::String(s)) => s.clone(),
-        Some(Value::Array(parts)) => parts
-            .iter()
-            .filter_map(|p| p.get("text").and_then(Value::as_str))
-            .collect::<Vec<_>>()
-            .join(""),
+        Some(Value::Array(parts)) => {
+            parts.iter().filter_map(|p| p.get("text").and_then(Value::as_str)).collect::<Vec<_>>().join("")
+        }
         _ => {
             let refusal = message.get("refusal").and_then(Value::as_str).unwrap_or("");
-            return Err(format!(
-                "response has no choices[0].message.content (refusal: {refusal:?})"
-            ));
+            return Err(format!("response has no choices[0].message.content (refusal: {refusal:?})"));
         }
     };
-    let usage = v.get("usage").and_then(|u| {
-        Some((
-            u.get("prompt_tokens")?.as_u64()?,
-            u.get("completion_tokens")?.as_u64()?,
-        ))
-    });
+    let usage =
+        v.get("usage").and_then(|u| Some((u.get("prompt_tokens")?.as_u64()?, u.get("completion_tokens")?.as_u64()?)));
     Ok((content, usage))
 }
 
@@ -233,16 +211,14 @@ impl Shared {
     }
 
     fn cost(&self, prompt: u64, completion: u64) -> f64 {
-        (prompt as f64 * self.config.prompt_price_per_mtok
-            + completion as f64 * self.config.completion_price_per_mtok)
+        (prompt as f64 * self.config.prompt_price_per_mtok + completion as f64 * self.config.completion_price_per_mtok)
             / 1e6
     }
 
     /// Exponential backoff with equal jitter, at least Retry-After, at most backoff_max_s.
     fn backoff(&self, retry: u32, retry_after: Option<Duration>) -> Duration {
         let c = &self.config;
-        let d = (c.backoff_initial_s * 2f64.powi(retry.saturating_sub(1).min(60) as i32))
-            .min(c.backoff_max_s);
+        let d = (c.backoff_initial_s * 2f64.powi(retry.saturating_sub(1).min(60) as i32)).min(c.backoff_max_s);
         let jittered = d * (0.5 + 0.5 * fastrand::f64());
         let wait = retry_after.map_or(jittered, |ra| ra.as_secs_f64().max(jittered));
         Duration::from_secs_f64(wait.min(c.backoff_max_s).max(0.0))
@@ -256,10 +232,7 @@ impl Shared {
         }
         let c = &self.config;
         let reason = if c.max_queries > 0 && st.stats.api_queries >= c.max_queries {
-            Some(format!(
-                "query cap reached: vlm_teacher.max_queries = {}",
-                c.max_queries
-            ))
+            Some(format!("query cap reached: vlm_teacher.max_queries = {}", c.max_queries))
         } else if c.max_tokens_per_run > 0 && st.stats.total_tokens() >= c.max_tokens_per_run {
             Some(format!(
                 "token cap reached: vlm_teacher.max_tokens_per_run = {} ({} used)",
@@ -331,11 +304,7 @@ impl Shared {
     }
 
     async fn attempt(&self, body: Vec<u8>) -> Result<Reply, AttemptError> {
-        let fail = |class, message: String| AttemptError {
-            class,
-            retry_after: None,
-            message,
-        };
+        let fail = |class, message: String| AttemptError { class, retry_after: None, message };
         let mut req = self
             .http
             .post(&self.endpoint)
@@ -343,33 +312,19 @@ impl Shared {
             .timeout(self.request_timeout)
             .body(body);
         if let Some(key) = self.key.expose() {
-            let mut value = HeaderValue::from_str(&format!("Bearer {key}")).map_err(|_| {
-                fail(
-                    Class::ClientError,
-                    "the API key is not a valid header value".into(),
-                )
-            })?;
+            let mut value = HeaderValue::from_str(&format!("Bearer {key}"))
+                .map_err(|_| fail(Class::ClientError, "the API key is not a valid header value".into()))?;
             value.set_sensitive(true);
             req = req.header(AUTHORIZATION, value);
         }
         let classify = |e: &reqwest::Error, what: &str| {
-            let class = if e.is_timeout() {
-                Class::Timeout
-            } else {
-                Class::Connection
-            };
+            let class = if e.is_timeout() { Class::Timeout } else { Class::Connection };
             fail(class, self.redact(format!("{what}: {}", error_chain(e))))
         };
-        let resp = req
-            .send()
-            .await
-            .map_err(|e| classify(&e, "sending the request"))?;
+        let resp = req.send().await.map_err(|e| classify(&e, "sending the request"))?;
         let status = resp.status();
         let after = retry_after(resp.headers());
-        let bytes = resp
-            .bytes()
-            .await
-            .map_err(|e| classify(&e, "reading the response body"))?;
+        let bytes = resp.bytes().await.map_err(|e| classify(&e, "reading the response body"))?;
         let body_text = || truncate(self.redact(String::from_utf8_lossy(&bytes)), MAX_REASON);
         if !status.is_success() {
             let class = match status.as_u16() {
@@ -377,11 +332,7 @@ impl Shared {
                 500..=599 => Class::ServerError,
                 _ => Class::ClientError,
             };
-            return Err(AttemptError {
-                class,
-                retry_after: after,
-                message: format!("HTTP {status}: {}", body_text()),
-            });
+            return Err(AttemptError { class, retry_after: after, message: format!("HTTP {status}: {}", body_text()) });
         }
         match parse_completion(&bytes) {
             Ok((content, usage)) => {
@@ -389,16 +340,9 @@ impl Shared {
                     lock(&self.stats).stats.responses_without_usage += 1;
                     (0, 0)
                 });
-                Ok(Reply {
-                    content: self.redact(content),
-                    prompt_tokens,
-                    completion_tokens,
-                })
+                Ok(Reply { content: self.redact(content), prompt_tokens, completion_tokens })
             }
-            Err(m) => Err(fail(
-                Class::Malformed,
-                format!("{}; body: {}", self.redact(m), body_text()),
-            )),
+            Err(m) => Err(fail(Class::Malformed, format!("{}; body: {}", self.redact(m), body_text()))),
         }
     }
 
@@ -414,12 +358,7 @@ impl Shared {
         loop {
             lock(&self.stats).stats.requests += 1;
             detail.attempts += 1;
-            tracing::debug!(
-                query_id,
-                stage = stage.n(),
-                attempt = retry + 1,
-                "vlm request"
-            );
+            tracing::debug!(query_id, stage = stage.n(), attempt = retry + 1, "vlm request");
             // Built per attempt, under the query's permit: at most max_concurrency bodies live.
             let result = self.attempt(build()).await;
             let e = match result {
@@ -457,15 +396,9 @@ impl Shared {
                 }
             }
             if give_up {
-                let why = if retryable {
-                    format!("{}; gave up after {} attempts", e.message, retry + 1)
-                } else {
-                    e.message
-                };
-                let reason = truncate(
-                    format!("stage {}: {}: {why}", stage.n(), e.class.name()),
-                    2 * MAX_REASON,
-                );
+                let why =
+                    if retryable { format!("{}; gave up after {} attempts", e.message, retry + 1) } else { e.message };
+                let reason = truncate(format!("stage {}: {}: {why}", stage.n(), e.class.name()), 2 * MAX_REASON);
                 tracing::warn!(query_id, stage = stage.n(), reason = %reason, "vlm query failed");
                 return Err(reason);
             }
@@ -525,13 +458,7 @@ impl Shared {
             self.finish(q, Label::Skip, raw, d, start)
         };
         let Some(images) = &q.images else {
-            return skip(
-                d,
-                QueryOutcome::NoImages,
-                "the query has no images".into(),
-                (None, None),
-                start,
-            );
+            return skip(d, QueryOutcome::NoImages, "the query has no images".into(), (None, None), start);
         };
         for (which, bytes) in [("first", &images.first), ("second", &images.second)] {
             if !bytes.starts_with(PNG_SIGNATURE) {
@@ -559,35 +486,17 @@ impl Shared {
             d.cache_hit = true;
             let label = Self::judge(&entry.raw_stage2, &mut d);
             tracing::debug!(query_id = q.query_id, key, "vlm cache hit");
-            return self.finish(
-                q,
-                label,
-                (Some(entry.raw_stage1), Some(entry.raw_stage2)),
-                d,
-                start,
-            );
+            return self.finish(q, label, (Some(entry.raw_stage1), Some(entry.raw_stage2)), d, start);
         }
         // One permit per query in flight (both stages, retries and backoff included).
         let Ok(_permit) = self.permits.acquire().await else {
-            return skip(
-                d,
-                QueryOutcome::Failed,
-                "the teacher is shutting down".into(),
-                (None, None),
-                start,
-            );
+            return skip(d, QueryOutcome::Failed, "the teacher is shutting down".into(), (None, None), start);
         };
         // Latency counts from here: the wait for a permit is not the endpoint's.
         start = Instant::now();
         // Caps are checked here, in admission order; an admitted query finishes.
         if let Err(reason) = self.admit() {
-            return skip(
-                d,
-                QueryOutcome::BudgetExhausted,
-                reason,
-                (None, None),
-                start,
-            );
+            return skip(d, QueryOutcome::BudgetExhausted, reason, (None, None), start);
         }
         let build1 = || self.stage1_body(&prompts, &images.first, &images.second);
         let s1 = match self.chat(q.query_id, Stage::One, &build1, &mut d).await {
@@ -597,15 +506,7 @@ impl Shared {
         let build2 = || self.stage2_body(&prompts, &s1.content);
         let s2 = match self.chat(q.query_id, Stage::Two, &build2, &mut d).await {
             Ok(r) => r,
-            Err(reason) => {
-                return skip(
-                    d,
-                    QueryOutcome::Failed,
-                    reason,
-                    (Some(s1.content), None),
-                    start,
-                )
-            }
+            Err(reason) => return skip(d, QueryOutcome::Failed, reason, (Some(s1.content), None), start),
         };
         let label = Self::judge(&s2.content, &mut d);
         if let Some(cache) = &self.cache {
@@ -618,9 +519,7 @@ impl Shared {
                 raw_stage2: s2.content.clone(),
                 prompt_tokens: d.prompt_tokens,
                 completion_tokens: d.completion_tokens,
-                created_unix_s: SystemTime::now()
-                    .duration_since(UNIX_EPOCH)
-                    .map_or(0, |t| t.as_secs()),
+                created_unix_s: SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |t| t.as_secs()),
             };
             if let Err(e) = cache.put(&entry) {
                 tracing::warn!(query_id = q.query_id, dir = %cache.dir().display(), error = %e, "vlm cache: cannot write an entry");
@@ -640,14 +539,7 @@ impl Shared {
         }
         let facts: Vec<Option<String>> = {
             let mut hints = lock(&self.hints);
-            queries
-                .iter()
-                .map(|q| {
-                    hints
-                        .remove(&q.query_id)
-                        .filter(|_| self.config.privileged_hint)
-                })
-                .collect()
+            queries.iter().map(|q| hints.remove(&q.query_id).filter(|_| self.config.privileged_hint)).collect()
         };
         let jobs = queries.iter().zip(facts).map(|(q, f)| async move {
             let (record, detail) = self.label_one(q, f).await;
@@ -687,8 +579,7 @@ impl VlmTeacher {
         if config.privileged_hint && !prompts.uses_hint() {
             return Err(VlmConfigError::Prompt {
                 file: prompt_file,
-                message: "vlm_teacher.privileged_hint is on but no prompt text contains `{hint}`"
-                    .into(),
+                message: "vlm_teacher.privileged_hint is on but no prompt text contains `{hint}`".into(),
             }
             .into());
         }
@@ -701,17 +592,11 @@ impl VlmTeacher {
             .map_err(|e| VlmError::Http(key.redact(&error_chain(&e))))?;
         let generation = format!(
             "temperature={};max_tokens={};detail={}",
-            if config.send_temperature {
-                config.temperature.to_string()
-            } else {
-                "unset".into()
-            },
+            if config.send_temperature { config.temperature.to_string() } else { "unset".into() },
             config.max_output_tokens,
             config.image_detail
         );
-        let cache = config
-            .cache
-            .then(|| Cache::new(VlmTeacherConfig::resolve(base_dir, &config.cache_dir)));
+        let cache = config.cache.then(|| Cache::new(VlmTeacherConfig::resolve(base_dir, &config.cache_dir)));
         Ok(Self {
             shared: Arc::new(Shared {
                 name: config.teacher_name(),
@@ -733,18 +618,13 @@ impl VlmTeacher {
 
     /// A handle on this teacher's stats, details and hints.
     pub fn handle(&self) -> VlmHandle {
-        VlmHandle {
-            shared: Arc::clone(&self.shared),
-        }
+        VlmHandle { shared: Arc::clone(&self.shared) }
     }
 
     /// Label `queries` (concurrently, at most `max_concurrency` requests in flight)
     /// and return each record with its metadata, in the queries' order. Unlike
     /// [`Teacher::label`], the details are not kept for [`VlmHandle::take_details`].
-    pub async fn label_detailed(
-        &self,
-        queries: &[Query],
-    ) -> Result<Vec<(LabelRecord, QueryDetail)>, TeacherError> {
+    pub async fn label_detailed(&self, queries: &[Query]) -> Result<Vec<(LabelRecord, QueryDetail)>, TeacherError> {
         self.shared.label_detailed(queries, &|_, _| {}).await
     }
 
@@ -861,10 +741,7 @@ mod tests {
 
     #[test]
     fn http_dates_and_retry_after() {
-        assert_eq!(
-            parse_http_date("Sun, 06 Nov 1994 08:49:37 GMT"),
-            Some(784_111_777)
-        );
+        assert_eq!(parse_http_date("Sun, 06 Nov 1994 08:49:37 GMT"), Some(784_111_777));
         assert_eq!(parse_http_date("Thu, 01 Jan 1970 00:00:00 GMT"), Some(0));
         assert_eq!(parse_http_date("Sunday, 06-Nov-94 08:49:37 GMT"), None);
         let mut h = HeaderMap::new();
@@ -872,10 +749,7 @@ mod tests {
         assert_eq!(retry_after(&h), Some(Duration::from_secs(3)));
         h.insert("retry-after", HeaderValue::from_static("0.25"));
         assert_eq!(retry_after(&h), Some(Duration::from_millis(250)));
-        h.insert(
-            "retry-after",
-            HeaderValue::from_static("Thu, 01 Jan 1970 00:00:00 GMT"),
-        );
+        h.insert("retry-after", HeaderValue::from_static("Thu, 01 Jan 1970 00:00:00 GMT"));
         assert_eq!(retry_after(&h), Some(Duration::ZERO));
         h.insert("retry-after-ms", HeaderValue::from_static("1500"));
         assert_eq!(retry_after(&h), Some(Duration::from_millis(1500)));
@@ -888,13 +762,11 @@ mod tests {
     fn completion_bodies() {
         let ok = br#"{"choices":[{"message":{"role":"assistant","content":"1"}}],"usage":{"prompt_tokens":5,"completion_tokens":1}}"#;
         assert_eq!(parse_completion(ok).unwrap(), ("1".into(), Some((5, 1))));
-        let parts = br#"{"choices":[{"message":{"content":[{"type":"text","text":"Answer: "},{"type":"text","text":"0"}]}}]}"#;
+        let parts =
+            br#"{"choices":[{"message":{"content":[{"type":"text","text":"Answer: "},{"type":"text","text":"0"}]}}]}"#;
         assert_eq!(parse_completion(parts).unwrap(), ("Answer: 0".into(), None));
         assert!(parse_completion(b"{\"choices\": [").is_err());
         assert!(parse_completion(br#"{"choices":[]}"#).is_err());
-        assert!(
-            parse_completion(br#"{"choices":[{"message":{"content":null,"refusal":"no"}}]}"#)
-                .is_err()
-        );
+        assert!(parse_completion(br#"{"choices":[{"message":{"content":null,"refusal":"no"}}]}"#).is_err());
     }
 }

@@ -104,11 +104,7 @@ impl Default for VlmTeacherConfig {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum VlmConfigError {
     #[error("key `{key}` = {value} is out of range; allowed: {allowed}")]
-    Range {
-        key: &'static str,
-        value: String,
-        allowed: &'static str,
-    },
+    Range { key: &'static str, value: String, allowed: &'static str },
     /// The prompt file: unreadable, not TOML, an unknown key, a bad placeholder.
     #[error("prompt file {file}: {message}")]
     Prompt { file: PathBuf, message: String },
@@ -142,11 +138,7 @@ impl VlmTeacherConfig {
             if ok {
                 Ok(())
             } else {
-                Err(VlmConfigError::Range {
-                    key,
-                    value: format!("{v}"),
-                    allowed,
-                })
+                Err(VlmConfigError::Range { key, value: format!("{v}"), allowed })
             }
         }
         let url = self.base_url.trim_end_matches('/');
@@ -177,24 +169,14 @@ impl VlmTeacherConfig {
             !self.prompt_file.as_os_str().is_empty(),
             "a path to a prompt-template TOML file",
         )?;
-        check(
-            "temperature",
-            self.temperature,
-            (0.0..=2.0).contains(&self.temperature),
-            "0 to 2",
-        )?;
+        check("temperature", self.temperature, (0.0..=2.0).contains(&self.temperature), "0 to 2")?;
         check(
             "image_detail",
             format!("\"{}\"", self.image_detail),
             ["", "low", "high", "auto"].contains(&self.image_detail.as_str()),
             "\"\", \"low\", \"high\" or \"auto\"",
         )?;
-        check(
-            "max_concurrency",
-            self.max_concurrency,
-            (1..=1024).contains(&self.max_concurrency),
-            "1 to 1024",
-        )?;
+        check("max_concurrency", self.max_concurrency, (1..=1024).contains(&self.max_concurrency), "1 to 1024")?;
         let seconds = |v: f64| v.is_finite() && v > 0.0 && v <= 86_400.0;
         check(
             "request_timeout_s",
@@ -208,12 +190,7 @@ impl VlmTeacherConfig {
             seconds(self.connect_timeout_s),
             "greater than 0, at most 86400",
         )?;
-        check(
-            "max_retries",
-            self.max_retries,
-            self.max_retries <= 100,
-            "0 to 100",
-        )?;
+        check("max_retries", self.max_retries, self.max_retries <= 100, "0 to 100")?;
         check(
             "backoff_initial_s",
             self.backoff_initial_s,
@@ -282,7 +259,9 @@ pub struct ApiKey(Option<String>);
 pub enum ApiKeyError {
     #[error("environment variable `{var}` (vlm_teacher.api_key_env) is not set or empty")]
     Missing { var: String },
-    #[error("environment variable `{var}` (vlm_teacher.api_key_env) is not valid UTF-8 or contains control characters")]
+    #[error(
+        "environment variable `{var}` (vlm_teacher.api_key_env) is not valid UTF-8 or contains control characters"
+    )]
     Invalid { var: String },
 }
 
@@ -299,9 +278,7 @@ impl ApiKey {
         }
         match std::env::var(var) {
             Ok(v) if v.trim().is_empty() => Err(ApiKeyError::Missing { var: var.into() }),
-            Ok(v) if v.trim().chars().any(|c| c.is_control()) => {
-                Err(ApiKeyError::Invalid { var: var.into() })
-            }
+            Ok(v) if v.trim().chars().any(|c| c.is_control()) => Err(ApiKeyError::Invalid { var: var.into() }),
             Ok(v) => Ok(ApiKey(Some(v.trim().to_string()))),
             Err(std::env::VarError::NotPresent) => Err(ApiKeyError::Missing { var: var.into() }),
             Err(std::env::VarError::NotUnicode(_)) => Err(ApiKeyError::Invalid { var: var.into() }),
@@ -360,27 +337,15 @@ mod tests {
     #[test]
     fn defaults_are_valid_and_errors_name_the_key() {
         VlmTeacherConfig::default().validate().unwrap();
-        let c = VlmTeacherConfig {
-            max_concurrency: 0,
-            ..Default::default()
-        };
+        let c = VlmTeacherConfig { max_concurrency: 0, ..Default::default() };
         let e = c.validate().unwrap_err();
         assert_eq!(e.key(), "max_concurrency");
         assert!(e.to_string().contains("max_concurrency"), "{e}");
-        let c = VlmTeacherConfig {
-            base_url: "https://x/v1/chat/completions".into(),
-            ..Default::default()
-        };
+        let c = VlmTeacherConfig { base_url: "https://x/v1/chat/completions".into(), ..Default::default() };
         assert_eq!(c.validate().unwrap_err().key(), "base_url");
-        let c = VlmTeacherConfig {
-            api_key_env: "MY KEY".into(),
-            ..Default::default()
-        };
+        let c = VlmTeacherConfig { api_key_env: "MY KEY".into(), ..Default::default() };
         assert_eq!(c.validate().unwrap_err().key(), "api_key_env");
-        let c = VlmTeacherConfig {
-            backoff_max_s: 0.5,
-            ..Default::default()
-        };
+        let c = VlmTeacherConfig { backoff_max_s: 0.5, ..Default::default() };
         assert_eq!(c.validate().unwrap_err().key(), "backoff_max_s");
     }
 
@@ -388,8 +353,7 @@ mod tests {
     fn unknown_keys_are_rejected() {
         let e = toml::from_str::<VlmTeacherConfig>("modle = \"x\"").unwrap_err();
         assert!(e.to_string().contains("modle"), "{e}");
-        let c: VlmTeacherConfig =
-            toml::from_str("model = \"o4-mini\"\nsend_temperature = false").unwrap();
+        let c: VlmTeacherConfig = toml::from_str("model = \"o4-mini\"\nsend_temperature = false").unwrap();
         assert_eq!(c.model, "o4-mini");
         assert_eq!(c.teacher_name(), "vlm:o4-mini");
         assert_eq!(c.endpoint(), "https://api.openai.com/v1/chat/completions");
@@ -399,8 +363,7 @@ mod tests {
     fn key_debug_and_redaction() {
         let k = ApiKey(Some("sk-test-0123456789abcdefXYZ".into()));
         assert_eq!(format!("{k:?}"), "ApiKey(<redacted>)");
-        let r =
-            k.redact("bad key sk-test-0123456789abcdefXYZ and sk-test-01...defXYZ and 89abcdefXYZ");
+        let r = k.redact("bad key sk-test-0123456789abcdefXYZ and sk-test-01...defXYZ and 89abcdefXYZ");
         assert!(!r.contains("0123456789abcdefXYZ"), "{r}");
         assert!(!r.contains("89abcdefXYZ"), "{r}");
     }

@@ -55,49 +55,25 @@ pub struct ParsedAnswer {
 }
 
 impl ParsedAnswer {
-    const UNPARSED: ParsedAnswer = ParsedAnswer {
-        value: None,
-        rule: None,
-    };
+    const UNPARSED: ParsedAnswer = ParsedAnswer { value: None, rule: None };
 
     fn by(rule: ParseRule, value: i8) -> Self {
-        ParsedAnswer {
-            value: Some(value),
-            rule: Some(rule),
-        }
+        ParsedAnswer { value: Some(value), rule: Some(rule) }
     }
 }
 
-const MARKERS: &[&str] = &[
-    "answer",
-    "label",
-    "preference",
-    "choice",
-    "result",
-    "output",
-    "verdict",
-];
-const FILLERS: &[&str] = &[
-    "is", "would", "should", "be", "will", "my", "the", "final", "y",
-];
-const JSON_KEYS: &[&str] = &[
-    "label",
-    "answer",
-    "preference",
-    "choice",
-    "result",
-    "output",
-];
-const TRIM: &[char] = &[
-    '"', '\'', '(', ')', '[', ']', '{', '}', '<', '>', '.', ',', ':', ';', '!', '?',
-];
+const MARKERS: &[&str] = &["answer", "label", "preference", "choice", "result", "output", "verdict"];
+const FILLERS: &[&str] = &["is", "would", "should", "be", "will", "my", "the", "final", "y"];
+const JSON_KEYS: &[&str] = &["label", "answer", "preference", "choice", "result", "output"];
+const TRIM: &[char] = &['"', '\'', '(', ')', '[', ']', '{', '}', '<', '>', '.', ',', ':', ';', '!', '?'];
 
 fn normalise(text: &str) -> String {
     text.chars()
         .filter(|c| !matches!(c, '*' | '`' | '#' | '~'))
         .map(|c| match c {
-            '\u{2212}' | '\u{2010}' | '\u{2011}' | '\u{2012}' | '\u{2013}' | '\u{2014}'
-            | '\u{FE63}' | '\u{FF0D}' => '-',
+            '\u{2212}' | '\u{2010}' | '\u{2011}' | '\u{2012}' | '\u{2013}' | '\u{2014}' | '\u{FE63}' | '\u{FF0D}' => {
+                '-'
+            }
             c => c,
         })
         .flat_map(char::to_lowercase)
@@ -130,9 +106,7 @@ fn tokenize(s: &str) -> Vec<Tok> {
             }
             out.push(Tok::Word(cs[start..i].iter().collect()));
         } else if c.is_ascii_digit()
-            || (c == '-'
-                && cs.get(i + 1).is_some_and(char::is_ascii_digit)
-                && (i == 0 || !cs[i - 1].is_alphanumeric()))
+            || (c == '-' && cs.get(i + 1).is_some_and(char::is_ascii_digit) && (i == 0 || !cs[i - 1].is_alphanumeric()))
         {
             let glued = i > 0 && cs[i - 1].is_alphabetic();
             let start = i;
@@ -155,10 +129,7 @@ fn tokenize(s: &str) -> Vec<Tok> {
             }
             // Digits glued to following letters ("1st", "2d") are not labels either.
             let glued = glued || cs.get(i).is_some_and(|c| c.is_alphabetic());
-            out.push(Tok::Num {
-                text: cs[start..i].iter().collect(),
-                glued,
-            });
+            out.push(Tok::Num { text: cs[start..i].iter().collect(), glued });
         } else {
             out.push(Tok::Punct(c));
             i += 1;
@@ -229,10 +200,9 @@ fn json_rule(raw: &str) -> Option<Option<i8>> {
     let body = strip_fence(raw);
     let v: serde_json::Value = serde_json::from_str(body).ok()?;
     Some(match &v {
-        serde_json::Value::Object(map) => map
-            .iter()
-            .find(|(k, _)| JSON_KEYS.contains(&k.to_lowercase().as_str()))
-            .and_then(|(_, v)| json_value(v)),
+        serde_json::Value::Object(map) => {
+            map.iter().find(|(k, _)| JSON_KEYS.contains(&k.to_lowercase().as_str())).and_then(|(_, v)| json_value(v))
+        }
         other => json_value(other),
     })
 }
@@ -368,10 +338,7 @@ mod tests {
             ("Final answer: **Image 2**", 1),
             ("{'label': 1}", 1),
             ("{label: -1}", -1),
-            (
-                "Image 1 shows less progress than Image 2. My answer would be 1",
-                1,
-            ),
+            ("Image 1 shows less progress than Image 2. My answer would be 1", 1),
             ("answer: 0\nfinal answer: 1", 1),
             ("preference -> image 1", 0),
         ] {
@@ -382,19 +349,10 @@ mod tests {
 
     #[test]
     fn line_and_unanimous_forms() {
-        assert_eq!(
-            p("1\nImage 2 shows the box over the blue area, image 1 does not."),
-            Some(1)
-        );
-        assert_eq!(
-            rule("1\nImage 2 shows the box over the blue area, image 1 does not."),
-            Some(ParseRule::Line)
-        );
+        assert_eq!(p("1\nImage 2 shows the box over the blue area, image 1 does not."), Some(1));
+        assert_eq!(rule("1\nImage 2 shows the box over the blue area, image 1 does not."), Some(ParseRule::Line));
         assert_eq!(p("Image 2 better achieves the goal."), Some(1));
-        assert_eq!(
-            rule("Image 2 better achieves the goal."),
-            Some(ParseRule::Unanimous)
-        );
+        assert_eq!(rule("Image 2 better achieves the goal."), Some(ParseRule::Unanimous));
         assert_eq!(p("I would say 0, since image 1 is closer."), Some(0));
         assert_eq!(p("There is no difference: -1"), Some(-1));
     }

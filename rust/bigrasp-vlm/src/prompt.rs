@@ -80,11 +80,7 @@ impl Template {
             if allowed.is_empty() {
                 "none".to_string()
             } else {
-                allowed
-                    .iter()
-                    .map(|v| format!("{{{}}}", v.name()))
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                allowed.iter().map(|v| format!("{{{}}}", v.name())).collect::<Vec<_>>().join(", ")
             }
         };
         let mut segments = Vec::new();
@@ -123,21 +119,14 @@ impl Template {
                     }
                     segments.push(Segment::Var(var));
                 }
-                '}' => {
-                    return Err(format!(
-                        "key `{key}`: stray `}}` at byte {i} (write `}}}}` for a literal brace)"
-                    ))
-                }
+                '}' => return Err(format!("key `{key}`: stray `}}` at byte {i} (write `}}}}` for a literal brace)")),
                 c => lit.push(c),
             }
         }
         if !lit.is_empty() {
             segments.push(Segment::Lit(lit));
         }
-        Ok(Template {
-            source: source.to_string(),
-            segments,
-        })
+        Ok(Template { source: source.to_string(), segments })
     }
 
     fn uses(&self, var: Var) -> bool {
@@ -231,66 +220,37 @@ impl RenderedPrompts {
 impl PromptTemplates {
     /// Read and validate a prompt file.
     pub fn load(path: &Path) -> Result<Self, VlmConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| VlmConfigError::Prompt {
-            file: path.to_path_buf(),
-            message: format!("cannot read: {e}"),
-        })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| VlmConfigError::Prompt { file: path.to_path_buf(), message: format!("cannot read: {e}") })?;
         Self::parse(&text, path)
     }
 
     /// Validate the text of a prompt file (`file` names it in errors).
     pub fn parse(text: &str, file: &Path) -> Result<Self, VlmConfigError> {
-        let err = |message: String| VlmConfigError::Prompt {
-            file: file.to_path_buf(),
-            message,
-        };
+        let err = |message: String| VlmConfigError::Prompt { file: file.to_path_buf(), message };
         let raw: RawFile = toml::from_str(text).map_err(|e| err(e.to_string()))?;
         if raw.format != 1 {
-            return Err(err(format!(
-                "key `format` = {} is not supported; allowed: 1",
-                raw.format
-            )));
+            return Err(err(format!("key `format` = {} is not supported; allowed: 1", raw.format)));
         }
         use Var::*;
-        let t =
-            |src: &str, key: &str, allowed: &[Var]| Template::parse(src, key, allowed).map_err(err);
+        let t = |src: &str, key: &str, allowed: &[Var]| Template::parse(src, key, allowed).map_err(err);
         let p = PromptTemplates {
             file: file.to_path_buf(),
             system: t(&raw.system, "system", &[])?,
-            before_first_image: t(
-                &raw.stage1.before_first_image,
-                "stage1.before_first_image",
-                &[Task, Hint],
-            )?,
-            before_second_image: t(
-                &raw.stage1.before_second_image,
-                "stage1.before_second_image",
-                &[Task, Hint],
-            )?,
+            before_first_image: t(&raw.stage1.before_first_image, "stage1.before_first_image", &[Task, Hint])?,
+            before_second_image: t(&raw.stage1.before_second_image, "stage1.before_second_image", &[Task, Hint])?,
             question: t(&raw.stage1.question, "stage1.question", &[Task, Hint])?,
-            stage2: t(
-                &raw.stage2.text,
-                "stage2.text",
-                &[Task, Hint, Stage1Prompt, Stage1Answer],
-            )?,
+            stage2: t(&raw.stage2.text, "stage2.text", &[Task, Hint, Stage1Prompt, Stage1Answer])?,
             hint: t(&raw.hint.text, "hint.text", &[Facts])?,
         };
-        if ![&p.before_first_image, &p.before_second_image, &p.question]
-            .iter()
-            .any(|t| t.uses(Task))
-        {
+        if ![&p.before_first_image, &p.before_second_image, &p.question].iter().any(|t| t.uses(Task)) {
             return Err(err("no stage-1 text (`stage1.*`) contains `{task}`".into()));
         }
         if !p.stage2.uses(Stage1Answer) {
-            return Err(err(
-                "key `stage2.text` must contain `{stage1_answer}` (the model's stage-1 reply)"
-                    .into(),
-            ));
+            return Err(err("key `stage2.text` must contain `{stage1_answer}` (the model's stage-1 reply)".into()));
         }
         if !p.hint.uses(Facts) {
-            return Err(err(
-                "key `hint.text` must contain `{facts}` (the caller's hint)".into(),
-            ));
+            return Err(err("key `hint.text` must contain `{facts}` (the caller's hint)".into()));
         }
         Ok(p)
     }
@@ -302,14 +262,9 @@ impl PromptTemplates {
 
     /// Whether any prompt text contains `{hint}` (needed when `privileged_hint` is on).
     pub fn uses_hint(&self) -> bool {
-        [
-            &self.before_first_image,
-            &self.before_second_image,
-            &self.question,
-            &self.stage2,
-        ]
-        .iter()
-        .any(|t| t.uses(Var::Hint))
+        [&self.before_first_image, &self.before_second_image, &self.question, &self.stage2]
+            .iter()
+            .any(|t| t.uses(Var::Hint))
     }
 
     /// Render one query's prompts; `facts` = the query's hint (None: `{hint}` is empty).
@@ -330,9 +285,7 @@ impl PromptTemplates {
             match s {
                 Segment::Lit(l) => stage2_parts.last_mut().unwrap().push_str(l),
                 Segment::Var(Var::Stage1Answer) => stage2_parts.push(String::new()),
-                Segment::Var(Var::Stage1Prompt) => {
-                    stage2_parts.last_mut().unwrap().push_str(&question)
-                }
+                Segment::Var(Var::Stage1Prompt) => stage2_parts.last_mut().unwrap().push_str(&question),
                 Segment::Var(v) => stage2_parts.last_mut().unwrap().push_str(&base(*v)),
             }
         }
@@ -350,10 +303,7 @@ impl PromptTemplates {
         [
             ("system", &self.system.source),
             ("stage1.before_first_image", &self.before_first_image.source),
-            (
-                "stage1.before_second_image",
-                &self.before_second_image.source,
-            ),
+            ("stage1.before_second_image", &self.before_second_image.source),
             ("stage1.question", &self.question.source),
             ("stage2.text", &self.stage2.source),
             ("hint.text", &self.hint.source),
@@ -384,9 +334,7 @@ text = " [facts: {facts}]"
         let p = PromptTemplates::load(&default_file()).unwrap();
         assert!(p.uses_hint());
         let r = p.render("push red box down towards blue rectangle area", None);
-        assert!(r
-            .question
-            .contains("push red box down towards blue rectangle area"));
+        assert!(r.question.contains("push red box down towards blue rectangle area"));
         assert!(!r.question.contains('{'), "{}", r.question);
         let s2 = r.stage2("Image 2 is better.");
         assert!(s2.contains("Image 2 is better."));
@@ -398,24 +346,12 @@ text = " [facts: {facts}]"
     fn render_substitutes_once_and_keeps_literal_braces() {
         let p = PromptTemplates::parse(MIN, Path::new("m.toml")).unwrap();
         let r = p.render("lift {hint}", Some("box at z=0.1"));
-        assert_eq!(
-            r.question,
-            "Goal: lift {hint} [facts: box at z=0.1] {literal}"
-        );
+        assert_eq!(r.question, "Goal: lift {hint} [facts: box at z=0.1] {literal}");
         assert_eq!(
             r.stage2("{stage1_answer} x"),
-            format!(
-                "Q: {}\nA: {{stage1_answer}} x\nLabel? (lift {{hint}})",
-                r.question
-            )
+            format!("Q: {}\nA: {{stage1_answer}} x\nLabel? (lift {{hint}})", r.question)
         );
-        assert_eq!(
-            r.stage2_template(),
-            format!(
-                "Q: {}\nA: {{stage1_answer}}\nLabel? (lift {{hint}})",
-                r.question
-            )
-        );
+        assert_eq!(r.stage2_template(), format!("Q: {}\nA: {{stage1_answer}}\nLabel? (lift {{hint}})", r.question));
         let r = p.render("lift", None);
         assert_eq!(r.question, "Goal: lift {literal}");
         assert_eq!(r.before_first_image, "");
@@ -424,45 +360,25 @@ text = " [facts: {facts}]"
     #[test]
     fn errors_name_the_key() {
         let bad = MIN.replace("{stage1_prompt}", "{stage1_promt}");
-        let e = PromptTemplates::parse(&bad, Path::new("m.toml"))
-            .unwrap_err()
-            .to_string();
-        assert!(
-            e.contains("stage2.text") && e.contains("{stage1_promt}") && e.contains("m.toml"),
-            "{e}"
-        );
+        let e = PromptTemplates::parse(&bad, Path::new("m.toml")).unwrap_err().to_string();
+        assert!(e.contains("stage2.text") && e.contains("{stage1_promt}") && e.contains("m.toml"), "{e}");
         let bad = MIN.replace("A: {stage1_answer}", "A:");
-        let e = PromptTemplates::parse(&bad, Path::new("m.toml"))
-            .unwrap_err()
-            .to_string();
-        assert!(
-            e.contains("stage2.text") && e.contains("{stage1_answer}"),
-            "{e}"
-        );
+        let e = PromptTemplates::parse(&bad, Path::new("m.toml")).unwrap_err().to_string();
+        assert!(e.contains("stage2.text") && e.contains("{stage1_answer}"), "{e}");
         let bad = MIN.replace("Goal: {task}", "Goal:");
-        let e = PromptTemplates::parse(&bad, Path::new("m.toml"))
-            .unwrap_err()
-            .to_string();
+        let e = PromptTemplates::parse(&bad, Path::new("m.toml")).unwrap_err().to_string();
         assert!(e.contains("{task}"), "{e}");
         let bad = MIN.replace("format = 1", "format = 1\nsytem = \"x\"");
-        let e = PromptTemplates::parse(&bad, Path::new("m.toml"))
-            .unwrap_err()
-            .to_string();
+        let e = PromptTemplates::parse(&bad, Path::new("m.toml")).unwrap_err().to_string();
         assert!(e.contains("sytem"), "{e}");
         let bad = MIN.replace("{{literal}}", "{literal");
-        let e = PromptTemplates::parse(&bad, Path::new("m.toml"))
-            .unwrap_err()
-            .to_string();
+        let e = PromptTemplates::parse(&bad, Path::new("m.toml")).unwrap_err().to_string();
         assert!(e.contains("stage1.question"), "{e}");
         let bad = MIN.replace("format = 1", "format = 2");
-        let e = PromptTemplates::parse(&bad, Path::new("m.toml"))
-            .unwrap_err()
-            .to_string();
+        let e = PromptTemplates::parse(&bad, Path::new("m.toml")).unwrap_err().to_string();
         assert!(e.contains("format"), "{e}");
         let bad = MIN.replace("{facts}", "{task}");
-        let e = PromptTemplates::parse(&bad, Path::new("m.toml"))
-            .unwrap_err()
-            .to_string();
+        let e = PromptTemplates::parse(&bad, Path::new("m.toml")).unwrap_err().to_string();
         assert!(e.contains("hint.text"), "{e}");
         let e = PromptTemplates::load(Path::new("/nonexistent/p.toml")).unwrap_err();
         assert_eq!(e.key(), "prompt_file");

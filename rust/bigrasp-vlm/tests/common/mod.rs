@@ -85,10 +85,7 @@ pub enum Reply {
 }
 
 pub fn ok(content: &str) -> Reply {
-    Reply::Ok {
-        content: content.into(),
-        usage: Some((100, 10)),
-    }
+    Reply::Ok { content: content.into(), usage: Some((100, 10)) }
 }
 
 /// The fault plan: (fault name, stage, attempt of that stage starting at 1,
@@ -96,21 +93,13 @@ pub fn ok(content: &str) -> Reply {
 pub fn plan(fault: &str, stage: u8, attempt: u32, r: &Received) -> Reply {
     let s1 = || ok("Image 2 looks closer to the task goal than Image 1.");
     match (fault, stage) {
-        (_, 1) if fault == "r429x2" && attempt <= 2 => Reply::Status {
-            code: 429,
-            retry_after: Some("0".into()),
-            body: "{\"error\":\"slow down\"}".into(),
-        },
-        (_, 1) if fault == "r500x1" && attempt == 1 => Reply::Status {
-            code: 500,
-            retry_after: None,
-            body: "oops".into(),
-        },
-        ("r503all", 1) => Reply::Status {
-            code: 503,
-            retry_after: None,
-            body: "unavailable".into(),
-        },
+        (_, 1) if fault == "r429x2" && attempt <= 2 => {
+            Reply::Status { code: 429, retry_after: Some("0".into()), body: "{\"error\":\"slow down\"}".into() }
+        }
+        (_, 1) if fault == "r500x1" && attempt == 1 => {
+            Reply::Status { code: 500, retry_after: None, body: "oops".into() }
+        }
+        ("r503all", 1) => Reply::Status { code: 503, retry_after: None, body: "unavailable".into() },
         (_, 1) if fault == "slow1" && attempt == 1 => Reply::Slow,
         ("slowall", 1) => Reply::Slow,
         ("malformed", 1) => Reply::Malformed,
@@ -126,11 +115,9 @@ pub fn plan(fault: &str, stage: u8, attempt: u32, r: &Received) -> Reply {
             ),
         },
         (_, 1) => s1(),
-        (_, 2) if fault == "s2r500x1" && attempt == 1 => Reply::Status {
-            code: 502,
-            retry_after: None,
-            body: "bad gateway".into(),
-        },
+        (_, 2) if fault == "s2r500x1" && attempt == 1 => {
+            Reply::Status { code: 502, retry_after: None, body: "bad gateway".into() }
+        }
         ("ok0", 2) | ("slow1", 2) | ("s2r500x1", 2) => ok("0"),
         ("ok1", 2) | ("r429x2", 2) => ok("Answer: 1"),
         ("okm1", 2) => ok("-1"),
@@ -138,10 +125,7 @@ pub fn plan(fault: &str, stage: u8, attempt: u32, r: &Received) -> Reply {
         ("bold", 2) | ("trunc1", 2) => ok("**1**"),
         ("image1", 2) | ("r500x1", 2) | ("drop1", 2) => ok("Image 1"),
         ("prose", 2) => ok("I cannot decide from this description."),
-        ("nousage", 2) => Reply::Ok {
-            content: "The answer is -1.".into(),
-            usage: None,
-        },
+        ("nousage", 2) => Reply::Ok { content: "The answer is -1.".into(), usage: None },
         (_, 2) => ok("1"),
         _ => unreachable!(),
     }
@@ -164,12 +148,8 @@ impl Server {
 
     pub async fn with_plan(plan: Arc<Plan>) -> Server {
         let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let server = Server {
-            addr: listener.local_addr().unwrap(),
-            received: Arc::default(),
-            attempts: Arc::default(),
-            plan,
-        };
+        let server =
+            Server { addr: listener.local_addr().unwrap(), received: Arc::default(), attempts: Arc::default(), plan };
         let s = server.clone();
         tokio::spawn(async move {
             loop {
@@ -201,10 +181,7 @@ impl Server {
         let mut reader = BufReader::new(sock);
         let mut request_line = String::new();
         reader.read_line(&mut request_line).await?;
-        assert!(
-            request_line.starts_with("POST /v1/chat/completions "),
-            "{request_line}"
-        );
+        assert!(request_line.starts_with("POST /v1/chat/completions "), "{request_line}");
         let mut headers = HashMap::new();
         loop {
             let mut line = String::new();
@@ -220,11 +197,7 @@ impl Server {
         let mut body = vec![0; len];
         reader.read_exact(&mut body).await?;
         let raw = String::from_utf8(body).unwrap();
-        let r = Received {
-            headers,
-            body: serde_json::from_str(&raw).unwrap(),
-            raw,
-        };
+        let r = Received { headers, body: serde_json::from_str(&raw).unwrap(), raw };
         self.received.lock().unwrap().push(r.clone());
         let stage = r.stage();
         let fault = r.marker("fault").unwrap_or_else(|| "ok1".into());
@@ -250,8 +223,7 @@ impl Server {
                 "choices": [{"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}],
             });
             if let Some((p, c)) = usage {
-                v["usage"] =
-                    json!({"prompt_tokens": p, "completion_tokens": c, "total_tokens": p + c});
+                v["usage"] = json!({"prompt_tokens": p, "completion_tokens": c, "total_tokens": p + c});
             }
             v.to_string()
         };
@@ -260,14 +232,8 @@ impl Server {
                 let b = completion(&content, usage);
                 respond(200, "", &b, b.len())
             }
-            Reply::Status {
-                code,
-                retry_after,
-                body,
-            } => {
-                let extra = retry_after
-                    .map(|v| format!("Retry-After: {v}\r\n"))
-                    .unwrap_or_default();
+            Reply::Status { code, retry_after, body } => {
+                let extra = retry_after.map(|v| format!("Retry-After: {v}\r\n")).unwrap_or_default();
                 respond(code, &extra, &body, body.len())
             }
             Reply::Malformed => {
