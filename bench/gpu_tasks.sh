@@ -13,7 +13,8 @@
 # once with one iteration, BENCH_COMPILE_JOBS (default 6) at a time and without
 # GPU memory preallocation, only to fill JAX's persistent compilation cache; the
 # measured pass after it, one benchmark at a time, loads the compiled programs.
-# BENCH_COMPILE_JOBS=0 skips that pass. BENCH_PLATFORM (default gpu) and
+# BENCH_COMPILE_JOBS=0 skips that pass. BENCH_CASES picks the exact rows (see below);
+# BENCH_ITERS (default 5) the timed iterations per row. BENCH_PLATFORM (default gpu) and
 # BENCH_NO_SETUP=1 (use the bigrasp-pipeline on PATH) let the script run elsewhere.
 set -uo pipefail
 [ "${BENCH_NO_SETUP:-0}" = 1 ] || source .device/setup.sh || exit 1
@@ -25,17 +26,21 @@ tasks=${BENCH_TASKS:-"two_robot_pick_cube two_robot_pick_ycb two_robot_lift_ycb 
 depth_opts=("")
 [ "${BENCH_DEPTH:-0}" = 1 ] && depth_opts+=("--set task.depth_cameras=true")
 
-# One line per benchmark: envs, task, extra --set flags (possibly empty).
+# One line per benchmark: envs, task, extra --set flags (possibly empty). Every task
+# without cameras comes before any with them, so a deadline cuts depth rows first and
+# the physics-only rows of one size (the ratio to Pick Cube) come from the same run.
 cases=()
 for n in "${envs[@]}"; do
-  for task in $tasks; do
-    for extra in "${depth_opts[@]}"; do
+  for extra in "${depth_opts[@]}"; do
+    for task in $tasks; do
       # Push Box's Panda Sticks carry no wrist cameras.
       [ "$task" = two_robot_push_box ] && [ -n "$extra" ] && continue
       cases+=("$n $task${extra:+ $extra}")  # no trailing blank: xargs -L would join lines
     done
   done
 done
+# BENCH_CASES (lines "ENVS TASK [--set key=value ...]") replaces the list above.
+if [ -n "${BENCH_CASES:-}" ]; then mapfile -t cases < <(printf '%s\n' "$BENCH_CASES" | sed '/^[[:space:]]*$/d'); fi
 
 bench_one() {  # ENVS TASK ITERS [--set ...]
   local n=$1 task=$2 iters=$3
