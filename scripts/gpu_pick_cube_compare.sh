@@ -10,6 +10,9 @@
 # BASELINE_STEPS 0: the shaped run alone (the whole GPU), for a short call.
 # PICK_CUBE_ENVS (default 4096) and PICK_CUBE_SET (more `--set key=value` words for both
 # runs, e.g. "--set ppo.ent_coef=0.001") vary the PPO settings of both runs alike.
+# PICK_CUBE_VARIANT (with BASELINE_STEPS 0): `--set` words of a second shaped run,
+# "variant", trained beside the shaped one for the same SHAPED_SECONDS (an A/B of a change),
+# e.g. PICK_CUBE_VARIANT="--set ppo.gripper_init_log_std=0.0".
 set -uo pipefail
 base_steps=${1:?BASELINE_STEPS}; shaped_s=${2:?SHAPED_SECONDS}
 source .device/setup.sh >/dev/null || exit 1
@@ -24,11 +27,20 @@ common+=("${extra[@]}")
 # mujoco prints an import note on stdout: keep the JSON line only.
 # No preallocation: the other run may still hold its share of the GPU.
 stages() { XLA_PYTHON_CLIENT_PREALLOCATE=false python bench/pick_cube_stages.py "$runs/$1" --checkpoint latest 2>>"$out/stages.err" | grep "^{" >>"$out/stages.jsonl"; }
-frac=0.45; [ "$base_steps" -gt 0 ] || frac=0.9
+# shellcheck disable=SC2206
+variant=(${PICK_CUBE_VARIANT:-})
+if [ ${#variant[@]} -gt 0 ] && [ "$base_steps" -gt 0 ]; then echo "PICK_CUBE_VARIANT needs BASELINE_STEPS 0" >&2; exit 2; fi
+frac=0.45; [ "$base_steps" -gt 0 ] || [ ${#variant[@]} -gt 0 ] || frac=0.9
 XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" \
   --out "$runs/shaped" "${common[@]}" --set task.grasp_shaping=true >"$out/shaped.log" 2>&1 &
 shaped=$!
 done_runs=(shaped)
+if [ ${#variant[@]} -gt 0 ]; then
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" \
+    --out "$runs/variant" "${common[@]}" --set task.grasp_shaping=true "${variant[@]}" >"$out/variant.log" 2>&1
+  stages variant
+  done_runs+=(variant)
+fi
 if [ "$base_steps" -gt 0 ]; then
   # Also stopped at SHAPED_SECONDS, so a long baseline ends with the shaped run (resume both).
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" --out "$runs/baseline" "${common[@]}" \

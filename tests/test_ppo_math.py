@@ -112,3 +112,30 @@ def test_action_bound_loss_is_zero_inside_the_box_and_pulls_outside_means_back()
     assert np.all(grad[0] == 0) and grad[1, 2] == 0
     # Gradient descent moves the outside means towards the box.
     assert grad[1, 0] > 0 and grad[1, 1] < 0
+
+
+def test_gripper_actions_start_with_their_own_log_std(pick_cube_env):
+    import pytest
+
+    from jax_kernels.agents.ppo import initial_log_std
+    from jax_kernels.envs.base import TaskSpec
+    from jax_kernels.rma.policy import RmaActor
+
+    spec = pick_cube_env.spec
+    assert spec.gripper_actions == (7, 15)
+    assert initial_log_std(spec, PpoConfig()) == -0.5
+    per_action = initial_log_std(spec, PpoConfig(gripper_init_log_std=0.25))
+    expected = np.full(16, -0.5, np.float32)
+    expected[[7, 15]] = 0.25
+    obs = jnp.zeros((3, spec.observation_size))
+    actor = GaussianActor((8,), 16, per_action)
+    _, log_std = actor.apply(actor.init(jax.random.PRNGKey(0), obs), obs)
+    np.testing.assert_array_equal(np.asarray(log_std), np.broadcast_to(expected, (3, 16)))
+    # The RMA actor passes it on to its policy head.
+    rma = RmaActor(obs_size=spec.observation_size, hidden=(8,), action_size=16, init_log_std=per_action, has_ids=False)
+    inputs = jnp.zeros((3, spec.observation_size + 4))
+    params = rma.init(jax.random.PRNGKey(1), inputs)
+    np.testing.assert_array_equal(np.asarray(rma.apply(params, inputs)[1][0]), expected)
+    no_grippers = TaskSpec("stick_task", "", 16, 10, 4, 0.05, 0.01)
+    with pytest.raises(ValueError, match="has no gripper actions"):
+        initial_log_std(no_grippers, PpoConfig(gripper_init_log_std=0.0))

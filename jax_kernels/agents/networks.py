@@ -25,16 +25,25 @@ class MLP(nn.Module):
 
 
 class GaussianActor(nn.Module):
-    """Diagonal Gaussian policy: MLP mean, state-independent learned log-std."""
+    """Diagonal Gaussian policy: MLP mean, state-independent learned log-std.
+
+    `init_log_std` is one value for every action or a tuple with one per action."""
 
     hidden: Sequence[int]
     action_size: int
-    init_log_std: float = -0.5
+    init_log_std: float | tuple[float, ...] = -0.5
 
     @nn.compact
     def __call__(self, obs):
         mean = MLP(self.hidden, self.action_size, out_scale=0.01 * np.sqrt(2.0))(obs)
-        log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.action_size,))
+        init = self.init_log_std
+        if isinstance(init, tuple):
+            if len(init) != self.action_size:
+                raise ValueError(f"init_log_std has {len(init)} entries for {self.action_size} actions")
+            init_fn = lambda _key, shape: jnp.asarray(init, jnp.float32)  # noqa: E731
+        else:
+            init_fn = nn.initializers.constant(init)
+        log_std = self.param("log_std", init_fn, (self.action_size,))
         return mean, jnp.broadcast_to(log_std, mean.shape)
 
 

@@ -47,6 +47,10 @@ class PpoConfig:
     normalize_advantages: bool = True
     hidden_sizes: tuple = (256, 256, 256)
     init_log_std: float = -0.5
+    # Initial log-std of the task's gripper actions (None: init_log_std). A gripper's position
+    # target is re-drawn every step, so closing on an object needs the mean itself to move:
+    # a wider gripper noise makes the gain of closing stand out of the other actions' noise.
+    gripper_init_log_std: float | None = None
     reward_scale: float = 1.0
     # Bimanual RMA base policy (report Eq. 7): actor and critic see z = mu(e, s) from the
     # env's privileged vector through their own encoder; trained jointly by the PPO loss.
@@ -144,17 +148,30 @@ def ppo_loss(actor_params, critic_params, actor, critic, batch, cfg: PpoConfig):
     return total, dict(pg_loss=pg_loss, v_loss=v_loss, entropy=entropy, approx_kl=approx_kl, clip_frac=clip_frac)
 
 
+def initial_log_std(spec, cfg: PpoConfig) -> float | tuple[float, ...]:
+    """The actor's initial log-std: one value, or one per action when the grippers differ."""
+    if cfg.gripper_init_log_std is None:
+        return cfg.init_log_std
+    if not spec.gripper_actions:
+        raise ValueError(f"ppo.gripper_init_log_std is set but task {spec.name} has no gripper actions")
+    return tuple(
+        float(cfg.gripper_init_log_std if i in spec.gripper_actions else cfg.init_log_std)
+        for i in range(spec.action_size)
+    )
+
+
 def make_ppo(env, cfg: PpoConfig):
     obs_size = env.spec.observation_size
+    init_log_std = initial_log_std(env.spec, cfg)
     if cfg.encoder:
         if not env.spec.privileged_size:
             raise ValueError(f"task {env.spec.name} has no privileged vector for an environment encoder")
         enc = dict(obs_size=obs_size, latent_size=cfg.latent_size, has_ids=env.spec.privileged_has_ids)
-        actor = RmaActor(hidden=cfg.hidden_sizes, action_size=env.spec.action_size, init_log_std=cfg.init_log_std, **enc)
+        actor = RmaActor(hidden=cfg.hidden_sizes, action_size=env.spec.action_size, init_log_std=init_log_std, **enc)
         critic = RmaCritic(hidden=cfg.hidden_sizes, **enc)
         input_size = obs_size + env.spec.privileged_size
     else:
-        actor = GaussianActor(cfg.hidden_sizes, env.spec.action_size, cfg.init_log_std)
+        actor = GaussianActor(cfg.hidden_sizes, env.spec.action_size, init_log_std)
         critic = Critic(cfg.hidden_sizes)
         input_size = obs_size
 

@@ -72,6 +72,8 @@ class TaskSpec:
     # whether its first two entries are object and category ids (embedded by the encoder).
     privileged_size: int = 0
     privileged_has_ids: bool = False
+    # Action indices that drive a gripper (a learner may explore them on their own scale).
+    gripper_actions: tuple[int, ...] = ()
 
 
 class ProprioHistory:

@@ -27,6 +27,7 @@ from jax_kernels.envs.render import SceneCamera, SnapshotRendering
 from jax_kernels.envs.randomization import Randomization, disturbance_step, sample_obs_noise
 from jax_kernels.envs.two_panda import (
     ACTION_SIZE,
+    GRIPPER_ACTIONS,
     HOME_QPOS,
     TwoPandaModel,
     action_to_ctrl,
@@ -193,6 +194,7 @@ class PickCubeEnv(ProprioHistory, SnapshotRendering):
             action_size=ACTION_SIZE,
             control_dt=CONTROL_DT,
             physics_dt=PHYSICS_DT,
+            gripper_actions=GRIPPER_ACTIONS,
         )
 
     def _setup_sensors(self, depth_size: int, history_length: int) -> None:

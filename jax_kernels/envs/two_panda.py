@@ -21,6 +21,8 @@ from mjx_scenes.two_panda import ARMS, CONTROL_SUBSTEPS
 ARM_DOF = 9  # 7 arm joints + 2 fingers
 ACTION_PER_ARM = 8
 ACTION_SIZE = 2 * ACTION_PER_ARM
+# The last action of each arm is its gripper's.
+GRIPPER_ACTIONS = (ACTION_PER_ARM - 1, 2 * ACTION_PER_ARM - 1)
 JOINT_DELTA = 0.1
 GRIPPER_LOW, GRIPPER_HIGH = -0.01, 0.04
 HOME_QPOS = np.array(ARM_HOME + (0.04, 0.04), dtype=np.float32)

@@ -51,7 +51,7 @@ class RmaActor(_EncodedPolicy, nn.Module):
     obs_size: int
     hidden: Sequence[int]
     action_size: int
-    init_log_std: float = -0.5
+    init_log_std: float | tuple[float, ...] = -0.5
     latent_size: int = 8
     has_ids: bool = True
 

@@ -310,6 +310,9 @@ pub struct PpoConfig {
     /// Hidden layer widths of actor and critic (tanh); output layer added on top.
     pub hidden_sizes: Vec<u32>,
     pub init_log_std: f64,
+    /// Initial log-std of the task's gripper actions; unset: `init_log_std`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gripper_init_log_std: Option<f64>,
     pub reward_scale: f64,
 }
 
@@ -333,6 +336,7 @@ impl Default for PpoConfig {
             normalize_advantages: true,
             hidden_sizes: vec![256, 256, 256],
             init_log_std: -0.5,
+            gripper_init_log_std: None,
             reward_scale: 1.0,
         }
     }
@@ -590,6 +594,9 @@ impl PipelineConfig {
             return Err(range("ppo.hidden_sizes", w.to_string(), "layer widths of 1 to 4096"));
         }
         check!("ppo.init_log_std", p.init_log_std, |v: f64| (-5.0..=2.0).contains(&v), "-5 to 2");
+        if let Some(v) = p.gripper_init_log_std {
+            check!("ppo.gripper_init_log_std", v, |v: f64| (-5.0..=2.0).contains(&v), "-5 to 2");
+        }
         check!("ppo.reward_scale", p.reward_scale, |v: f64| v > 0.0 && v.is_finite(), "greater than 0");
         check!("train.total_env_steps", self.train.total_env_steps, |v| v >= 1, "at least 1");
         check!("train.checkpoint_every", self.train.checkpoint_every, |v| v >= 1, "at least 1");
@@ -917,6 +924,18 @@ mod tests {
         assert!(err.contains("expected KEY=VALUE"), "{err}");
         let err = parse_str(MINIMAL, &["task.name.x=1"]).unwrap_err().to_string();
         assert!(err.contains("`task.name` is not a table"), "{err}");
+    }
+
+    #[test]
+    fn gripper_log_std_is_optional_and_checked() {
+        let cfg = parse_str(MINIMAL, &[]).unwrap();
+        assert_eq!(cfg.ppo.gripper_init_log_std, None);
+        assert!(!cfg.to_toml().contains("gripper_init_log_std"), "an unset value is left out of the resolved config");
+        let cfg = parse_str(MINIMAL, &["ppo.gripper_init_log_std=0.0"]).unwrap();
+        assert_eq!(cfg.ppo.gripper_init_log_std, Some(0.0));
+        assert_eq!(parse_str(&cfg.to_toml(), &[]).unwrap(), cfg);
+        let err = parse_str(MINIMAL, &["ppo.gripper_init_log_std=3"]).unwrap_err().to_string();
+        assert!(err.contains("`ppo.gripper_init_log_std` = 3") && err.contains("-5 to 2"), "{err}");
     }
 
     #[test]
