@@ -43,7 +43,8 @@ def main() -> None:
     grasping = jax.jit(jax.vmap(env.right_grasping))
     print(f"gripper kp {panda.GRIPPER_KP}, damping {panda.GRIPPER_DAMPING}, force limit {panda.GRIPPER_FORCE_LIMIT}")
     for mean in (1.0, 0.5, 0.0):
-        for std in (0.6, 0.4):
+        # 1.0: ppo.gripper_init_log_std = 0; 0.6: PPO's initial std (log -0.5); 0.4: late in training.
+        for std in (1.0, 0.6, 0.4):
             key = jax.random.PRNGKey(1)
             state, hit = hover, np.zeros(ENVS, bool)
             for _ in range(STEPS):
