@@ -23,8 +23,13 @@ echo "downloading Python 3.12 wheels: mujoco $MUJOCO_VERSION, mujoco-mjx $MJX_VE
   --platform manylinux2014_x86_64 --platform manylinux1_x86_64 --platform any \
   -d "$OUT/wheels" "mujoco==$MUJOCO_VERSION" "mujoco-core==$MUJOCO_VERSION" "mujoco-mjx==$MJX_VERSION" glfw pyopengl trimesh
 
+bash scripts/source_hash.sh >"$OUT/source_hash"
 cat > "$OUT/setup.sh" <<'SETUP'
 # Source on the device machine from the repo root: installs the carried wheels.
+if [ "$(bash scripts/source_hash.sh)" != "$(cat .device/source_hash)" ]; then
+  echo "error: .device holds a wheel built from other sources than this tree (Rust or Python changed since): run \`make device-bundle\` and carry .device again" >&2
+  return 1
+fi
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .device/wheels/*.whl || return 1
 export PYTHONPATH=/tmp/site${PYTHONPATH:+:$PYTHONPATH}
 export PATH=/tmp/site/bin:$PATH

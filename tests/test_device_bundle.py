@@ -1,0 +1,45 @@
+"""scripts/source_hash.sh: the check that keeps a stale wheel off the GPU machine."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def source_hash(tree: Path) -> str:
+    out = subprocess.run(["bash", str(ROOT / "scripts/source_hash.sh"), str(tree)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.strip()
+
+
+def test_the_source_hash_follows_what_the_wheel_is_built_from(tmp_path):
+    for name, text in {
+        "rust/bigrasp-config/src/lib.rs": "fn main() {}\n",
+        "rust/bigrasp-config/Cargo.toml": "[package]\n",
+        "jax_kernels/agents/ppo.py": "x = 1\n",
+        "mjx_scenes/panda.py": "y = 2\n",
+        "Cargo.toml": "[workspace]\n",
+        "Cargo.lock": "",
+        "pyproject.toml": "[project]\n",
+    }.items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text(text)
+    first = source_hash(tmp_path)
+    assert len(first) == 64 and source_hash(tmp_path) == first
+    # Byte code, build output and files the wheel does not carry leave it alone.
+    (tmp_path / "jax_kernels/agents/__pycache__").mkdir()
+    (tmp_path / "jax_kernels/agents/__pycache__/ppo.cpython-312.pyc").write_bytes(b"\0")
+    (tmp_path / "rust/target").mkdir()
+    (tmp_path / "rust/target/lib.rs").write_text("built")
+    (tmp_path / "README.md").write_text("docs")
+    assert source_hash(tmp_path) == first
+    # A change to a kernel, a crate or the build config does not.
+    (tmp_path / "jax_kernels/agents/ppo.py").write_text("x = 2\n")
+    second = source_hash(tmp_path)
+    assert second != first
+    (tmp_path / "rust/bigrasp-config/src/lib.rs").write_text("fn main() { }\n")
+    assert source_hash(tmp_path) not in (first, second)
+    # The repository's own tree hashes too (device_bundle.sh records it next to the wheel).
+    assert len(source_hash(ROOT)) == 64
