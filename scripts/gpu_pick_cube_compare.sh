@@ -31,20 +31,22 @@ stages() { XLA_PYTHON_CLIENT_PREALLOCATE=false python bench/pick_cube_stages.py 
 variant=(${PICK_CUBE_VARIANT:-})
 if [ ${#variant[@]} -gt 0 ] && [ "$base_steps" -gt 0 ]; then echo "PICK_CUBE_VARIANT needs BASELINE_STEPS 0" >&2; exit 2; fi
 frac=0.45; [ "$base_steps" -gt 0 ] || [ ${#variant[@]} -gt 0 ] || frac=0.9
-XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" \
-  --out "$runs/shaped" "${common[@]}" --set task.grasp_shaping=true >"$out/shaped.log" 2>&1 &
+# train NAME MEM_FRACTION [--set ...]: one run, stopped (checkpointed) at SHAPED_SECONDS.
+train() {
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$2 timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" \
+    --out "$runs/$1" "${common[@]}" "${@:3}" >"$out/$1.log" 2>&1
+}
+train shaped "$frac" --set task.grasp_shaping=true &
 shaped=$!
 done_runs=(shaped)
 if [ ${#variant[@]} -gt 0 ]; then
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" \
-    --out "$runs/variant" "${common[@]}" --set task.grasp_shaping=true "${variant[@]}" >"$out/variant.log" 2>&1
+  train variant 0.45 --set task.grasp_shaping=true "${variant[@]}"
   stages variant
   done_runs+=(variant)
 fi
 if [ "$base_steps" -gt 0 ]; then
   # Also stopped at SHAPED_SECONDS, so a long baseline ends with the shaped run (resume both).
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" --out "$runs/baseline" "${common[@]}" \
-    --set task.grasp_shaping=false --set train.total_env_steps="$base_steps" >"$out/baseline.log" 2>&1
+  train baseline 0.45 --set task.grasp_shaping=false --set train.total_env_steps="$base_steps"
   stages baseline
   done_runs+=(baseline)
 fi

@@ -36,14 +36,10 @@ class GaussianActor(nn.Module):
     @nn.compact
     def __call__(self, obs):
         mean = MLP(self.hidden, self.action_size, out_scale=0.01 * np.sqrt(2.0))(obs)
-        init = self.init_log_std
-        if isinstance(init, tuple):
-            if len(init) != self.action_size:
-                raise ValueError(f"init_log_std has {len(init)} entries for {self.action_size} actions")
-            init_fn = lambda _key, shape: jnp.asarray(init, jnp.float32)  # noqa: E731
-        else:
-            init_fn = nn.initializers.constant(init)
-        log_std = self.param("log_std", init_fn, (self.action_size,))
+        init = np.asarray(self.init_log_std, np.float32)
+        if init.ndim and init.shape != (self.action_size,):
+            raise ValueError(f"init_log_std has {init.size} entries for {self.action_size} actions")
+        log_std = self.param("log_std", nn.initializers.constant(init), (self.action_size,))
         return mean, jnp.broadcast_to(log_std, mean.shape)
 
 
