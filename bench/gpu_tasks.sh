@@ -16,6 +16,10 @@
 # BENCH_COMPILE_JOBS=0 skips that pass. BENCH_CASES picks the exact rows (see below);
 # BENCH_ITERS (default 5) the timed iterations per row. BENCH_PLATFORM (default gpu) and
 # BENCH_NO_SETUP=1 (use the bigrasp-pipeline on PATH) let the script run elsewhere.
+# BENCH_LOOP=1 times the training loop too (no --physics-only): a row's words after the
+# task may then name a config, e.g. the SAC loop of a Bi-GRASP config at 4,096 envs:
+#   BENCH_LOOP=1 BENCH_CASES="4096 two_robot_push_box_y --config pipelines/push_box_bigrasp.toml
+#   --set sac.steps_per_iteration=1" bash bench/gpu_tasks.sh     (one line per row)
 set -uo pipefail
 [ "${BENCH_NO_SETUP:-0}" = 1 ] || source .device/setup.sh || exit 1
 envs=("$@"); [ ${#envs[@]} -gt 0 ] || envs=(4096 8192)
@@ -43,9 +47,11 @@ done
 if [ -n "${BENCH_CASES:-}" ]; then mapfile -t cases < <(printf '%s\n' "$BENCH_CASES" | sed '/^[[:space:]]*$/d'); fi
 
 bench_one() {  # ENVS TASK ITERS [--set ...]
-  local n=$1 task=$2 iters=$3
+  local n=$1 task=$2 iters=$3 mode=--physics-only
   shift 3
-  bigrasp-pipeline --quiet --json bench --physics-only --task "$task" --envs "$n" --iters "$iters" \
+  [ "${BENCH_LOOP:-0}" = 1 ] && mode=
+  # shellcheck disable=SC2086
+  bigrasp-pipeline --quiet --json bench $mode --task "$task" --envs "$n" --iters "$iters" \
     --set run.platform="${BENCH_PLATFORM:-gpu}" --set randomization.enabled=true --set randomization.end_step=1 "$@"
 }
 export -f bench_one

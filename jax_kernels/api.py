@@ -8,6 +8,7 @@ returns a dict of numpy arrays (0-d for scalars, 1-d per env for evaluations).
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 
@@ -451,7 +452,10 @@ def render_pair(config_json: str, size: int) -> tuple[bytes, bytes]:
 
 
 def bench(config_json: str, iterations: int, physics_only: bool = False) -> dict:
-    """env-steps/s of (a) physics with random actions and (b) the full PPO iteration (unless physics_only)."""
+    """env-steps/s of (a) physics with random actions and (b) the full training iteration of
+    `train.algorithm` (unless physics_only): PPO's rollout + update, or SAC's collect +
+    gradient updates (timed only once the buffer holds `sac.learning_starts`, so every timed
+    iteration updates)."""
     cfg = json.loads(config_json)
     env = _make_task(cfg)
     n = int(cfg["task"]["num_envs"])
@@ -494,6 +498,8 @@ def bench(config_json: str, iterations: int, physics_only: bool = False) -> dict
     if physics_only:
         return result
 
+    if cfg["train"].get("algorithm", "ppo") == "sac":
+        return dict(result, **_bench_sac(config_json, iterations))
     trainer = PpoTrainer(config_json)
     t0 = time.perf_counter()
     trainer.train_iteration()
@@ -503,4 +509,32 @@ def bench(config_json: str, iterations: int, physics_only: bool = False) -> dict
         trainer.state, metrics = trainer._train_iteration(trainer.state)
     jax.block_until_ready(metrics)
     ppo_s = time.perf_counter() - t0
-    return dict(result, ppo_env_steps_per_s=iterations * n * steps / ppo_s, ppo_compile_s=ppo_compile)
+    return dict(result, loop="ppo", ppo_env_steps_per_s=iterations * n * steps / ppo_s, ppo_compile_s=ppo_compile)
+
+
+def _bench_sac(config_json: str, iterations: int) -> dict:
+    """The SAC loop's part of `bench`: the plain SAC iteration of the config (no reward
+    model: Bi-GRASP's relabelling and reward fits come once per query round on top)."""
+    trainer = SacTrainer(config_json)
+    cfg = trainer.sac_cfg
+    # Untimed: the compile iteration and any before the buffer reaches learning_starts.
+    warmup = max(1, math.ceil(cfg.update_threshold / cfg.transitions_per_iteration))
+    t0 = time.perf_counter()
+    for _ in range(warmup):
+        trainer.state, metrics = trainer._train_iteration(trainer.state)
+    jax.block_until_ready(metrics)
+    sac_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(iterations):
+        trainer.state, metrics = trainer._train_iteration(trainer.state)
+    jax.block_until_ready(metrics)
+    sac_s = time.perf_counter() - t0
+    return dict(
+        loop="sac",
+        sac_env_steps_per_s=iterations * cfg.transitions_per_iteration / sac_s,
+        sac_transitions_per_iteration=cfg.transitions_per_iteration,
+        sac_updates_per_iteration=int(np.asarray(metrics["updates_applied"])),
+        sac_batch_size=cfg.batch_size,
+        sac_warmup_iterations=warmup,
+        sac_compile_s=sac_compile,
+    )

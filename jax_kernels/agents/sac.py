@@ -120,6 +120,11 @@ class SacConfig:
             return int(self.updates_per_iteration)
         return int(math.floor(self.utd_ratio * self.transitions_per_iteration + 0.5))
 
+    @property
+    def update_threshold(self) -> int:
+        """Buffer size from which iterations make gradient updates."""
+        return max(min(self.learning_starts, self.buffer_size), 1)
+
 
 @struct.dataclass
 class SacState:
@@ -288,7 +293,7 @@ def make_sac(
     per_iter = cfg.transitions_per_iteration
     num_updates = cfg.num_updates
     # Updates start once the buffer holds this many transitions (at least one).
-    update_threshold = max(min(cfg.learning_starts, cfg.buffer_size), 1)
+    update_threshold = cfg.update_threshold
 
     def compute_reward(state: SacState, obs, action, next_obs, env_reward):
         if reward_fn is None:

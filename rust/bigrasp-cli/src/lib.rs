@@ -164,19 +164,21 @@ struct InspectArgs {
 
 #[derive(Args, Debug)]
 struct BenchArgs {
-    /// Task to benchmark.
-    #[arg(long, default_value = "two_robot_pick_cube")]
-    task: String,
-    /// Parallel envs.
-    #[arg(long, default_value_t = 4096)]
-    envs: u32,
-    /// Timed iterations (after one compile iteration), each `ppo.rollout_steps` env steps.
+    /// Task to benchmark [default: the config's task, else two_robot_pick_cube].
+    #[arg(long)]
+    task: Option<String>,
+    /// Parallel envs [default: the config's `task.num_envs`, else 4096].
+    #[arg(long)]
+    envs: Option<u32>,
+    /// Timed iterations (after the untimed compile iteration): physics `ppo.rollout_steps` env
+    /// steps each, the loop one training iteration each.
     #[arg(long, default_value_t = 5)]
     iters: u32,
-    /// Base config to take PPO settings from (default: the documented defaults).
+    /// Config to take the loop's settings from: `train.algorithm` picks the PPO or the SAC
+    /// loop (default: the documented defaults, PPO).
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Time physics only (random actions) and skip the PPO loop and its compile.
+    /// Time physics only (random actions) and skip the training loop and its compile.
     #[arg(long)]
     physics_only: bool,
     /// Override a config key, as for `run`.
@@ -534,16 +536,30 @@ fn cmd_tasks(cli: &Cli, backend: &dyn Backend) -> Result<i32> {
     Ok(0)
 }
 
-fn cmd_bench(cli: &Cli, args: &BenchArgs, backend: &dyn Backend) -> Result<i32> {
-    let mut overrides = vec![format!("task.name=\"{}\"", args.task), format!("task.num_envs={}", args.envs)];
-    overrides.extend(args.overrides.iter().cloned());
-    let cfg = match &args.config {
-        Some(path) => bigrasp_config::load(path, &overrides)?,
+/// The config `bench` measures: `--config`'s, whose task and env count stand unless `--task` /
+/// `--envs` are given; without one, the documented defaults for `--task` (Pick Cube) at 4,096 envs.
+fn bench_config(args: &BenchArgs) -> Result<bigrasp_config::PipelineConfig> {
+    let mut overrides: Vec<String> = Vec::new();
+    Ok(match &args.config {
+        Some(path) => {
+            overrides.extend(args.task.iter().map(|t| format!("task.name=\"{t}\"")));
+            overrides.extend(args.envs.map(|n| format!("task.num_envs={n}")));
+            overrides.extend(args.overrides.iter().cloned());
+            bigrasp_config::load(path, &overrides)?
+        }
         None => {
-            let base = bigrasp_config::default_for_task(&args.task).to_toml();
+            let task = args.task.as_deref().unwrap_or("two_robot_pick_cube");
+            overrides.push(format!("task.name=\"{task}\""));
+            overrides.push(format!("task.num_envs={}", args.envs.unwrap_or(4096)));
+            overrides.extend(args.overrides.iter().cloned());
+            let base = bigrasp_config::default_for_task(task).to_toml();
             bigrasp_config::parse(&base, Path::new("(defaults)"), &overrides)?
         }
-    };
+    })
+}
+
+fn cmd_bench(cli: &Cli, args: &BenchArgs, backend: &dyn Backend) -> Result<i32> {
+    let cfg = bench_config(args)?;
     backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
     check_task(backend, &cfg, args.config.as_deref().unwrap_or(Path::new("(defaults)")))?;
     if !cli.quiet {
@@ -743,6 +759,28 @@ mod tests {
             let help = cmd.clone().try_get_matches_from(["bigrasp-pipeline", sub, "--help"]).unwrap_err().to_string();
             assert!(help.contains("Usage: bigrasp-pipeline"), "{sub}: {help}");
         }
+    }
+
+    fn bench_args(words: &[&str]) -> BenchArgs {
+        let cli = Cli::try_parse_from([&["bigrasp-pipeline", "bench"], words].concat()).unwrap();
+        match cli.command {
+            Command::Bench(args) => args,
+            other => panic!("not bench: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn bench_keeps_the_configs_task_and_envs_unless_given() {
+        let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../../pipelines/push_box_bigrasp.toml");
+        let cfg = bench_config(&bench_args(&["--config", config])).unwrap();
+        assert_eq!((cfg.task.name.as_str(), cfg.task.num_envs), ("two_robot_push_box_y", 256));
+        assert_eq!(cfg.train.algorithm, bigrasp_config::Algorithm::Sac);
+        let cfg =
+            bench_config(&bench_args(&["--config", config, "--envs", "64", "--task", "two_robot_push_box"])).unwrap();
+        assert_eq!((cfg.task.name.as_str(), cfg.task.num_envs), ("two_robot_push_box", 64));
+        let cfg = bench_config(&bench_args(&[])).unwrap();
+        assert_eq!((cfg.task.name.as_str(), cfg.task.num_envs), ("two_robot_pick_cube", 4096));
+        assert_eq!(cfg.train.algorithm, bigrasp_config::Algorithm::Ppo);
     }
 
     #[test]
