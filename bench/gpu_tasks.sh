@@ -52,7 +52,7 @@ bench_one() {  # ENVS TASK ITERS [--set ...]
   [ "${BENCH_LOOP:-0}" = 1 ] && mode=
   # shellcheck disable=SC2086
   bigrasp-pipeline --quiet --json bench $mode --task "$task" --envs "$n" --iters "$iters" \
-    --set run.platform="${BENCH_PLATFORM:-gpu}" --set randomization.enabled=true --set randomization.end_step=1 "$@"
+    --set run.platform="${BENCH_PLATFORM:-gpu}" --set randomization.enabled=true --set randomization.start_step=0 --set randomization.end_step=1 "$@"
 }
 export -f bench_one
 
