@@ -111,75 +111,135 @@ impl TableWriter {
         self.append_rows(std::slice::from_ref(row))
     }
 
-    /// Append rows of one schema as one record batch, flushed.
+    /// Append rows as one record batch, flushed. Columns are matched by name. A float
+    /// column the table lacks is added (the file is rewritten, earlier rows NaN there),
+    /// and a float column a row lacks is NaN in it: a run resumed by kernels that report
+    /// one metric more or less goes on in the same table. Any other difference (a type,
+    /// a missing non-float column) is an error.
     pub fn append_rows(&mut self, rows: &[Row]) -> Result<(), StoreError> {
         let Some(first) = rows.first() else { return Ok(()) };
-        if self.schema.is_none() {
-            let fields: Vec<Field> = first.iter().map(|(name, v)| Field::new(name, v.data_type(), false)).collect();
-            let schema = Arc::new(Schema::new(fields));
-            let file = File::create(&self.path).map_err(io_err(&self.path))?;
-            let writer = FileWriter::try_new(BufWriter::new(file), &schema).map_err(arrow_err(&self.path))?;
-            self.writer = Some(writer);
-            self.schema = Some(schema);
-        }
-        let schema = self.schema.clone().expect("schema set above");
-        for row in rows {
-            if schema.fields().len() != row.len() {
-                return Err(StoreError::Schema {
-                    path: self.path.clone(),
-                    message: format!("{} columns, the table has {}", row.len(), schema.fields().len()),
-                });
-            }
-            for (field, (name, value)) in schema.fields().iter().zip(row) {
-                if field.name() != name || field.data_type() != &value.data_type() {
-                    return Err(StoreError::Schema {
-                        path: self.path.clone(),
-                        message: format!(
-                            "column `{name}` ({}) where `{}` ({}) was expected",
-                            value.data_type(),
-                            field.name(),
-                            field.data_type()
-                        ),
-                    });
-                }
-            }
-        }
-        let column = |j: usize| -> ArrayRef {
-            let cells = rows.iter().map(move |r| &r[j].1);
-            match &first[j].1 {
-                Value::F64(_) => Arc::new(
-                    cells
-                        .map(|v| if let Value::F64(x) = v { *x } else { unreachable!("checked") })
-                        .collect::<Float64Array>(),
-                ),
-                Value::I64(_) => Arc::new(
-                    cells
-                        .map(|v| if let Value::I64(x) = v { *x } else { unreachable!("checked") })
-                        .collect::<Int64Array>(),
-                ),
-                Value::Bool(_) => {
-                    Arc::new(cells.map(|v| Some(matches!(v, Value::Bool(true)))).collect::<BooleanArray>())
-                }
-                Value::Str(_) => Arc::new(
-                    cells
-                        .map(|v| if let Value::Str(x) = v { x.as_str() } else { unreachable!("checked") })
-                        .map(Some)
-                        .collect::<StringArray>(),
-                ),
-                Value::Bytes(_) => Arc::new(
-                    cells
-                        .map(|v| if let Value::Bytes(x) = v { x.as_slice() } else { unreachable!("checked") })
-                        .map(Some)
-                        .collect::<BinaryArray>(),
-                ),
+        let schema = match self.schema.clone() {
+            Some(schema) => schema,
+            None => {
+                let fields: Vec<Field> = first.iter().map(|(name, v)| Field::new(name, v.data_type(), false)).collect();
+                let schema = Arc::new(Schema::new(fields));
+                let file = File::create(&self.path).map_err(io_err(&self.path))?;
+                self.writer = Some(FileWriter::try_new(BufWriter::new(file), &schema).map_err(arrow_err(&self.path))?);
+                self.schema = Some(schema.clone());
+                schema
             }
         };
-        let columns: Vec<ArrayRef> = (0..first.len()).map(column).collect();
-        let batch = RecordBatch::try_new(schema, columns).map_err(arrow_err(&self.path))?;
+        let mut added: Vec<Field> = Vec::new();
+        for (name, value) in rows.iter().flatten() {
+            if schema.index_of(name).is_err() && !added.iter().any(|f| f.name() == name) {
+                if value.data_type() != DataType::Float64 {
+                    return Err(self.schema_error(format!(
+                        "column `{name}` ({}) is not in the table, and only float columns can be added",
+                        value.data_type()
+                    )));
+                }
+                added.push(Field::new(name, DataType::Float64, false));
+            }
+        }
+        let schema = if added.is_empty() { schema } else { self.add_float_columns(added)? };
+        let batch = self.batch(&schema, rows)?;
         let writer = self.writer.as_mut().expect("writer set with schema");
         writer.write(&batch).map_err(arrow_err(&self.path))?;
         writer.flush().map_err(arrow_err(&self.path))?;
         Ok(())
+    }
+
+    fn schema_error(&self, message: String) -> StoreError {
+        StoreError::Schema { path: self.path.clone(), message }
+    }
+
+    /// `rows` as one batch of `schema`, by column name; a float column a row lacks is NaN.
+    fn batch(&self, schema: &SchemaRef, rows: &[Row]) -> Result<RecordBatch, StoreError> {
+        let mut cells: Vec<Vec<&Value>> = vec![Vec::with_capacity(rows.len()); schema.fields().len()];
+        for row in rows {
+            let mut seen = vec![false; cells.len()];
+            for (name, value) in row {
+                let j = schema.index_of(name).expect("columns added before");
+                let field = &schema.fields()[j];
+                if field.data_type() != &value.data_type() {
+                    return Err(self.schema_error(format!(
+                        "column `{name}` ({}) where `{}` ({}) was expected",
+                        value.data_type(),
+                        field.name(),
+                        field.data_type()
+                    )));
+                }
+                cells[j].push(value);
+                seen[j] = true;
+            }
+            for (j, field) in schema.fields().iter().enumerate().filter(|(j, _)| !seen[*j]) {
+                if field.data_type() != &DataType::Float64 {
+                    return Err(self.schema_error(format!(
+                        "column `{}` ({}) is missing",
+                        field.name(),
+                        field.data_type()
+                    )));
+                }
+                cells[j].push(&Value::F64(f64::NAN));
+            }
+        }
+        let columns: Vec<ArrayRef> = schema
+            .fields()
+            .iter()
+            .zip(cells)
+            .map(|(field, cells)| -> ArrayRef {
+                let cells = cells.into_iter();
+                match field.data_type() {
+                    DataType::Float64 => Arc::new(
+                        cells
+                            .map(|v| if let Value::F64(x) = v { *x } else { unreachable!("checked") })
+                            .collect::<Float64Array>(),
+                    ),
+                    DataType::Int64 => Arc::new(
+                        cells
+                            .map(|v| if let Value::I64(x) = v { *x } else { unreachable!("checked") })
+                            .collect::<Int64Array>(),
+                    ),
+                    DataType::Boolean => {
+                        Arc::new(cells.map(|v| Some(matches!(v, Value::Bool(true)))).collect::<BooleanArray>())
+                    }
+                    DataType::Utf8 => Arc::new(
+                        cells
+                            .map(|v| if let Value::Str(x) = v { Some(x.as_str()) } else { unreachable!("checked") })
+                            .collect::<StringArray>(),
+                    ),
+                    _ => Arc::new(
+                        cells
+                            .map(|v| if let Value::Bytes(x) = v { Some(x.as_slice()) } else { unreachable!("checked") })
+                            .collect::<BinaryArray>(),
+                    ),
+                }
+            })
+            .collect();
+        RecordBatch::try_new(schema.clone(), columns).map_err(arrow_err(&self.path))
+    }
+
+    /// Widen the table by float columns: the rows so far are rewritten with NaN in them
+    /// (temporary file, fsync, rename), and appends go on into the rewritten file.
+    fn add_float_columns(&mut self, added: Vec<Field>) -> Result<SchemaRef, StoreError> {
+        self.finish()?;
+        let rows = read_table(&self.path)?;
+        let old = self.schema.take().expect("a table with rows has a schema");
+        let schema =
+            Arc::new(Schema::new(old.fields().iter().map(|f| f.as_ref().clone()).chain(added).collect::<Vec<_>>()));
+        let name = self.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let tmp = self.path.with_file_name(format!(".{name}.widen"));
+        let file = File::create(&tmp).map_err(io_err(&tmp))?;
+        let mut writer = FileWriter::try_new(BufWriter::new(file), &schema).map_err(arrow_err(&tmp))?;
+        if !rows.is_empty() {
+            writer.write(&self.batch(&schema, &rows)?).map_err(arrow_err(&tmp))?;
+        }
+        writer.flush().map_err(arrow_err(&tmp))?;
+        writer.get_mut().get_ref().sync_all().map_err(io_err(&tmp))?;
+        fs::rename(&tmp, &self.path).map_err(io_err(&self.path))?;
+        self.writer = Some(writer);
+        self.schema = Some(schema.clone());
+        Ok(schema)
     }
 
     /// Reopen a table to go on appending after a resume: the rows `keep` accepts are
@@ -533,6 +593,57 @@ mod tests {
         bad[1].1 = Value::I64(3);
         let err = w.append(&bad).unwrap_err().to_string();
         assert!(err.contains("`loss`"), "{err}");
+    }
+
+    #[test]
+    fn a_resumed_table_takes_a_new_float_column_and_pads_a_missing_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.arrow");
+        let mut w = TableWriter::create(&path);
+        w.append_rows(&[row(1, 1.0), row(2, 2.0), row(3, 3.0)]).unwrap();
+        drop(w);
+        // A resume from iteration 2 by kernels that report one metric more.
+        let (mut w, dropped) =
+            TableWriter::reopen(&path, |r| r[0].1 == Value::I64(1) || r[0].1 == Value::I64(2)).unwrap();
+        assert_eq!(dropped.len(), 1);
+        let mut wider = row(3, 30.0);
+        wider.push(("gripper_std".into(), Value::F64(0.5)));
+        w.append(&wider).unwrap();
+        // And a row without `loss` (a metric gone): NaN there, the table stays readable.
+        let mut narrower = row(4, 0.0);
+        narrower.remove(1);
+        narrower.push(("gripper_std".into(), Value::F64(0.25)));
+        w.append(&narrower).unwrap();
+        drop(w);
+        let rows = read_table(&path).unwrap();
+        assert_eq!(rows.len(), 4);
+        let col = |r: &Row, name: &str| r.iter().find(|(n, _)| n == name).map(|(_, v)| v.clone()).unwrap();
+        let names: Vec<&str> = rows[0].iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["iteration", "loss", "ok", "phase", "gripper_std"]);
+        assert!(matches!(col(&rows[0], "gripper_std"), Value::F64(x) if x.is_nan()));
+        assert_eq!(col(&rows[1], "loss"), Value::F64(2.0));
+        assert_eq!(col(&rows[2], "gripper_std"), Value::F64(0.5));
+        assert!(matches!(col(&rows[3], "loss"), Value::F64(x) if x.is_nan()));
+        assert_eq!((col(&rows[3], "iteration"), col(&rows[3], "gripper_std")), (Value::I64(4), Value::F64(0.25)));
+        assert!(!dir.path().join(".m.arrow.widen").exists());
+    }
+
+    #[test]
+    fn only_float_columns_come_and_go() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut w = TableWriter::create(dir.path().join("m.arrow"));
+        w.append(&row(0, 1.0)).unwrap();
+        let mut extra = row(1, 1.0);
+        extra.push(("count".into(), Value::I64(3)));
+        let err = w.append(&extra).unwrap_err().to_string();
+        assert!(err.contains("`count`") && err.contains("only float columns"), "{err}");
+        let mut missing = row(1, 1.0);
+        missing.remove(3);
+        let err = w.append(&missing).unwrap_err().to_string();
+        assert!(err.contains("`phase`") && err.contains("missing"), "{err}");
+        // The table is unchanged by the refused rows.
+        drop(w);
+        assert_eq!(read_table(&dir.path().join("m.arrow")).unwrap(), vec![row(0, 1.0)]);
     }
 
     #[test]
