@@ -98,6 +98,11 @@ def test_metrics_file_schema_and_values(smoke_run):
     assert all(1.0 <= m <= s for m, s in zip(table.column("stage_mean").to_pylist(), stages))
     df = pl.read_ipc(out / "metrics.arrow")
     assert df.height == 3 and df["env_steps_per_s"].min() > 0
+    # smoke.toml starts the grippers (2 of 16 actions) at std 1, the rest at exp(-0.5);
+    # three small updates move them little.
+    grip, std = table.column("gripper_action_std").to_pylist(), table.column("action_std").to_pylist()
+    assert all(abs(g - 1.0) < 0.05 for g in grip), grip
+    assert all(abs(s - (14 * math.exp(-0.5) + 2) / 16) < 0.05 for s in std), std
 
 
 def test_eval_file_schema_and_values(smoke_run):

@@ -303,6 +303,9 @@ def make_ppo(env, cfg: PpoConfig):
             action_std=jnp.exp(log_std).mean(),
             rand_beta=env.rand.beta(state.iteration * cfg.batch_size),
         )
+        if env.spec.gripper_actions:
+            # Whether the grippers' noise can still reach "close" (the mean is over all actions).
+            metrics["gripper_action_std"] = jnp.exp(log_std[..., list(env.spec.gripper_actions)]).mean()
         new_state = PpoState(actor_params, critic_params, opt_state, env_state, key, state.iteration + 1)
         return new_state, metrics
 
