@@ -50,7 +50,7 @@ PPO / SAC phase runs across processes (README: Several hosts).")]
     Inspect(InspectArgs),
     /// List the tasks with episode length, observation and action sizes.
     Tasks,
-    /// Measure env-steps/s of physics alone and of the full PPO iteration.
+    /// Measure env-steps/s of physics alone and of the full training iteration (PPO or SAC, as the config says).
     Bench(BenchArgs),
     /// Render one image pair of the config's task, ask its `[vlm_teacher]` both stages and print the answers.
     VlmCheck(VlmCheckArgs),
