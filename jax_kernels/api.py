@@ -501,15 +501,19 @@ def bench(config_json: str, iterations: int, physics_only: bool = False) -> dict
     if cfg["train"].get("algorithm", "ppo") == "sac":
         return dict(result, **_bench_sac(config_json, iterations))
     trainer = PpoTrainer(config_json)
+    ppo_compile, _ = _run_iterations(trainer, 1)
+    ppo_s, _ = _run_iterations(trainer, iterations)
+    return dict(result, loop="ppo", ppo_env_steps_per_s=iterations * n * steps / ppo_s, ppo_compile_s=ppo_compile)
+
+
+def _run_iterations(trainer, count: int) -> tuple[float, dict]:
+    """Seconds for `count` jitted iterations of `trainer` (dispatched back to back, one
+    sync at the end) and the last iteration's metrics."""
     t0 = time.perf_counter()
-    trainer.train_iteration()
-    ppo_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for _ in range(iterations):
+    for _ in range(count):
         trainer.state, metrics = trainer._train_iteration(trainer.state)
     jax.block_until_ready(metrics)
-    ppo_s = time.perf_counter() - t0
-    return dict(result, loop="ppo", ppo_env_steps_per_s=iterations * n * steps / ppo_s, ppo_compile_s=ppo_compile)
+    return time.perf_counter() - t0, metrics
 
 
 def _bench_sac(config_json: str, iterations: int) -> dict:
@@ -519,16 +523,8 @@ def _bench_sac(config_json: str, iterations: int) -> dict:
     cfg = trainer.sac_cfg
     # Untimed: the compile iteration and any before the buffer reaches learning_starts.
     warmup = max(1, math.ceil(cfg.update_threshold / cfg.transitions_per_iteration))
-    t0 = time.perf_counter()
-    for _ in range(warmup):
-        trainer.state, metrics = trainer._train_iteration(trainer.state)
-    jax.block_until_ready(metrics)
-    sac_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for _ in range(iterations):
-        trainer.state, metrics = trainer._train_iteration(trainer.state)
-    jax.block_until_ready(metrics)
-    sac_s = time.perf_counter() - t0
+    sac_compile, _ = _run_iterations(trainer, warmup)
+    sac_s, metrics = _run_iterations(trainer, iterations)
     return dict(
         loop="sac",
         sac_env_steps_per_s=iterations * cfg.transitions_per_iteration / sac_s,

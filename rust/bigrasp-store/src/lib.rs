@@ -121,8 +121,7 @@ impl TableWriter {
         let schema = match self.schema.clone() {
             Some(schema) => schema,
             None => {
-                let fields: Vec<Field> = first.iter().map(|(name, v)| Field::new(name, v.data_type(), false)).collect();
-                let schema = Arc::new(Schema::new(fields));
+                let schema = schema_of(first);
                 let file = File::create(&self.path).map_err(io_err(&self.path))?;
                 self.writer = Some(FileWriter::try_new(BufWriter::new(file), &schema).map_err(arrow_err(&self.path))?);
                 self.schema = Some(schema.clone());
@@ -219,47 +218,49 @@ impl TableWriter {
         RecordBatch::try_new(schema.clone(), columns).map_err(arrow_err(&self.path))
     }
 
-    /// Widen the table by float columns: the rows so far are rewritten with NaN in them
-    /// (temporary file, fsync, rename), and appends go on into the rewritten file.
+    /// Widen the table by float columns: the rows so far are rewritten with NaN in them,
+    /// and appends go on into the rewritten file.
     fn add_float_columns(&mut self, added: Vec<Field>) -> Result<SchemaRef, StoreError> {
         self.finish()?;
         let rows = read_table(&self.path)?;
         let old = self.schema.take().expect("a table with rows has a schema");
         let schema =
             Arc::new(Schema::new(old.fields().iter().map(|f| f.as_ref().clone()).chain(added).collect::<Vec<_>>()));
+        self.rewrite(schema.clone(), &rows)?;
+        Ok(schema)
+    }
+
+    /// Replace the file by `rows` under `schema` (temporary file, fsync, rename: a crash
+    /// leaves the old table or the new one) and go on appending into it.
+    fn rewrite(&mut self, schema: SchemaRef, rows: &[Row]) -> Result<(), StoreError> {
         let name = self.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let tmp = self.path.with_file_name(format!(".{name}.widen"));
+        let tmp = self.path.with_file_name(format!(".{name}.rewrite"));
         let file = File::create(&tmp).map_err(io_err(&tmp))?;
         let mut writer = FileWriter::try_new(BufWriter::new(file), &schema).map_err(arrow_err(&tmp))?;
         if !rows.is_empty() {
-            writer.write(&self.batch(&schema, &rows)?).map_err(arrow_err(&tmp))?;
+            writer.write(&self.batch(&schema, rows)?).map_err(arrow_err(&tmp))?;
         }
         writer.flush().map_err(arrow_err(&tmp))?;
         writer.get_mut().get_ref().sync_all().map_err(io_err(&tmp))?;
         fs::rename(&tmp, &self.path).map_err(io_err(&self.path))?;
         self.writer = Some(writer);
-        self.schema = Some(schema.clone());
-        Ok(schema)
+        self.schema = Some(schema);
+        Ok(())
     }
 
     /// Reopen a table to go on appending after a resume: the rows `keep` accepts are
-    /// rewritten (temporary file, fsync, rename; a missing file is an empty table) and
-    /// the others returned. Later appends follow the kept rows.
+    /// rewritten (a missing file is an empty table) and the others returned. Later
+    /// appends follow the kept rows.
     pub fn reopen(path: impl Into<PathBuf>, keep: impl Fn(&Row) -> bool) -> Result<(Self, Vec<Row>), StoreError> {
         let path = path.into();
         let rows = if path.exists() { read_table(&path)? } else { Vec::new() };
         let (kept, dropped): (Vec<Row>, Vec<Row>) = rows.into_iter().partition(|r| keep(r));
-        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let tmp = path.with_file_name(format!(".{name}.reopen"));
-        let mut writer = Self::create(&tmp);
-        writer.append_rows(&kept)?;
-        if let Some(w) = writer.writer.as_mut() {
-            w.get_mut().get_ref().sync_all().map_err(io_err(&tmp))?;
-            fs::rename(&tmp, &path).map_err(io_err(&path))?;
-        } else if path.exists() {
-            fs::remove_file(&path).map_err(io_err(&path))?;
+        let mut writer = Self::create(&path);
+        match kept.first() {
+            Some(first) => writer.rewrite(schema_of(first), &kept)?,
+            None if path.exists() => fs::remove_file(&path).map_err(io_err(&path))?,
+            None => {}
         }
-        writer.path = path;
         Ok((writer, dropped))
     }
 
@@ -281,6 +282,11 @@ impl Drop for TableWriter {
     fn drop(&mut self) {
         let _ = self.finish();
     }
+}
+
+/// The schema a table takes from its first row: the row's columns in order, not null.
+fn schema_of(row: &Row) -> SchemaRef {
+    Arc::new(Schema::new(row.iter().map(|(name, v)| Field::new(name, v.data_type(), false)).collect::<Vec<_>>()))
 }
 
 /// Whether a train metrics row measures episodes, from its `episodes_done` column: a
@@ -593,6 +599,18 @@ mod tests {
         bad[1].1 = Value::I64(3);
         let err = w.append(&bad).unwrap_err().to_string();
         assert!(err.contains("`loss`"), "{err}");
+        // Only float columns come and go.
+        let mut extra = row(1, 1.0);
+        extra.push(("count".into(), Value::I64(3)));
+        let err = w.append(&extra).unwrap_err().to_string();
+        assert!(err.contains("`count`") && err.contains("only float columns"), "{err}");
+        let mut missing = row(1, 1.0);
+        missing.remove(3);
+        let err = w.append(&missing).unwrap_err().to_string();
+        assert!(err.contains("`phase`") && err.contains("missing"), "{err}");
+        // The table is unchanged by the refused rows.
+        drop(w);
+        assert_eq!(read_table(&dir.path().join("m.arrow")).unwrap(), vec![row(0, 1.0)]);
     }
 
     #[test]
@@ -625,25 +643,7 @@ mod tests {
         assert_eq!(col(&rows[2], "gripper_std"), Value::F64(0.5));
         assert!(matches!(col(&rows[3], "loss"), Value::F64(x) if x.is_nan()));
         assert_eq!((col(&rows[3], "iteration"), col(&rows[3], "gripper_std")), (Value::I64(4), Value::F64(0.25)));
-        assert!(!dir.path().join(".m.arrow.widen").exists());
-    }
-
-    #[test]
-    fn only_float_columns_come_and_go() {
-        let dir = tempfile::tempdir().unwrap();
-        let mut w = TableWriter::create(dir.path().join("m.arrow"));
-        w.append(&row(0, 1.0)).unwrap();
-        let mut extra = row(1, 1.0);
-        extra.push(("count".into(), Value::I64(3)));
-        let err = w.append(&extra).unwrap_err().to_string();
-        assert!(err.contains("`count`") && err.contains("only float columns"), "{err}");
-        let mut missing = row(1, 1.0);
-        missing.remove(3);
-        let err = w.append(&missing).unwrap_err().to_string();
-        assert!(err.contains("`phase`") && err.contains("missing"), "{err}");
-        // The table is unchanged by the refused rows.
-        drop(w);
-        assert_eq!(read_table(&dir.path().join("m.arrow")).unwrap(), vec![row(0, 1.0)]);
+        assert!(!dir.path().join(".m.arrow.rewrite").exists());
     }
 
     #[test]
