@@ -30,7 +30,12 @@ if [ "$(bash scripts/source_hash.sh)" != "$(cat .device/source_hash)" ]; then
   echo "error: .device holds a wheel built from other sources than this tree (Rust or Python changed since): run \`make device-bundle\` and carry .device again" >&2
   return 1
 fi
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .device/wheels/*.whl || return 1
+# Installed once per machine: a second call on a warm machine, or a second script of the
+# same call, finds them there (and does not replace files a running process imports).
+if ! cmp -s .device/source_hash /tmp/site/.source_hash; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .device/wheels/*.whl || return 1
+  cp .device/source_hash /tmp/site/.source_hash
+fi
 export PYTHONPATH=/tmp/site${PYTHONPATH:+:$PYTHONPATH}
 export PATH=/tmp/site/bin:$PATH
 export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_triton_gemm_any=true"

@@ -13,6 +13,7 @@
 # PICK_CUBE_VARIANT (with BASELINE_STEPS 0): `--set` words of a second shaped run,
 # "variant", trained beside the shaped one for the same SHAPED_SECONDS (an A/B of a change),
 # e.g. PICK_CUBE_VARIANT="--set ppo.gripper_init_log_std=0.0".
+# PICK_CUBE_MEM_FRACTION: the shaped run's share of GPU memory (default 0.9 alone, else 0.45).
 set -uo pipefail
 base_steps=${1:?BASELINE_STEPS}; shaped_s=${2:?SHAPED_SECONDS}
 source .device/setup.sh >/dev/null || exit 1
@@ -31,6 +32,7 @@ stages() { XLA_PYTHON_CLIENT_PREALLOCATE=false python bench/pick_cube_stages.py 
 variant=(${PICK_CUBE_VARIANT:-})
 if [ ${#variant[@]} -gt 0 ] && [ "$base_steps" -gt 0 ]; then echo "PICK_CUBE_VARIANT needs BASELINE_STEPS 0" >&2; exit 2; fi
 frac=0.45; [ "$base_steps" -gt 0 ] || [ ${#variant[@]} -gt 0 ] || frac=0.9
+frac=${PICK_CUBE_MEM_FRACTION:-$frac}  # less when something else shares the GPU
 # train NAME MEM_FRACTION [--set ...]: one run, stopped (checkpointed) at SHAPED_SECONDS.
 train() {
   XLA_PYTHON_CLIENT_MEM_FRACTION=$2 timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" \

@@ -12,12 +12,14 @@
 # RUNS_DIR (default $OUT/runs) keeps them elsewhere: a run directory there that holds a
 # checkpoint is resumed (`run --resume`), so a second call on the still-warm machine
 # with RUNS_DIR=runs (git-ignored, kept between calls) goes on where the first stopped.
+# SESSION_MEM_FRACTION: each run's share of GPU memory (default 0.9 / number of runs), less
+# when another script shares the GPU.
 set -uo pipefail
 learn=${1:?LEARN_SECONDS}; bench=${2:?BENCH_SECONDS}; shift 2
 source .device/setup.sh || exit 1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader || true
 n=$#
-frac=$(python3 -c "print(round(0.9 / max($n, 1), 2))")
+frac=${SESSION_MEM_FRACTION:-$(python3 -c "print(round(0.9 / max($n, 1), 2))")}
 out=${RUNS_DIR:-${OUT:-/tmp/out}/runs}
 mkdir -p "$out"
 pids=()
