@@ -12,7 +12,8 @@ use std::sync::Arc;
 
 use arrow_array::{Array, ArrayRef, BinaryArray, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_ipc::reader::{FileReader, StreamReader};
-use arrow_ipc::writer::FileWriter;
+use arrow_ipc::writer::{FileWriter, IpcWriteOptions};
+use arrow_ipc::MetadataVersion;
 use arrow_schema::{ArrowError, DataType, Field, Schema, SchemaRef};
 
 #[derive(Debug, thiserror::Error)]
@@ -122,8 +123,7 @@ impl TableWriter {
             Some(schema) => schema,
             None => {
                 let schema = schema_of(first);
-                let file = File::create(&self.path).map_err(io_err(&self.path))?;
-                self.writer = Some(FileWriter::try_new(BufWriter::new(file), &schema).map_err(arrow_err(&self.path))?);
+                self.writer = Some(file_writer(&self.path, &schema)?);
                 self.schema = Some(schema.clone());
                 schema
             }
@@ -235,8 +235,7 @@ impl TableWriter {
     fn rewrite(&mut self, schema: SchemaRef, rows: &[Row]) -> Result<(), StoreError> {
         let name = self.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         let tmp = self.path.with_file_name(format!(".{name}.rewrite"));
-        let file = File::create(&tmp).map_err(io_err(&tmp))?;
-        let mut writer = FileWriter::try_new(BufWriter::new(file), &schema).map_err(arrow_err(&tmp))?;
+        let mut writer = file_writer(&tmp, &schema)?;
         if !rows.is_empty() {
             writer.write(&self.batch(&schema, rows)?).map_err(arrow_err(&tmp))?;
         }
@@ -282,6 +281,15 @@ impl Drop for TableWriter {
     fn drop(&mut self) {
         let _ = self.finish();
     }
+}
+
+/// A new IPC file at `path`. Buffers are 8-byte aligned (the format's minimum) rather
+/// than arrow-rs's default 64: a table is appended one small batch per row, and 64-byte
+/// padding of each column's buffers made most of the file zeros.
+fn file_writer(path: &Path, schema: &Schema) -> Result<FileWriter<BufWriter<File>>, StoreError> {
+    let file = File::create(path).map_err(io_err(path))?;
+    let options = IpcWriteOptions::try_new(8, false, MetadataVersion::V5).map_err(arrow_err(path))?;
+    FileWriter::try_new_with_options(BufWriter::new(file), schema, options).map_err(arrow_err(path))
 }
 
 /// The schema a table takes from its first row: the row's columns in order, not null.
@@ -611,6 +619,24 @@ mod tests {
         // The table is unchanged by the refused rows.
         drop(w);
         assert_eq!(read_table(&dir.path().join("m.arrow")).unwrap(), vec![row(0, 1.0)]);
+    }
+
+    #[test]
+    fn a_row_per_batch_costs_little_more_than_its_metadata() {
+        // A metrics table: one batch per iteration, 33 columns (264 bytes of data a row).
+        // With arrow-rs's default 64-byte alignment a row took about 6 KB.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.arrow");
+        let mut w = TableWriter::create(&path);
+        for i in 0..100 {
+            let mut r: Row = vec![("iteration".into(), Value::I64(i))];
+            r.extend((0..32).map(|j| (format!("metric_{j}"), Value::F64(f64::from(j)))));
+            w.append(&r).unwrap();
+        }
+        drop(w);
+        let per_row = fs::metadata(&path).unwrap().len() / 100;
+        assert!(per_row < 2500, "{per_row} bytes a row");
+        assert_eq!(read_table(&path).unwrap().len(), 100);
     }
 
     #[test]
