@@ -91,7 +91,8 @@ impl Value {
 /// An ordered row: column name and value.
 pub type Row = Vec<(String, Value)>;
 
-/// Append-only Arrow IPC file with a schema fixed by its first row.
+/// Append-only Arrow IPC file whose schema comes with its first row (float columns may
+/// be added later: `append_rows`).
 pub struct TableWriter {
     path: PathBuf,
     writer: Option<FileWriter<BufWriter<File>>>,
