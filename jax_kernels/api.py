@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jax_kernels.agents.evaluation import data_parallel_envs
 from jax_kernels.agents.ppo import PpoConfig, make_ppo
 from jax_kernels.agents.sac import SacConfig, make_sac
 from jax_kernels.preference.trainer import BigraspTrainer as BigraspKernels
@@ -241,15 +242,15 @@ class _Trainer:
         self.state, metrics = self._train_iteration(self.state)
         return _to_numpy(metrics)
 
-    def _build_data_parallel(self, init, train_iteration, num_envs: int) -> None:
-        """`state` from `init(self._train_key)` and a jitted `_train_iteration`, both in the
-        data-parallel layout (`_data_parallel`). The state is donated: each iteration
-        updates env states, optimisers and any replay buffer in place."""
-        self._shardings, replicated = _data_parallel(init, self._train_key, num_envs)
+    def _build_data_parallel(self, init, train_iteration, num_envs: int, *init_args) -> None:
+        """`state` from `init(self._train_key, *init_args)` and a jitted `_train_iteration`,
+        both in the data-parallel layout (`_data_parallel`). The state is donated: each
+        iteration updates env states, optimisers and any replay buffer in place."""
+        self._shardings, replicated = _data_parallel(lambda key: init(key, *init_args), self._train_key, num_envs)
         self._train_iteration = jax.jit(
             train_iteration, donate_argnums=0, out_shardings=(self._shardings, replicated)
         )
-        self.state = jax.jit(init, out_shardings=self._shardings)(self._train_key)
+        self.state = jax.jit(init, out_shardings=self._shardings)(self._train_key, *init_args)
         if jax.process_count() > 1:
             # Every process compiles first, then all start stepping together.
             from jax_kernels.runtime import barrier
@@ -306,7 +307,7 @@ class PpoTrainer(_Trainer):
         self.env = _make_task(cfg)
         self.ppo_cfg = _ppo_config(cfg)
         self.eval_envs = int(cfg["eval"]["num_envs"])
-        self.actor, _, init, train_iteration, evaluate = make_ppo(self.env, self.ppo_cfg)
+        self.actor, _, init, train_iteration, evaluate = make_ppo(self.env, self.ppo_cfg, env_layout=data_parallel_envs)
         seed = int(cfg["run"]["seed"])
         self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
         self._build_data_parallel(init, train_iteration, self.ppo_cfg.num_envs)
@@ -332,7 +333,7 @@ class SacTrainer(_Trainer):
         self.env = _make_task(cfg)
         self.sac_cfg = SacConfig.from_pipeline(cfg)
         self.eval_envs = int(cfg["eval"]["num_envs"])
-        self.actor, _, init, train_iteration, evaluate = make_sac(self.env, self.sac_cfg)
+        self.actor, _, init, train_iteration, evaluate = make_sac(self.env, self.sac_cfg, env_layout=data_parallel_envs)
         seed = int(cfg["run"]["seed"])
         self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
         self._build_data_parallel(init, train_iteration, self.sac_cfg.num_envs)
@@ -397,16 +398,19 @@ class AdaptTrainer(_Trainer):
         latent_size = int(cfg["encoder"]["latent_size"])
         # The adapter and the frozen policy's module, kept for deployment rollouts (`export`).
         self.actor = base.actor
-        self.adapter, init, train_iteration, evaluate = make_adaptation(self.env, base.actor, latent_size, self.adapt_cfg)
+        self.adapter, init, train_iteration, evaluate = make_adaptation(
+            self.env, base.actor, latent_size, self.adapt_cfg, env_layout=data_parallel_envs
+        )
         policy_params = base.policy_params
         # The base policy's global env step, where its randomisation ramp ended up.
         self.base_env_steps = base.global_env_steps
         del base
         key = jax.random.fold_in(jax.random.PRNGKey(int(cfg["run"]["seed"])), 1)
         self._train_key, self._eval_key = jax.random.split(key)
-        self._train_iteration = jax.jit(train_iteration, donate_argnums=0)
+        # Laid out as the base trainers lay out theirs (the frozen policy's parameters come
+        # replicated from one), so that evaluation shares the training iteration's env trace.
+        self._build_data_parallel(init, train_iteration, self.adapt_cfg.num_envs, policy_params)
         self._evaluate = jax.jit(evaluate, static_argnums=3)
-        self.state = jax.jit(init)(self._train_key, policy_params)
         self.evaluations = 0
 
     @property

@@ -203,17 +203,34 @@ def test_missing_run_dir_is_a_clear_error(tmp_path):
 
 
 # Trains the first iterations of a run directory's resolved config with the trainer
-# alone (no evaluation, no CLI) and prints their metrics and the device count.
+# alone (no CLI) and prints their metrics and the device count; with argv[3] = "eval",
+# then evaluates once and prints the evaluation's means and how many times the task's
+# `step` was traced before and after it (the Python body runs once per trace).
 _TRAIN_ITERATIONS = """
-import json, sys, tomllib
+import importlib, json, sys, tomllib
 from jax_kernels.runtime import configure
 configure("cpu")
 import jax
+import numpy as np
 from jax_kernels.api import make_trainer
+from jax_kernels.envs import _REGISTRY
 with open(sys.argv[1], "rb") as f:
-    trainer = make_trainer(json.dumps(tomllib.load(f)))
+    cfg = tomllib.load(f)
+_, module, cls, *_ = _REGISTRY[cfg["task"]["name"]]
+env_class = getattr(importlib.import_module(module), cls)
+traces, step = [], env_class.step
+def counting_step(self, *args, **kwargs):
+    traces.append(1)
+    return step(self, *args, **kwargs)
+env_class.step = counting_step
+trainer = make_trainer(json.dumps(cfg))
 rows = [{k: float(v) for k, v in trainer.train_iteration().items()} for _ in range(int(sys.argv[2]))]
-print(json.dumps(dict(devices=jax.device_count(), rows=rows)))
+out = dict(devices=jax.device_count(), rows=rows)
+if sys.argv[3:] == ["eval"]:
+    before = len(traces)
+    out["eval"] = {k: float(np.mean(v)) for k, v in trainer.evaluate().items()}
+    out["step_traces"] = [before, len(traces)]
+print(json.dumps(out))
 """
 
 
@@ -228,16 +245,19 @@ def _assert_reference_rows(rows, reference) -> None:
             assert v == pytest.approx(row[k], rel=1e-4, abs=1e-6), (k, v, row[k])
 
 
-def run_on_devices(devices: int, reference, iterations: int = 2) -> None:
+def run_on_devices(devices: int, reference, iterations: int = 2, evaluate: bool = False) -> None:
     """Train `reference`'s config for a few iterations with the env batch split over
     `devices` CPU devices (XLA's host-platform device count) and assert the metrics are
     the 1-device run's: the envs step independently and only the gradient and metric
-    reductions change their summation order, so they agree to 1e-4 relative."""
+    reductions change their summation order, so they agree to 1e-4 relative.
+    `evaluate`: then evaluate once, split over the devices too, and assert it is the
+    reference's first evaluation (made after `iterations`) and that it reused the
+    training iteration's trace of the env step."""
     import os
 
     env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}")
     proc = subprocess.run(
-        [sys.executable, "-c", _TRAIN_ITERATIONS, str(reference / "config.toml"), str(iterations)],
+        [sys.executable, "-c", _TRAIN_ITERATIONS, str(reference / "config.toml"), str(iterations), *(["eval"] if evaluate else [])],
         cwd=ROOT, capture_output=True, text=True, timeout=900, env=env,
     )
     assert proc.returncode == 0, proc.stderr
@@ -245,6 +265,14 @@ def run_on_devices(devices: int, reference, iterations: int = 2) -> None:
     assert result["devices"] == devices
     assert len(result["rows"]) == iterations
     _assert_reference_rows(result["rows"], reference)
+    if evaluate:
+        with ipc.open_file(reference / "eval.arrow") as f:
+            first = f.read_all().to_pylist()[0]
+        assert first["iteration"] == iterations
+        for k in ("episode_return", "success_once", "success_at_end", "episode_length"):
+            assert result["eval"][k] == pytest.approx(first[k], rel=1e-4, abs=1e-6), (k, result["eval"][k], first[k])
+        traced_in_training, after_eval = result["step_traces"]
+        assert traced_in_training >= 1 and after_eval == traced_in_training, result["step_traces"]
 
 
 # The same across processes (multi-host, issue 9): BIGRASP_COORDINATOR & co. join this
@@ -307,11 +335,12 @@ def test_two_processes_give_the_one_device_metrics_and_one_checkpoint(smoke_run,
 
 
 def test_four_host_devices_give_the_one_device_metrics(smoke_run, tmp_path):
-    """Data parallel PPO (issue 9); a batch that does not split evenly is refused."""
+    """Data parallel PPO (issue 9), training and evaluation; a batch that does not split
+    evenly is refused."""
     import os
 
     reference, _ = smoke_run
-    run_on_devices(4, reference)
+    run_on_devices(4, reference, evaluate=True)
     # 8 envs do not split over 3 devices: refused before anything is written.
     env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=3")
     proc = subprocess.run(

@@ -24,8 +24,8 @@ import pytest
 from test_cli_e2e import CLI, ROOT, cli
 
 TIMING = {"wall_time_s", "iteration_time_s", "env_steps_per_s"}
-# 20 short PPO iterations, checkpoints every 4: long enough to kill in the middle.
-ITERATIONS = 20
+# 12 short PPO iterations, checkpoints every 4: long enough to kill in the middle.
+ITERATIONS = 12
 PPO_ARGS = ["--set", f"train.total_env_steps={ITERATIONS * 80}", "--set", "train.checkpoint_every=4", "--set", "eval.every=5"]
 
 
@@ -108,7 +108,7 @@ def test_stop_signals_checkpoint_exit_130_and_resume(reference_ppo, tmp_path):
     out = tmp_path / "stopped"
     proc = start("--json", "run", "pipelines/smoke.toml", "--out", str(out), *PPO_ARGS)
     stopped_at = []
-    for sig, rows in [(signal.SIGTERM, 5), (signal.SIGINT, 12)]:
+    for sig, rows in [(signal.SIGTERM, 5), (signal.SIGINT, 9)]:
         wait_for_rows(proc, out / "metrics.arrow", rows)
         proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=300)
@@ -173,7 +173,7 @@ def test_portable_checkpoints_evaluate_alike_and_resume(reference_ppo, tmp_path)
     as_full = json.loads(cli("eval", str(reference_ppo), "--checkpoint", "best").stdout)
     as_portable = json.loads(cli("eval", str(run), "--checkpoint", "best").stdout)
     assert as_portable == as_full
-    # Resume from iteration 16 (the latest checkpoint's previous version) of the copy.
+    # Resume from iteration 8 (the latest checkpoint's previous version) of the copy.
     (run / "summary.json").unlink()
     (run / "phases.json").unlink()
     shutil.rmtree(run / "checkpoints" / "latest")

@@ -7,6 +7,12 @@ carry, t) -> (action, carry)` is the policy; `carry` is whatever it keeps
 between steps (the deployment's z_hat, refreshed every k steps), or None.
 Each env's statistics are latched at its first `done`, so the auto-reset that
 follows never overwrites them.
+
+`env_layout` lays the evaluation envs out as the trainer lays out its training envs
+(`data_parallel_envs` for the data-parallel PPO and SAC trainers): split over the
+devices, and, what matters on one device too, typed alike, so that the env's jitted
+`reset` and `step` reuse the training iteration's trace instead of tracing MJX again
+(about 10 s per program on a small CPU).
 """
 
 from __future__ import annotations
@@ -17,6 +23,19 @@ import jax
 import jax.numpy as jnp
 
 
+def data_parallel_envs(tree):
+    """Per-env arrays (leading env axis) in the data-parallel layout of the trainers'
+    env states (`runtime.data_shardings`); unchanged when the env count does not split
+    evenly over the devices."""
+    from jax_kernels.runtime import data_shardings
+
+    leaves = jax.tree.leaves(tree)
+    if not leaves or leaves[0].shape[0] % jax.device_count():
+        return tree
+    batch, replicated = data_shardings()
+    return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, batch if x.ndim else replicated), tree)
+
+
 def evaluate_episodes(
     env,
     act: Callable[[Any, Any, jax.Array], tuple[jax.Array, Any]],
@@ -24,14 +43,19 @@ def evaluate_episodes(
     num_envs: int,
     rand_beta=0.0,
     init_carry: Callable[[Any], Any] | None = None,
+    env_layout: Callable[[Any], Any] | None = None,
 ) -> dict[str, jax.Array]:
     """Per-env arrays success_once, success_at_end, episode_return, episode_length and
     stage_reached (the highest stage of the task's staged reward in the episode).
 
     `init_carry(env_state)` builds the policy's carry from the reset states (None: no carry).
+    `env_layout(per_env_tree)` places the envs (None: as XLA likes).
     """
+    layout = env_layout or (lambda tree: tree)
     v_step = jax.vmap(env.step)
-    env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), rand_beta)
+    # One beta per env, as the auto-reset inside `step` passes it.
+    keys, betas = jax.random.split(key, num_envs), jnp.full(num_envs, rand_beta, jnp.float32)
+    env_state = layout(jax.vmap(env.reset)(*layout((keys, betas))))
     policy_carry = None if init_carry is None else init_carry(env_state)
 
     def one_step(carry, t):

@@ -10,7 +10,7 @@ Hyperparameter defaults follow FACTS section 5; the Rust config owns them.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -160,7 +160,8 @@ def initial_log_std(spec, cfg: PpoConfig) -> float | tuple[float, ...]:
     )
 
 
-def make_ppo(env, cfg: PpoConfig):
+def make_ppo(env, cfg: PpoConfig, env_layout: Callable | None = None):
+    """`env_layout`: how the caller lays out per-env arrays (`evaluation.evaluate_episodes`)."""
     obs_size = env.spec.observation_size
     init_log_std = initial_log_std(env.spec, cfg)
     if cfg.encoder:
@@ -316,6 +317,6 @@ def make_ppo(env, cfg: PpoConfig):
             mean, _ = actor.apply(actor_params, policy_input(env_state))
             return mean, carry
 
-        return evaluate_episodes(env, act, key, num_envs, rand_beta)
+        return evaluate_episodes(env, act, key, num_envs, rand_beta, env_layout=env_layout)
 
     return actor, critic, init, train_iteration, evaluate

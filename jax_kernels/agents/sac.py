@@ -256,10 +256,15 @@ def _finite(x):
 
 
 def make_sac(
-    env, cfg: SacConfig, reward_fn: Callable | None = None, transition_extra: Callable | None = None
+    env,
+    cfg: SacConfig,
+    reward_fn: Callable | None = None,
+    transition_extra: Callable | None = None,
+    env_layout: Callable | None = None,
 ) -> SacFunctions:
     """`transition_extra(env_state) -> pytree` (batched over envs), when given, is stored
-    with every transition as `Transition.extra` (computed from the state it starts from)."""
+    with every transition as `Transition.extra` (computed from the state it starts from).
+    `env_layout`: how the caller lays out per-env arrays (`evaluation.evaluate_episodes`)."""
     _validate(cfg)
     obs_size, act_size = env.spec.observation_size, env.spec.action_size
     if cfg.encoder:
@@ -512,6 +517,6 @@ def make_sac(
             mean, _ = actor.apply(actor_params, policy_input(env_state))
             return jnp.tanh(mean), carry
 
-        return evaluate_episodes(env, act, key, num_envs, rand_beta)
+        return evaluate_episodes(env, act, key, num_envs, rand_beta, env_layout=env_layout)
 
     return SacFunctions(actor, critic, init, train_iteration, evaluate)

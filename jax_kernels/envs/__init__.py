@@ -61,15 +61,24 @@ def task_names() -> list[str]:
 PHYSICS_MATMUL_PRECISION = "highest"
 
 
-def _with_precision(fn, precision: str | None):
+def _jit_with_precision(fn, precision: str | None):
+    """`jit(fn)`, traced and called under matmul `precision`. The precision is set around
+    the call, not only inside: it is part of JAX's trace-cache key, so calls from a
+    training step (where `step` calls `reset`) and from top-level code share one trace."""
+    jitted = jax.jit(fn)
     if precision is None:
-        return fn
+        return jitted
 
-    def wrapped(*args, **kwargs):
+    def call(*args, **kwargs):
         with jax.default_matmul_precision(precision):
-            return fn(*args, **kwargs)
+            return jitted(*args, **kwargs)
 
-    return wrapped
+    def lower(*args, **kwargs):
+        with jax.default_matmul_precision(precision):
+            return jitted.lower(*args, **kwargs)
+
+    call.lower = lower
+    return call
 
 
 def make_env(name: str, physics_precision: str | None = PHYSICS_MATMUL_PRECISION, **kwargs):
@@ -83,8 +92,8 @@ def make_env(name: str, physics_precision: str | None = PHYSICS_MATMUL_PRECISION
     # `reset` and `step` as jitted functions: every program that contains them (training
     # iteration, evaluation, export) reuses one trace of the MJX step per signature, instead
     # of retracing it (seconds) in each; XLA inlines them, so the compiled code is the same.
-    env.reset = jax.jit(_with_precision(env.reset, physics_precision))
-    env.step = jax.jit(_with_precision(env.step, physics_precision))
+    env.reset = _jit_with_precision(env.reset, physics_precision)
+    env.step = _jit_with_precision(env.step, physics_precision)
     return env
 
 

@@ -14,7 +14,7 @@ reaches the policy. The asynchronous variant (report 4.1.5) refreshes z_hat ever
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -50,8 +50,9 @@ class AdaptState:
     iteration: jax.Array
 
 
-def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig):
+def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig, env_layout: Callable | None = None):
     """Returns (adapter, init(key, policy_params), train_iteration(state), evaluate(...)).
+    `env_layout`: how the caller lays out per-env arrays (`evaluation.evaluate_episodes`).
 
     `actor` is the frozen base policy's module, PPO's `RmaActor` or SAC's `RmaTanhActor`:
     anything with `encode(privileged)` and `deterministic_action(obs, z)` methods.
@@ -147,7 +148,13 @@ def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig):
             return act(policy_params, env_state, z_hat), z_hat
 
         return evaluate_episodes(
-            env, act_with_adapter, key, num_envs, rand_beta, init_carry=lambda s: predict(adapter_vars, s)
+            env,
+            act_with_adapter,
+            key,
+            num_envs,
+            rand_beta,
+            init_carry=lambda s: predict(adapter_vars, s),
+            env_layout=env_layout,
         )
 
     return adapter, init, train_iteration, evaluate
