@@ -219,7 +219,7 @@ def _data_parallel(init, key, num_envs: int):
     """The data-parallel layout of a trainer state `init(key)` builds: its `env_state`
     split over the devices along the env axis, everything else replicated (see
     `runtime.data_shardings`). Returns (state shardings, replicated sharding)."""
-    from jax_kernels.runtime import data_shardings
+    from jax_kernels.runtime import data_shardings, env_batch_shardings
 
     devices = jax.device_count()
     if num_envs % devices:
@@ -227,11 +227,10 @@ def _data_parallel(init, key, num_envs: int):
             f"key `task.num_envs` = {num_envs} is not divisible by the {devices} devices of this run; "
             f"allowed: a multiple of {devices}"
         )
-    batch, replicated = data_shardings()
+    _, replicated = data_shardings()
     shapes = jax.eval_shape(init, key)
     layout = jax.tree.map(lambda _: replicated, shapes)
-    env = jax.tree.map(lambda x: batch if x.ndim else replicated, shapes.env_state)
-    return layout.replace(env_state=env), replicated
+    return layout.replace(env_state=env_batch_shardings(shapes.env_state)), replicated
 
 
 class _Trainer:

@@ -176,6 +176,15 @@ def data_shardings():
     return NamedSharding(mesh, PartitionSpec("data")), NamedSharding(mesh, PartitionSpec())
 
 
+def env_batch_shardings(tree):
+    """A sharding per leaf of a per-env tree (arrays or shapes) in the data-parallel
+    layout: arrays split along their env axis, scalars replicated."""
+    import jax
+
+    batch, replicated = data_shardings()
+    return jax.tree.map(lambda x: batch if x.ndim else replicated, tree)
+
+
 def device_memory_bytes() -> int:
     """Memory the first device can give this process: the accelerator allocator's limit
     (after XLA_PYTHON_CLIENT_MEM_FRACTION), or the host's available memory on CPU."""

@@ -27,13 +27,12 @@ def data_parallel_envs(tree):
     """Per-env arrays (leading env axis) in the data-parallel layout of the trainers'
     env states (`runtime.data_shardings`); unchanged when the env count does not split
     evenly over the devices."""
-    from jax_kernels.runtime import data_shardings
+    from jax_kernels.runtime import env_batch_shardings
 
     leaves = jax.tree.leaves(tree)
     if not leaves or leaves[0].shape[0] % jax.device_count():
         return tree
-    batch, replicated = data_shardings()
-    return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, batch if x.ndim else replicated), tree)
+    return jax.lax.with_sharding_constraint(tree, env_batch_shardings(tree))
 
 
 def evaluate_episodes(

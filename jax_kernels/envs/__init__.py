@@ -69,15 +69,15 @@ def _jit_with_precision(fn, precision: str | None):
     if precision is None:
         return jitted
 
-    def call(*args, **kwargs):
-        with jax.default_matmul_precision(precision):
-            return jitted(*args, **kwargs)
+    def under_precision(f):
+        def wrapped(*args, **kwargs):
+            with jax.default_matmul_precision(precision):
+                return f(*args, **kwargs)
 
-    def lower(*args, **kwargs):
-        with jax.default_matmul_precision(precision):
-            return jitted.lower(*args, **kwargs)
+        return wrapped
 
-    call.lower = lower
+    call = under_precision(jitted)
+    call.lower = under_precision(jitted.lower)
     return call
 
 
