@@ -22,6 +22,8 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from jax_kernels.envs import batched_step
+
 
 def data_parallel_envs(tree):
     """Per-env arrays (leading env axis) in the data-parallel layout of the trainers'
@@ -51,7 +53,7 @@ def evaluate_episodes(
     `env_layout(per_env_tree)` places the envs (None: as XLA likes).
     """
     layout = env_layout or (lambda tree: tree)
-    v_step = jax.vmap(env.step)
+    v_step = batched_step(env)
     # One beta per env, as the auto-reset inside `step` passes it.
     keys, betas = jax.random.split(key, num_envs), jnp.full(num_envs, rand_beta, jnp.float32)
     env_state = layout(jax.vmap(env.reset)(*layout((keys, betas))))

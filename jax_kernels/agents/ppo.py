@@ -19,6 +19,7 @@ from flax import struct
 
 from jax_kernels.agents.evaluation import evaluate_episodes
 from jax_kernels.agents.networks import Critic, GaussianActor
+from jax_kernels.envs import batched_step
 from jax_kernels.rma.policy import network_input, RmaActor, RmaCritic
 
 LOG_2PI = jnp.log(2.0 * jnp.pi)
@@ -187,7 +188,7 @@ def make_ppo(env, cfg: PpoConfig, env_layout: Callable | None = None):
         optax.adam(cfg.learning_rate, eps=cfg.adam_eps),
     )
     v_reset = jax.vmap(env.reset)
-    v_step = jax.vmap(env.step)
+    v_step = batched_step(env)
     if cfg.batch_size % cfg.num_minibatches:
         raise ValueError(
             f"num_envs * rollout_steps = {cfg.batch_size} is not divisible by num_minibatches = {cfg.num_minibatches}"

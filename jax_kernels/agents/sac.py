@@ -57,6 +57,7 @@ from jax_kernels.agents import replay
 from jax_kernels.agents.evaluation import evaluate_episodes
 from jax_kernels.agents.replay import ReplayBuffer, Transition
 from jax_kernels.agents.sac_networks import LOG_STD_MAX, LOG_STD_MIN, TanhGaussianActor, TwinQ
+from jax_kernels.envs import batched_step
 from jax_kernels.rma.policy import network_input, RmaTanhActor, RmaTwinQ
 
 LOG_2PI = math.log(2.0 * math.pi)
@@ -294,7 +295,7 @@ def make_sac(
     actor_opt, critic_opt, alpha_opt = make_opt(), make_opt(), optax.adam(cfg.learning_rate)
     target_entropy = float(-act_size if cfg.target_entropy is None else cfg.target_entropy)
     v_reset = jax.vmap(env.reset)
-    v_step = jax.vmap(env.step)
+    v_step = batched_step(env)
     per_iter = cfg.transitions_per_iteration
     num_updates = cfg.num_updates
     # Updates start once the buffer holds this many transitions (at least one).

@@ -92,9 +92,20 @@ def make_env(name: str, physics_precision: str | None = PHYSICS_MATMUL_PRECISION
     # `reset` and `step` as jitted functions: every program that contains them (training
     # iteration, evaluation, export) reuses one trace of the MJX step per signature, instead
     # of retracing it (seconds) in each; XLA inlines them, so the compiled code is the same.
+    step = env.step
     env.reset = _jit_with_precision(env.reset, physics_precision)
-    env.step = _jit_with_precision(env.step, physics_precision)
+    env.step = _jit_with_precision(step, physics_precision)
+    # The trainers' batched step, traced under `vmap` in one pass: batching the jitted
+    # per-env step's jaxpr instead costs a second pass over it (about 3 s of a 6-9 s
+    # trace of Pick Cube on a small CPU, in every process). See `batched_step`.
+    env.batched_step = _jit_with_precision(jax.vmap(step), physics_precision)
     return env
 
 
-__all__ = ["EnvState", "TaskSpec", "make_env", "task_names"]
+def batched_step(env):
+    """`env.step` over a leading env axis: `make_env`'s one-pass batched trace, or
+    `vmap(env.step)` for an env built otherwise."""
+    return getattr(env, "batched_step", None) or jax.vmap(env.step)
+
+
+__all__ = ["EnvState", "TaskSpec", "batched_step", "make_env", "task_names"]

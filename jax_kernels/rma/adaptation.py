@@ -22,6 +22,7 @@ import optax
 from flax import struct
 
 from jax_kernels.agents.evaluation import evaluate_episodes
+from jax_kernels.envs import batched_step
 from jax_kernels.rma.networks import Adapter
 
 
@@ -65,7 +66,7 @@ def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig, env_layout: 
         raise ValueError(f"num_envs * rollout_steps = {cfg.batch_size} is not divisible by num_minibatches")
     adapter = Adapter(latent_size=latent_size, use_depth=cfg.use_depth)
     optimiser = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.learning_rate))
-    v_step = jax.vmap(env.step)
+    v_step = batched_step(env)
 
     def predict(adapter_vars, env_state):
         depth = env_state.depth if cfg.use_depth else None
