@@ -1,14 +1,26 @@
-"""Bimanual RMA end to end through the CLI: base policy with encoder -> adapter -> deployment."""
+"""Bimanual RMA: the pipeline end to end through the CLI (base policy with encoder ->
+adapter -> deployment), then the phases' kernels in process on that run's resolved
+config (report Eq. 7 and Algorithm 2).
+
+The in-process trainers are built from the run's own `config.toml`, so they compile the
+programs the CLI run compiled: XLA's persistent cache serves them, and the checks below
+cost no MJX compile of their own."""
 
 from __future__ import annotations
 
 import json
 import math
+import tomllib
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pyarrow.ipc as ipc
 import pytest
 
 from test_cli_e2e import cli
+
+ADAPT_ITERATIONS = 8
 
 
 def _rows(path):
@@ -16,10 +28,17 @@ def _rows(path):
         return f.read_all().to_pylist()
 
 
-def test_rma_pipeline_chains_base_adaptation_and_deployment(tmp_path):
-    out = tmp_path / "rma"
+@pytest.fixture(scope="module")
+def rma_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rma") / "rma"
     proc = cli("--quiet", "--json", "run", "pipelines/smoke_rma.toml", "--out", str(out))
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    config_json = json.dumps(tomllib.loads((out / "config.toml").read_text()))
+    return out, summary, config_json
+
+
+def test_rma_pipeline_chains_base_adaptation_and_deployment(rma_run):
+    out, summary, _ = rma_run
     assert summary["iterations"] == 2
     adaptation = summary["adaptation"]
     assert adaptation["iterations"] == 2 and adaptation["env_steps"] == 160
@@ -32,6 +51,89 @@ def test_rma_pipeline_chains_base_adaptation_and_deployment(tmp_path):
     assert deploy["episode_length"] == 20 and deploy["async_episode_length"] == 20
     for name in ("best", "latest", "adapter_best", "adapter_latest"):
         assert (out / "checkpoints" / name / "manifest.json").is_file(), name
+
+
+def test_ppo_with_encoder_updates_the_encoder_and_sees_the_privileged_vector(rma_run):
+    from jax_kernels.api import PpoTrainer
+
+    out, _, config_json = rma_run
+    trainer = PpoTrainer(config_json)
+    # Copied out: the iteration donates the state it updates.
+    before = jax.device_get(trainer.state.actor_params["params"]["encoder"])
+    metrics = trainer.train_iteration()
+    assert all(np.isfinite(v) for v in metrics.values()), metrics
+    # The in-process iteration is the CLI run's first, bit for bit.
+    (first, _) = _rows(out / "metrics.arrow")
+    for key in ("pg_loss", "v_loss", "approx_kl", "reward_mean"):
+        assert float(metrics[key]) == first[key], key
+    after = trainer.state.actor_params["params"]["encoder"]
+    moved = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - b).max()), after, before)
+    assert max(jax.tree.leaves(moved)) > 0, "PPO's gradient reaches the encoder"
+    # The policy depends on the privileged part of its input, through z only.
+    actor, params = trainer.actor, trainer.state.actor_params
+    obs = trainer.state.env_state.obs[:1]
+    priv = trainer.state.env_state.privileged[:1]
+    assert priv.shape == (1, trainer.env.spec.privileged_size)
+    mean, _ = actor.apply(params, jnp.concatenate([obs, priv], axis=-1))
+    z = actor.apply(params, priv, method=actor.encode)
+    mean_z, _ = actor.apply(params, obs, z, method=actor.policy_with_latent)
+    np.testing.assert_allclose(np.asarray(mean), np.asarray(mean_z), rtol=1e-5, atol=1e-6)
+    other = priv.at[0, 0].set((priv[0, 0] + 1) % 20)  # another object id
+    mean_other, _ = actor.apply(params, jnp.concatenate([obs, other], axis=-1))
+    assert not np.allclose(np.asarray(mean), np.asarray(mean_other))
+
+
+@pytest.fixture(scope="module")
+def adapter_trainer(rma_run):
+    """The adaptation phase over the run's `best` base policy, as the CLI builds it."""
+    from jax_kernels.api import AdaptTrainer, PpoTrainer
+
+    out, _, config_json = rma_run
+    base = PpoTrainer(config_json)
+    base.load_checkpoint(str(out / "checkpoints" / "best"))
+    trainer = AdaptTrainer(config_json, str(out / "checkpoints" / "best"))
+    return trainer, jax.device_get(base.policy_params)
+
+
+def test_adapter_learns_to_predict_the_frozen_encoder(adapter_trainer):
+    trainer, base_params = adapter_trainer
+    first = jax.device_get(trainer.state.adapter_vars)
+    losses = [float(trainer.train_iteration()["adaptation_loss"])]
+    # A fixed batch of mid-episode states (10 steps in), scored before and after training.
+    states = jax.device_get(trainer.state.env_state)
+    target = trainer.actor.apply(base_params, states.privileged, method=trainer.actor.encode)
+
+    def mse(adapter_vars):
+        z_hat = trainer.adapter.apply(adapter_vars, states.history)
+        return float(jnp.mean(jnp.sum((z_hat - target) ** 2, axis=-1)))
+
+    losses += [float(trainer.train_iteration()["adaptation_loss"]) for _ in range(ADAPT_ITERATIONS - 1)]
+    assert all(np.isfinite(losses)), losses
+    before, after = mse(first), mse(jax.device_get(trainer.state.adapter_vars))
+    # 9.0 -> 4.3 on the CI machine's CPU; the margin leaves room for another CPU's rounding.
+    assert after < 0.6 * before, (before, after, losses)
+    # The base policy and its encoder stay frozen: only omega, psi and phi move.
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(np.asarray(a), b)), trainer.state.policy_params, base_params)
+    assert all(jax.tree.leaves(same))
+
+
+def test_deployment_never_reads_the_privileged_vector(adapter_trainer):
+    trainer, _ = adapter_trainer
+    s = trainer.state
+    # Poison the encoder: any path from the privileged vector to the actions would give NaN.
+    poisoned = dict(s.policy_params)
+    poisoned["params"] = dict(s.policy_params["params"])
+    poisoned["params"]["encoder"] = jax.tree.map(lambda x: x * jnp.nan, s.policy_params["params"]["encoder"])
+    key, n = jax.random.PRNGKey(3), trainer.eval_envs
+    clean = jax.device_get(trainer._evaluate(s.adapter_vars, s.policy_params, key, n, 0.0, 1))
+    deployed = jax.device_get(trainer._evaluate(s.adapter_vars, poisoned, key, n, 0.0, 1))
+    for k in clean:
+        assert np.all(np.isfinite(np.asarray(deployed[k], np.float64))), k
+        np.testing.assert_array_equal(clean[k], deployed[k])
+    # Asynchronous variant: z_hat refreshed every 10 steps; still finite episodes.
+    slow = jax.device_get(trainer._evaluate(s.adapter_vars, poisoned, key, n, 0.0, 10))
+    assert np.all(np.isfinite(np.asarray(slow["episode_return"])))
+    assert np.all(np.asarray(slow["episode_length"]) == trainer.env.episode_length)
 
 
 @pytest.mark.parametrize(
