@@ -126,18 +126,17 @@ def test_resolved_config_is_complete(smoke_run):
         assert key in text, key
 
 
-def test_inspect_and_eval_read_the_run(smoke_run):
+def test_inspect_reads_the_run(smoke_run):
     out, _ = smoke_run
     info = json.loads(cli("--json", "inspect", str(out)).stdout)
     assert info["iterations_done"] == 3 and info["task"] == "two_robot_pick_cube"
     assert info["checkpoints"] == ["best", "latest"]
     assert len(info["evaluations"]) == 2
-    result = json.loads(cli("--quiet", "--json", "eval", str(out), "--checkpoint", "latest").stdout)
-    assert result["checkpoint"] == "latest" and result["num_envs"] == 8
-    assert 0.0 <= result["success_once"] <= 1.0 and math.isfinite(result["episode_return"])
 
 
 def test_a_gpu_run_evaluated_without_a_gpu_says_how_to_use_the_cpu(smoke_run, tmp_path):
+    """`eval` of a run, here one whose config names the GPU (as a run copied from the GPU
+    machine): without CUDA a clear error, with BIGRASP_PLATFORM=cpu an evaluation."""
     out, _ = smoke_run
     moved = tmp_path / "gpu_run"
     shutil.copytree(out, moved)
@@ -152,7 +151,8 @@ def test_a_gpu_run_evaluated_without_a_gpu_says_how_to_use_the_cpu(smoke_run, tm
     assert "BIGRASP_PLATFORM=cpu" in first and first.count("run.platform is") == 1, first
     env["BIGRASP_PLATFORM"] = "cpu"
     result = json.loads(cli("--quiet", "--json", "eval", str(moved), "--checkpoint", "latest", env=env).stdout)
-    assert result["num_envs"] == 8 and math.isfinite(result["episode_return"])
+    assert result["checkpoint"] == "latest" and result["num_envs"] == 8
+    assert 0.0 <= result["success_once"] <= 1.0 and math.isfinite(result["episode_return"])
 
 
 def test_tasks_lists_every_task_with_sizes():

@@ -74,57 +74,58 @@ def reference_ppo(tmp_path_factory):
     return out
 
 
-def test_sigkill_then_resume_gives_the_uninterrupted_metrics(reference_ppo, tmp_path):
-    out = tmp_path / "killed"
-    proc = start("run", "pipelines/smoke.toml", "--out", str(out), *PPO_ARGS)
-    wait_for_rows(proc, out / "metrics.arrow", 10)
+def _stop(proc, sig, path, rows):
+    """Send `sig` once `path` holds `rows` rows; the run finishes the iteration under way,
+    checkpoints it and exits 130. Returns the iterations it reached."""
+    wait_for_rows(proc, path, rows)
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 130, stderr
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["interrupted"] is True and rows <= summary["iterations"] < ITERATIONS
+    manifest = json.loads((path.parent / "checkpoints" / "latest" / "manifest.json").read_text())
+    assert manifest["iteration"] == summary["iterations"] == len(read_rows(path))
+    return summary["iterations"]
+
+
+def test_stops_and_a_sigkill_resume_to_the_uninterrupted_metrics(reference_ppo, tmp_path):
+    """One run stopped by SIGTERM, its resume stopped by SIGINT, the next resume killed
+    with SIGKILL and its newest checkpoint damaged: the last resume falls back to the
+    previous checkpoint and ends with the uninterrupted run's metrics, bit for bit."""
+    out = tmp_path / "interrupted"
+    metrics = out / "metrics.arrow"
+    proc = start("--json", "run", "pipelines/smoke.toml", "--out", str(out), *PPO_ARGS)
+    after_term = _stop(proc, signal.SIGTERM, metrics, 3)
+    proc = start("--json", "run", "--resume", str(out))
+    after_int = _stop(proc, signal.SIGINT, metrics, max(after_term + 2, 6))
+    assert after_int < 8, "stopped before the checkpoint at 8, which the kill below needs"
+
+    proc = start("run", "--resume", str(out))
+    wait_for_rows(proc, metrics, 10)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    rows_at_kill = len(read_rows(out / "metrics.arrow"))
+    rows_at_kill = len(read_rows(metrics))
     assert proc.returncode == -signal.SIGKILL and rows_at_kill < ITERATIONS, "killed mid-run"
     manifest = json.loads((out / "checkpoints" / "latest" / "manifest.json").read_text())
-    assert manifest["iteration"] % 4 == 0 and manifest["iteration"] <= rows_at_kill
-    # Damage the newest checkpoint: the resume falls back to its previous version.
+    assert manifest["iteration"] == 8
+    # Damage the newest checkpoint: the resume falls back to its previous version, the
+    # one SIGINT left.
     previous = json.loads((out / "checkpoints" / ".latest.prev" / "manifest.json").read_text())
-    assert previous["iteration"] == manifest["iteration"] - 4
+    assert previous["iteration"] == after_int
     (out / "checkpoints" / "latest" / "state.npz").write_bytes(b"not a zip file")
 
     proc = cli("--json", "run", "--resume", str(out))
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["iterations"] == ITERATIONS and summary["interrupted"] is False
-    got, want = read_rows(out / "metrics.arrow"), read_rows(reference_ppo / "metrics.arrow")
+    got, want = read_rows(metrics), read_rows(reference_ppo / "metrics.arrow")
     assert [r["iteration"] for r in got] == list(range(1, ITERATIONS + 1)), "each iteration once"
     assert untimed(got) == untimed(want)
     assert read_rows(out / "eval.arrow") == read_rows(reference_ppo / "eval.arrow")
     log = (out / "run.log").read_text()
-    assert "run resumed" in log and "falling back to its previous version" in log
+    assert log.count("run resumed") == 3 and "falling back to its previous version" in log
     # A finished run has nothing to resume.
     again = cli("run", "--resume", str(out))
     assert "nothing to resume" in again.stdout
-
-
-def test_stop_signals_checkpoint_exit_130_and_resume(reference_ppo, tmp_path):
-    """SIGTERM stops the run, the resumed run is stopped by SIGINT, the next one finishes."""
-    out = tmp_path / "stopped"
-    proc = start("--json", "run", "pipelines/smoke.toml", "--out", str(out), *PPO_ARGS)
-    stopped_at = []
-    for sig, rows in [(signal.SIGTERM, 5), (signal.SIGINT, 9)]:
-        wait_for_rows(proc, out / "metrics.arrow", rows)
-        proc.send_signal(sig)
-        stdout, stderr = proc.communicate(timeout=300)
-        assert proc.returncode == 130, stderr
-        summary = json.loads(stdout.strip().splitlines()[-1])
-        assert summary["interrupted"] is True and rows <= summary["iterations"] < ITERATIONS
-        # The iteration under way was finished and checkpointed.
-        manifest = json.loads((out / "checkpoints" / "latest" / "manifest.json").read_text())
-        assert manifest["iteration"] == summary["iterations"] == len(read_rows(out / "metrics.arrow"))
-        stopped_at.append(summary["iterations"])
-        proc = start("--json", "run", "--resume", str(out))
-    stdout, stderr = proc.communicate(timeout=300)
-    assert proc.returncode == 0, stderr
-    assert stopped_at[0] < stopped_at[1]
-    assert untimed(read_rows(out / "metrics.arrow")) == untimed(read_rows(reference_ppo / "metrics.arrow"))
-    assert read_rows(out / "eval.arrow") == read_rows(reference_ppo / "eval.arrow")
 
 
 def test_resume_refuses_bad_input(reference_ppo, tmp_path):
@@ -252,7 +253,9 @@ def test_nan_with_stop_policy_exits_1_and_keeps_the_last_checkpoint(tmp_path):
     assert "base iteration 7: `" in proc.stderr and "is NaN after 0 rollback(s)" in proc.stderr, proc.stderr
     manifest = json.loads((out / "checkpoints" / "latest" / "manifest.json").read_text())
     assert manifest["iteration"] == 4
-    assert cli("eval", str(out), "--checkpoint", "latest").returncode == 0
+    # The run directory stays readable (disk-full test below: the checkpoint also resumes).
+    info = json.loads(cli("--json", "inspect", str(out)).stdout)
+    assert "latest" in info["checkpoints"]
 
 
 def test_disk_full_stops_with_a_clear_error_and_keeps_the_last_checkpoint(tmp_path):
