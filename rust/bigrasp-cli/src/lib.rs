@@ -317,6 +317,10 @@ fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Re
         (Some(dir), _) => {
             let run = open_run(dir)?;
             let cfg = load_run_config(&run, &[])?;
+            // Said before JAX starts (seconds): every process of a finished run sees its summary.
+            if let Some(done) = finished_summary(&run)? {
+                return Ok(report_finished(cli, &run, &done));
+            }
             backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
             check_task(backend, &cfg, &run.config())?;
             let run = match process_run_dir(backend, &cfg, dir)? {
@@ -324,11 +328,7 @@ fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Re
                 None => run,
             };
             if let Some(done) = finished_summary(&run)? {
-                println!("{} already finished; nothing to resume", run.root.display());
-                if cli.json {
-                    println!("{done}");
-                }
-                return Ok(0);
+                return Ok(report_finished(cli, &run, &done));
             }
             let file = std::fs::OpenOptions::new().append(true).create(true).open(run.log());
             let file = file.with_context(|| format!("opening {}", run.log().display()))?;
@@ -405,6 +405,15 @@ fn process_run_dir(backend: &dyn Backend, cfg: &PipelineConfig, root: &Path) -> 
     }
     let name = root.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
     Ok(Some(root.with_file_name(format!("{name}.process-{index}"))))
+}
+
+/// `run --resume` of a finished run: says so (and prints its summary with `--json`), exit 0.
+fn report_finished(cli: &Cli, run: &RunDir, summary: &serde_json::Value) -> i32 {
+    println!("{} already finished; nothing to resume", run.root.display());
+    if cli.json {
+        println!("{summary}");
+    }
+    0
 }
 
 /// The summary of a run that finished (not interrupted), if it did.
