@@ -21,7 +21,7 @@ from jax_kernels.agents.ppo import PpoConfig, make_ppo
 from jax_kernels.agents.sac import SacConfig, make_sac
 from jax_kernels.preference.trainer import BigraspTrainer as BigraspKernels
 from jax_kernels.rma.adaptation import AdaptConfig, make_adaptation
-from jax_kernels.envs import make_env, task_names
+from jax_kernels.envs import batched_step, make_env, task_names
 from jax_kernels.runtime import device_description
 
 CHECKPOINT_FILE = "state.npz"
@@ -445,7 +445,7 @@ def render_pair(config_json: str, size: int) -> tuple[bytes, bytes]:
             states, key = carry
             key, k = jax.random.split(key)
             actions = jax.random.uniform(k, (2, env.spec.action_size), minval=-1, maxval=1)
-            return (jax.vmap(env.step)(states, actions), key), None
+            return (batched_step(env)(states, actions), key), None
 
         (states, _), _ = jax.lax.scan(random_step, (states, key), None, length=3)
         return jax.vmap(lambda s: env.render_rgb(camera, s))(states)
@@ -463,7 +463,7 @@ def bench(config_json: str, iterations: int, physics_only: bool = False) -> dict
     env = _make_task(cfg)
     n = int(cfg["task"]["num_envs"])
     steps = int(cfg["ppo"]["rollout_steps"])
-    v_step = jax.vmap(env.step)
+    v_step = batched_step(env)
 
     def physics(env_state, key):
         def body(s, k):

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax_kernels.api import AdaptTrainer, make_trainer
+from jax_kernels.envs import batched_step
 from jax_kernels.rma.policy import network_input
 
 # Rows per chunk when the request leaves `chunk_steps` at 0 (a chunk of depth rows is
@@ -131,7 +132,7 @@ class TrajectoryExport:
         probe = jax.eval_shape(self._reset, self.keys, beta)
         names, rand_values = randomized_parameters(probe.task, n)
         has_ids = getattr(probe.task, "obj", None) is not None
-        v_step = jax.vmap(env.step)
+        v_step = batched_step(env)
 
         def chunk(state, params):
             def one(s, _):

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax_kernels.api import make_trainer
+from jax_kernels.envs import batched_step
 from jax_kernels.rma.policy import network_input
 
 # The video's envs are drawn from their own key: never the same envs as an evaluation.
@@ -43,7 +44,7 @@ def render_episode(config_json: str, checkpoint_dir: str, num_envs: int, size: i
     beta = env.rand.beta(trainer.global_env_steps)
     del trainer  # the replay buffer and optimiser states are not needed any more
     camera = env.scene_camera(size, size)
-    v_step = jax.vmap(env.step)
+    v_step = batched_step(env)
     v_render = jax.vmap(lambda s: env.render_rgb(camera, s))
 
     def select(mask, a, b):
