@@ -117,6 +117,16 @@ def test_eval_file_schema_and_values(smoke_run):
     # Every episode reaches at least Pick Cube's first stage (1..6).
     assert all(1.0 <= v <= 6.0 for v in table.column("stage_reached").to_pylist())
     assert summary["final_eval"]["iteration"] == 3
+    # `best`: the highest (success_once, success_at_end), the earlier on a full tie; both
+    # evaluations come at or after smoke.toml's randomisation end (160 steps).
+    best = None
+    for row in table.to_pylist():
+        if best is None or (row["success_once"], row["success_at_end"]) > (best["success_once"], best["success_at_end"]):
+            best = row
+    assert summary["best_eval"]["iteration"] == best["iteration"]
+    assert summary["best_success_once"] == best["success_once"]
+    manifest = json.loads((out / "checkpoints" / "best" / "manifest.json").read_text())
+    assert manifest["iteration"] == best["iteration"] and manifest["best_eval"] == summary["best_eval"]
 
 
 def test_resolved_config_is_complete(smoke_run):

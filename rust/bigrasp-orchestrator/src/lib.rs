@@ -470,6 +470,9 @@ pub struct PhaseSummary {
     pub final_eval: Option<serde_json::Value>,
     pub best_success_once: Option<f64>,
     pub best_checkpoint: Option<String>,
+    /// The evaluation row the best checkpoint was saved at (what its policy scored).
+    #[serde(default)]
+    pub best_eval: Option<serde_json::Value>,
 }
 
 impl PhaseSummary {
@@ -482,6 +485,7 @@ impl PhaseSummary {
             final_eval: None,
             best_success_once: None,
             best_checkpoint: None,
+            best_eval: None,
         }
     }
 }
@@ -498,6 +502,9 @@ pub struct CheckpointManifest {
     /// The phase's best evaluation so far (success_once, checkpoint name).
     #[serde(default)]
     pub best: Option<(f64, String)>,
+    /// That evaluation's row (absent in manifests written before session 23).
+    #[serde(default)]
+    pub best_eval: Option<serde_json::Value>,
     /// The phase's final evaluation row so far.
     #[serde(default)]
     pub last_eval: Option<serde_json::Value>,
@@ -835,6 +842,7 @@ fn run_phase(
     let mut train_time_s = resume.as_ref().map_or(0.0, |m| m.train_time_s);
     let mut timed_iterations = resume.as_ref().map_or(0, |m| m.timed_iterations);
     let mut best: Option<(f64, String)> = resume.as_ref().and_then(|m| m.best.clone());
+    let mut best_eval = resume.as_ref().and_then(|m| m.best_eval.clone());
     let mut final_eval = resume.as_ref().and_then(|m| m.last_eval.clone());
     let mut last_log = Instant::now();
     // Train success of the latest iteration in which an episode ended: an iteration shorter
@@ -936,13 +944,14 @@ fn run_phase(
             );
             progress.println(format!("{} eval @ {env_steps} steps: success_once {s:.3}", phase.name));
             final_eval = Some(row_json(&row));
-            if env_steps >= phase.best_after_env_steps && best.as_ref().is_none_or(|(b, _)| s > *b) {
+            if env_steps >= phase.best_after_env_steps && improves_on_best(&row, best.as_ref(), best_eval.as_ref()) {
                 best = Some((s, best_name.clone()));
+                best_eval = final_eval.clone();
                 let manifest = manifest(
                     phase,
                     it,
                     env_steps,
-                    &best,
+                    (&best, &best_eval),
                     &final_eval,
                     (earlier_wall_s + start.elapsed().as_secs_f64(), train_time_s, timed_iterations),
                     None,
@@ -960,7 +969,7 @@ fn run_phase(
                 phase,
                 it,
                 env_steps,
-                &best,
+                (&best, &best_eval),
                 &final_eval,
                 (earlier_wall_s + start.elapsed().as_secs_f64(), train_time_s, timed_iterations),
                 prefs,
@@ -991,8 +1000,25 @@ fn run_phase(
         final_eval,
         best_success_once: best.as_ref().map(|b| b.0),
         best_checkpoint: best.map(|b| b.1),
+        best_eval,
     };
     Ok((summary, interrupted))
+}
+
+/// Whether an evaluation row beats the phase's best: a higher success_once (the report's
+/// criterion), or an equal one with a higher success_at_end. Once success_once saturates
+/// at 1.0 the tie-break keeps the policy that also ends its episodes in success, instead
+/// of the first evaluation that touched the goal.
+fn improves_on_best(row: &[(String, Value)], best: Option<&(f64, String)>, best_eval: Option<&serde_json::Value>) -> bool {
+    let Some((best_once, _)) = best else { return true };
+    let once = get_f64(row, "success_once").unwrap_or(0.0);
+    if once != *best_once {
+        return once > *best_once;
+    }
+    let at_end = get_f64(row, "success_at_end").unwrap_or(f64::NEG_INFINITY);
+    // A manifest written before the row was kept has no tie-break: only a higher score wins.
+    let best_at_end = best_eval.and_then(|e| e.get("success_at_end")).and_then(serde_json::Value::as_f64);
+    best_at_end.is_some_and(|b| at_end > b)
 }
 
 /// `times`: (wall, timed iteration seconds, timed iterations) of the phase so far.
@@ -1000,7 +1026,7 @@ fn manifest(
     phase: &Phase,
     iteration: u64,
     env_steps: u64,
-    best: &Option<(f64, String)>,
+    (best, best_eval): (&Option<(f64, String)>, &Option<serde_json::Value>),
     last_eval: &Option<serde_json::Value>,
     (wall_time_s, train_time_s, timed_iterations): (f64, f64, u64),
     preference: Option<preference::PreferenceState>,
@@ -1011,6 +1037,7 @@ fn manifest(
         iteration,
         env_steps,
         best: best.clone(),
+        best_eval: best_eval.clone(),
         last_eval: last_eval.clone(),
         wall_time_s,
         train_time_s,
@@ -1084,6 +1111,24 @@ mod tests {
         assert_eq!(get_f64(&row, "success_once"), Some(0.75));
         assert_eq!(get_f64(&row, "episode_return"), Some(2.0));
         assert_eq!(get_f64(&row, "episode_return_std"), Some(1.0));
+    }
+
+    #[test]
+    fn best_checkpoint_breaks_success_once_ties_by_success_at_end() {
+        let row = |once: f64, at_end: f64| {
+            vec![("success_once".to_string(), Value::F64(once)), ("success_at_end".to_string(), Value::F64(at_end))]
+        };
+        let best = (1.0, "best".to_string());
+        let best_eval = serde_json::json!({"success_once": 1.0, "success_at_end": 0.71});
+        assert!(improves_on_best(&row(0.2, 0.0), None, None), "the first evaluation is the best");
+        assert!(improves_on_best(&row(1.0, 0.85), Some(&best), Some(&best_eval)), "tie: a higher success_at_end wins");
+        assert!(!improves_on_best(&row(1.0, 0.71), Some(&best), Some(&best_eval)), "a full tie keeps the earlier");
+        assert!(!improves_on_best(&row(1.0, 0.5), Some(&best), Some(&best_eval)));
+        let lower = (0.9, "best".to_string());
+        assert!(improves_on_best(&row(1.0, 0.0), Some(&lower), Some(&best_eval)), "success_once comes first");
+        assert!(!improves_on_best(&row(0.8, 1.0), Some(&lower), Some(&best_eval)));
+        // A manifest without the row (older runs): a tie never replaces the best.
+        assert!(!improves_on_best(&row(1.0, 0.99), Some(&best), None));
     }
 
     #[test]
