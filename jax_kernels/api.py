@@ -7,6 +7,7 @@ returns a dict of numpy arrays (0-d for scalars, 1-d per env for evaluations).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -375,7 +376,8 @@ class AdaptTrainer(_Trainer):
 
     `evaluate` is the deployment evaluation: the policy acts with the adapter's z_hat
     only, refreshed every step (`success_once`, ...) and every `refresh_every` steps
-    (`async_success_once`, ...).
+    (`async_success_once`, ...); `base_success_once`, ... is the base policy with the
+    encoder's z on the same envs, the reference the deployment gap is measured against.
     """
 
     def __init__(self, config_json: str, base_checkpoint_dir: str):
@@ -421,10 +423,11 @@ class AdaptTrainer(_Trainer):
         # Deployment at the randomisation the base policy finished with.
         beta = self.env.rand.beta(self.base_env_steps)
         s = self.state
-        sync = self._evaluate(s.adapter_vars, s.policy_params, key, self.eval_envs, beta, 1)
-        slow = self._evaluate(s.adapter_vars, s.policy_params, key, self.eval_envs, beta, self.refresh_every)
-        out = _to_numpy(sync)
-        out.update({f"async_{k}": v for k, v in _to_numpy(slow).items()})
+        run = functools.partial(self._evaluate, s.adapter_vars, s.policy_params, key, self.eval_envs, beta)
+        out = _to_numpy(run(1, False))
+        out.update({f"async_{k}": v for k, v in _to_numpy(run(self.refresh_every, False)).items()})
+        # The frozen base policy with the privileged z on the same envs (same key and beta).
+        out.update({f"base_{k}": v for k, v in _to_numpy(run(1, True)).items()})
         return out
 
 

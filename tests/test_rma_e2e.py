@@ -46,9 +46,10 @@ def test_rma_pipeline_chains_base_adaptation_and_deployment(rma_run):
     assert [r["iteration"] for r in metrics] == [1, 2]
     assert all(math.isfinite(r["adaptation_loss"]) and r["adaptation_loss"] >= 0 for r in metrics)
     (deploy,) = _rows(out / "adaptation_eval.arrow")
-    for key in ("success_once", "async_success_once", "episode_return", "async_episode_return"):
-        assert math.isfinite(deploy[key]), key
-    assert deploy["episode_length"] == 20 and deploy["async_episode_length"] == 20
+    for variant in ("", "async_", "base_"):
+        for key in ("success_once", "success_at_end", "episode_return"):
+            assert math.isfinite(deploy[variant + key]), variant + key
+        assert deploy[variant + "episode_length"] == 20, variant
     for name in ("best", "latest", "adapter_best", "adapter_latest"):
         assert (out / "checkpoints" / name / "manifest.json").is_file(), name
 
@@ -125,15 +126,25 @@ def test_deployment_never_reads_the_privileged_vector(adapter_trainer):
     poisoned["params"] = dict(s.policy_params["params"])
     poisoned["params"]["encoder"] = jax.tree.map(lambda x: x * jnp.nan, s.policy_params["params"]["encoder"])
     key, n = jax.random.PRNGKey(3), trainer.eval_envs
-    clean = jax.device_get(trainer._evaluate(s.adapter_vars, s.policy_params, key, n, 0.0, 1))
-    deployed = jax.device_get(trainer._evaluate(s.adapter_vars, poisoned, key, n, 0.0, 1))
+
+    def evaluate(policy_params, refresh_every, privileged):
+        run = trainer._evaluate(s.adapter_vars, policy_params, key, n, 0.0, refresh_every, privileged)
+        return jax.device_get(run)
+
+    clean, deployed = evaluate(s.policy_params, 1, False), evaluate(poisoned, 1, False)
     for k in clean:
         assert np.all(np.isfinite(np.asarray(deployed[k], np.float64))), k
         np.testing.assert_array_equal(clean[k], deployed[k])
     # Asynchronous variant: z_hat refreshed every 10 steps; still finite episodes.
-    slow = jax.device_get(trainer._evaluate(s.adapter_vars, poisoned, key, n, 0.0, 10))
+    slow = evaluate(poisoned, 10, False)
     assert np.all(np.isfinite(np.asarray(slow["episode_return"])))
     assert np.all(np.asarray(slow["episode_length"]) == trainer.env.episode_length)
+    # The privileged variant (the base policy on the same envs) does act through the encoder:
+    # poisoned, its episodes change; clean, they differ from the deployment's.
+    base, poisoned_base = evaluate(s.policy_params, 1, True), evaluate(poisoned, 1, True)
+    assert np.all(np.isfinite(base["episode_return"]))
+    assert not np.array_equal(base["episode_return"], poisoned_base["episode_return"])
+    assert not np.array_equal(base["episode_return"], clean["episode_return"])
 
 
 @pytest.mark.parametrize(

@@ -8,7 +8,8 @@ errors lead to); the loss is MSE(z_hat, mu(e, s)) over the rollout.
 
 Deployment evaluation runs pi with z_hat only: the privileged vector never
 reaches the policy. The asynchronous variant (report 4.1.5) refreshes z_hat every
-`refresh_every` steps while the policy acts every step.
+`refresh_every` steps while the policy acts every step. The privileged variant acts
+with the encoder's z on the same envs: the base policy the deployment is compared to.
 """
 
 from __future__ import annotations
@@ -141,12 +142,22 @@ def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig, env_layout: 
         new_state = AdaptState(adapter_vars, opt_state, state.policy_params, env_state, key, state.iteration + 1)
         return new_state, metrics
 
-    def evaluate(adapter_vars, policy_params, key, num_envs: int, rand_beta=0.0, refresh_every: int = 1):
-        """Deployment: one deterministic episode per env with z_hat only (refreshed every k steps)."""
+    def evaluate(adapter_vars, policy_params, key, num_envs: int, rand_beta, refresh_every, privileged):
+        """Deployment: one deterministic episode per env with z_hat only (refreshed every
+        `refresh_every` steps). `privileged` (a traced bool, so that all variants share one
+        program) acts instead with the frozen encoder's z = mu(e, s): the base policy on
+        the same envs, what the deployment is measured against. `lax.cond` runs only the
+        chosen branch: with `privileged` false the privileged vector is never read.
+        """
 
         def act_with_adapter(env_state, z_hat, t):
             z_hat = jnp.where(t % refresh_every == 0, predict(adapter_vars, env_state), z_hat)
-            return act(policy_params, env_state, z_hat), z_hat
+            z = jax.lax.cond(
+                privileged,
+                lambda: actor.apply(policy_params, env_state.privileged, method=actor.encode),
+                lambda: z_hat,
+            )
+            return act(policy_params, env_state, z), z_hat
 
         return evaluate_episodes(
             env,

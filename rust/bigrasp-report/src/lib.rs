@@ -559,6 +559,21 @@ const NUMBERS: &[NumberSpec] = &[
         get: |r| last_eval(r, ADAPT_EVAL, "success_once", Some("adaptation")),
     },
     NumberSpec {
+        name: "deployment: base_success_once",
+        fmt: Fmt::Fixed(3),
+        get: |r| last_eval(r, ADAPT_EVAL, "base_success_once", Some("adaptation")),
+    },
+    NumberSpec {
+        name: "deployment: success_at_end",
+        fmt: Fmt::Fixed(3),
+        get: |r| last_eval(r, ADAPT_EVAL, "success_at_end", Some("adaptation")),
+    },
+    NumberSpec {
+        name: "deployment: base_success_at_end",
+        fmt: Fmt::Fixed(3),
+        get: |r| last_eval(r, ADAPT_EVAL, "base_success_at_end", Some("adaptation")),
+    },
+    NumberSpec {
         name: "deployment: async_success_once",
         fmt: Fmt::Fixed(3),
         get: |r| last_eval(r, ADAPT_EVAL, "async_success_once", Some("adaptation")),

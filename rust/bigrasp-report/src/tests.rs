@@ -75,6 +75,7 @@ fn fake_run(root: &Path, seed: i64, offset: f64, with_preferences: bool) {
         f("episode_return", 3.0),
         f("async_success_once", 0.25 + offset),
         f("async_episode_return", 2.5),
+        f("base_success_once", 0.75 + offset),
     ]];
     write(&root.join(ADAPT_EVAL), &deploy);
     if with_preferences {
@@ -138,6 +139,7 @@ fn single_run_report_has_plots_of_the_stated_size_and_names_them() {
         |name: &str| summary.numbers.iter().find(|n| n.name == name).unwrap_or_else(|| panic!("{name}")).mean.unwrap();
     assert_eq!(number("base: final eval success_once"), 0.25);
     assert_eq!(number("deployment: async_success_once"), 0.25);
+    assert_eq!(number("deployment: base_success_once"), 0.75);
     assert_eq!(number("Bi-GRASP: teacher accuracy"), 0.9);
     assert_eq!(number("Bi-GRASP: queries"), 24.0);
     assert!(md.contains("| deployment: success_once | 0.500 |"), "{md}");
