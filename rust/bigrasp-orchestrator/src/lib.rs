@@ -1009,7 +1009,11 @@ fn run_phase(
 /// criterion), or an equal one with a higher success_at_end. Once success_once saturates
 /// at 1.0 the tie-break keeps the policy that also ends its episodes in success, instead
 /// of the first evaluation that touched the goal.
-fn improves_on_best(row: &[(String, Value)], best: Option<&(f64, String)>, best_eval: Option<&serde_json::Value>) -> bool {
+fn improves_on_best(
+    row: &[(String, Value)],
+    best: Option<&(f64, String)>,
+    best_eval: Option<&serde_json::Value>,
+) -> bool {
     let Some((best_once, _)) = best else { return true };
     let once = get_f64(row, "success_once").unwrap_or(0.0);
     if once != *best_once {
