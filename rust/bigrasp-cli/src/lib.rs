@@ -148,7 +148,7 @@ struct RunArgs {
 struct EvalArgs {
     /// Run directory made by `run`.
     run_dir: PathBuf,
-    /// Checkpoint to evaluate: `best` (highest eval success_once) or `latest`.
+    /// Checkpoint to evaluate: `best` (highest eval success_once, ties to the higher success_at_end) or `latest`.
     #[arg(long, default_value = "best")]
     checkpoint: String,
     /// Override a config key for evaluation only, e.g. --set eval.num_envs=1024.
