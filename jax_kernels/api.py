@@ -385,6 +385,8 @@ class AdaptTrainer(_Trainer):
         base = make_trainer(config_json)
         base.load_checkpoint(base_checkpoint_dir)
         self.env = base.env
+        # The base policy's global env step, where its randomisation ramp ended up.
+        self.base_env_steps = base.global_env_steps
         adapt = cfg["adaptation"]
         self.adapt_cfg = AdaptConfig(
             num_envs=int(cfg["task"]["num_envs"]),
@@ -393,6 +395,7 @@ class AdaptTrainer(_Trainer):
             num_minibatches=int(adapt["num_minibatches"]),
             update_epochs=int(adapt["update_epochs"]),
             use_depth=bool(adapt["use_depth"]),
+            ramp_start_step=self.base_env_steps if adapt["ramp"] == "continue" else 0,
         )
         self.refresh_every = int(adapt["refresh_every"])
         self.eval_envs = int(cfg["eval"]["num_envs"])
@@ -403,8 +406,6 @@ class AdaptTrainer(_Trainer):
             self.env, base.actor, latent_size, self.adapt_cfg, env_layout=data_parallel_envs
         )
         policy_params = base.policy_params
-        # The base policy's global env step, where its randomisation ramp ended up.
-        self.base_env_steps = base.global_env_steps
         del base
         key = jax.random.fold_in(jax.random.PRNGKey(int(cfg["run"]["seed"])), 1)
         self._train_key, self._eval_key = jax.random.split(key)

@@ -45,6 +45,9 @@ def test_rma_pipeline_chains_base_adaptation_and_deployment(rma_run):
     metrics = _rows(out / "adaptation_metrics.arrow")
     assert [r["iteration"] for r in metrics] == [1, 2]
     assert all(math.isfinite(r["adaptation_loss"]) and r["adaptation_loss"] >= 0 for r in metrics)
+    # adaptation.ramp = "continue": the base ended at the ramp's end (160 env steps), so
+    # the adapter trains at full randomisation from its first iteration.
+    assert summary["env_steps"] == 160 and [r["rand_beta"] for r in metrics] == [1.0, 1.0]
     (deploy,) = _rows(out / "adaptation_eval.arrow")
     for variant in ("", "async_", "base_"):
         for key in ("success_once", "success_at_end", "episode_return"):

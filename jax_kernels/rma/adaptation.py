@@ -36,6 +36,9 @@ class AdaptConfig:
     update_epochs: int = 1
     use_depth: bool = False
     max_grad_norm: float = 1.0
+    # Global env step of the first adaptation step on the randomisation ramp: the base
+    # policy's last (`adaptation.ramp = "continue"`) or 0 (`"restart"`).
+    ramp_start_step: int = 0
 
     @property
     def batch_size(self) -> int:
@@ -85,7 +88,7 @@ def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig, env_layout: 
         return AdaptState(adapter_vars, opt_state, policy_params, env_state, key, jnp.zeros((), jnp.int32))
 
     def train_iteration(state: AdaptState):
-        beta = env.rand.beta(state.iteration * cfg.batch_size)
+        beta = env.rand.beta(cfg.ramp_start_step + state.iteration * cfg.batch_size)
         start = state.env_state.replace(rand_beta=jnp.full_like(state.env_state.rand_beta, beta))
 
         def one_step(env_state, _):

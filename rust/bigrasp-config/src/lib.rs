@@ -188,6 +188,20 @@ pub struct AdaptationConfig {
     pub refresh_every: u32,
     /// Adaptation iterations between deployment evaluations (0: only at the end).
     pub eval_every: u32,
+    /// Where the randomisation ramp of the adapter's rollouts stands.
+    pub ramp: AdaptationRamp,
+}
+
+/// The global step of report Algorithm 2's randomisation ramp during adaptation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum AdaptationRamp {
+    /// Counted on from the base policy's last step: a base trained past
+    /// `randomization.end_step` gives the adapter the full ranges it is deployed on.
+    #[default]
+    Continue,
+    /// Counted from 0 again on the adaptation's own steps (the ramp replays).
+    Restart,
 }
 
 impl Default for AdaptationConfig {
@@ -202,6 +216,7 @@ impl Default for AdaptationConfig {
             use_depth: false,
             refresh_every: 10,
             eval_every: 10,
+            ramp: AdaptationRamp::Continue,
         }
     }
 }

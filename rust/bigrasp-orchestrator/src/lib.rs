@@ -728,6 +728,9 @@ pub fn run_training(
         let base_best = finished.base.as_ref().and_then(|b| b.best_checkpoint.as_ref());
         let base_ckpt = if base_best.is_some() { "best" } else { "latest" };
         tracing::info!(base_checkpoint = base_ckpt, "adaptation phase (base policy and encoder frozen)");
+        if let Some(message) = short_adaptation_ramp(cfg) {
+            tracing::warn!("{message}");
+        }
         let mut adapter = backend.new_adapter(&cfg.to_json(), &run.checkpoint(base_ckpt))?;
         let steps = adapter.env_steps_per_iteration()?.max(1);
         let phase = Phase {
@@ -1005,6 +1008,26 @@ fn run_phase(
     Ok((summary, interrupted))
 }
 
+/// With `adaptation.ramp = "restart"` the randomisation ramp replays on the adaptation's
+/// own step count while deployment is evaluated at the base policy's final randomisation:
+/// an adaptation shorter than the ramp never trains the adapter on the ranges it is
+/// evaluated on.
+fn short_adaptation_ramp(cfg: &PipelineConfig) -> Option<String> {
+    let (steps, start, end) =
+        (cfg.adaptation.total_env_steps, cfg.randomization.start_step, cfg.randomization.end_step);
+    let restarts = cfg.adaptation.ramp == bigrasp_config::AdaptationRamp::Restart;
+    (cfg.randomization.enabled && restarts && steps < end).then(|| {
+        let beta = steps.saturating_sub(start) as f64 / (end - start) as f64;
+        format!(
+            "adaptation.total_env_steps = {steps} ends before randomization.end_step = {end}: with \
+             adaptation.ramp = \"restart\" the adapter's randomisation reaches beta {:.2} at most, while \
+             deployment is evaluated at the base policy's final randomisation; raise adaptation.total_env_steps \
+             to {end} or set adaptation.ramp = \"continue\"",
+            beta
+        )
+    })
+}
+
 /// Whether an evaluation row beats the phase's best: a higher success_once (the report's
 /// criterion), or an equal one with a higher success_at_end. Once success_once saturates
 /// at 1.0 the tie-break keeps the policy that also ends its episodes in success, instead
@@ -1133,6 +1156,23 @@ mod tests {
         assert!(!improves_on_best(&row(0.8, 1.0), Some(&lower), Some(&best_eval)));
         // A manifest without the row (older runs): a tie never replaces the best.
         assert!(!improves_on_best(&row(1.0, 0.99), Some(&best), None));
+    }
+
+    #[test]
+    fn an_adaptation_shorter_than_the_ramp_is_named() {
+        let mut cfg = bigrasp_config::default_for_task("two_robot_push_box_y");
+        cfg.randomization.enabled = true;
+        (cfg.randomization.start_step, cfg.randomization.end_step) = (20_000, 100_000);
+        cfg.adaptation.total_env_steps = 60_000;
+        assert!(short_adaptation_ramp(&cfg).is_none(), "the default ramp goes on from the base's step");
+        cfg.adaptation.ramp = bigrasp_config::AdaptationRamp::Restart;
+        let message = short_adaptation_ramp(&cfg).expect("a warning");
+        assert!(message.contains("adaptation.total_env_steps = 60000") && message.contains("beta 0.50"), "{message}");
+        cfg.adaptation.total_env_steps = 100_000;
+        assert!(short_adaptation_ramp(&cfg).is_none());
+        cfg.adaptation.total_env_steps = 60_000;
+        cfg.randomization.enabled = false;
+        assert!(short_adaptation_ramp(&cfg).is_none());
     }
 
     #[test]
