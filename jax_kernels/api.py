@@ -433,28 +433,22 @@ class AdaptTrainer(_Trainer):
 
 
 def render_pair(config_json: str, size: int) -> tuple[bytes, bytes]:
-    """PNGs of two differently seeded start states of the config's task, a few random
-    steps in (`bigrasp-pipeline vlm-check`)."""
+    """PNGs of two differently seeded start states of the config's task
+    (`bigrasp-pipeline vlm-check`). Start states only: an endpoint check needs a real
+    pair of the task's images, not motion, and no env step means no MJX step to compile
+    (about 30 s on a small CPU)."""
     from jax_kernels.preference.trainer import encode_png
 
     env = _make_task(json.loads(config_json))
     camera = env.scene_camera(int(size), int(size))
 
-    # One jitted program: run eagerly, the MJX reset and steps dispatch (and compile) op by op.
+    # One jitted program: run eagerly, the MJX reset dispatches (and compiles) op by op.
     @jax.jit
     def render(key):
-        states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
-
-        def random_step(carry, _):
-            states, key = carry
-            key, k = jax.random.split(key)
-            actions = jax.random.uniform(k, (2, env.spec.action_size), minval=-1, maxval=1)
-            return (batched_step(env)(states, actions), key), None
-
-        (states, _), _ = jax.lax.scan(random_step, (states, key), None, length=3)
+        states = jax.vmap(env.reset)(jax.random.split(key, 2))
         return jax.vmap(lambda s: env.render_rgb(camera, s))(states)
 
-    images = np.asarray(render(jax.random.PRNGKey(1)))
+    images = np.asarray(render(jax.random.PRNGKey(0)))
     return encode_png(images[0]), encode_png(images[1])
 
 

@@ -47,6 +47,7 @@ def test_vlm_check_sends_both_images_and_the_task_and_prints_both_stages(tmp_pat
     for url, png in zip(images, saved):
         assert url.startswith("data:image/png;base64,")
         assert base64.b64decode(url.split(",", 1)[1]) == png and png[:4] == b"\x89PNG"
+    assert saved[0] != saved[1], "two seeds, two start states"
     assert "Two Panda Sticks push a long box" in parts[-1]["text"]
     assert server.requests[0]["temperature"] == 0
     assert server.headers[0]["authorization"] == f"Bearer {SECRET}"
