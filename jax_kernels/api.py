@@ -452,15 +452,41 @@ def render_pair(config_json: str, size: int) -> tuple[bytes, bytes]:
     return encode_png(images[0]), encode_png(images[1])
 
 
-def bench(config_json: str, iterations: int, physics_only: bool = False) -> dict:
+def bench(config_json: str, iterations: int, parts: str = "both") -> dict:
     """env-steps/s of (a) physics with random actions and (b) the full training iteration of
-    `train.algorithm` (unless physics_only): PPO's rollout + update, or SAC's collect +
-    gradient updates (timed only once the buffer holds `sac.learning_starts`, so every timed
-    iteration updates)."""
+    `train.algorithm`: PPO's rollout + update, or SAC's collect + gradient updates (timed
+    only once the buffer holds `sac.learning_starts`, so every timed iteration updates).
+    `parts`: "both", "physics" (a only) or "loop" (b only, no physics program to compile)."""
+    if parts not in ("both", "physics", "loop"):
+        raise ValueError(f"bench parts must be both, physics or loop, got {parts!r}")
     cfg = json.loads(config_json)
     env = _make_task(cfg)
     n = int(cfg["task"]["num_envs"])
     steps = int(cfg["ppo"]["rollout_steps"])
+    result = dict(
+        task=env.spec.name,
+        num_envs=n,
+        iterations=iterations,
+        steps_per_iteration=n * steps,
+        device=device_description(),
+        randomization=bool(env.rand.enabled),
+        depth_cameras=getattr(env, "depth", None) is not None,
+        jax_version=jax.__version__,
+    )
+    if parts != "loop":
+        result.update(_bench_physics(env, n, steps, iterations))
+    if parts == "physics":
+        return result
+    if cfg["train"].get("algorithm", "ppo") == "sac":
+        return dict(result, **_bench_sac(config_json, iterations))
+    trainer = PpoTrainer(config_json)
+    ppo_compile, _ = _run_iterations(trainer, 1)
+    ppo_s, _ = _run_iterations(trainer, iterations)
+    return dict(result, loop="ppo", ppo_env_steps_per_s=iterations * n * steps / ppo_s, ppo_compile_s=ppo_compile)
+
+
+def _bench_physics(env, n: int, steps: int, iterations: int) -> dict:
+    """The physics part of `bench`: `steps` batched steps with random actions per iteration."""
     v_step = batched_step(env)
 
     def physics(env_state, key):
@@ -484,27 +510,7 @@ def bench(config_json: str, iterations: int, physics_only: bool = False) -> dict
     jax.block_until_ready(env_state)
     physics_s = time.perf_counter() - t0
     del env_state
-    result = dict(
-        task=env.spec.name,
-        num_envs=n,
-        iterations=iterations,
-        steps_per_iteration=n * steps,
-        device=device_description(),
-        physics_env_steps_per_s=iterations * n * steps / physics_s,
-        physics_compile_s=physics_compile,
-        randomization=bool(env.rand.enabled),
-        depth_cameras=getattr(env, "depth", None) is not None,
-        jax_version=jax.__version__,
-    )
-    if physics_only:
-        return result
-
-    if cfg["train"].get("algorithm", "ppo") == "sac":
-        return dict(result, **_bench_sac(config_json, iterations))
-    trainer = PpoTrainer(config_json)
-    ppo_compile, _ = _run_iterations(trainer, 1)
-    ppo_s, _ = _run_iterations(trainer, iterations)
-    return dict(result, loop="ppo", ppo_env_steps_per_s=iterations * n * steps / ppo_s, ppo_compile_s=ppo_compile)
+    return dict(physics_env_steps_per_s=iterations * n * steps / physics_s, physics_compile_s=physics_compile)
 
 
 def _run_iterations(trainer, count: int) -> tuple[float, dict]:

@@ -46,13 +46,15 @@ def test_four_host_devices_give_the_one_device_sac_metrics(sac_run):
 def test_bench_times_the_sac_loop_of_its_config(sac_run):
     """`bench --config` of a SAC config times the SAC iteration (collect + updates), at the
     config's own envs, only once the buffer holds `learning_starts` (every timed iteration
-    updates). Runs after `sac_run`, whose compiled iteration it shares."""
-    proc = cli("--quiet", "--json", "bench", "--config", "pipelines/smoke_sac.toml", "--iters", "1")
-    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    updates). Runs after `sac_run`, whose compiled iteration it shares; `--loop-only` skips
+    the physics program (its own MJX compile)."""
+    args = ("--quiet", "--json", "bench", "--config", "pipelines/smoke_sac.toml", "--iters", "1", "--loop-only")
+    result = json.loads(cli(*args).stdout.strip().splitlines()[-1])
     assert result["loop"] == "sac" and "ppo_env_steps_per_s" not in result
+    assert "physics_env_steps_per_s" not in result
     assert result["task"] == "two_robot_pick_cube" and result["num_envs"] == 8
     # 8 envs x 5 steps; utd_ratio 0.5; learning_starts 80 = two iterations' transitions.
     assert result["sac_transitions_per_iteration"] == 40
     assert result["sac_updates_per_iteration"] == 20
     assert result["sac_warmup_iterations"] == 2 and result["sac_batch_size"] == 32
-    assert result["sac_env_steps_per_s"] > 0 and result["physics_env_steps_per_s"] > 0
+    assert result["sac_env_steps_per_s"] > 0

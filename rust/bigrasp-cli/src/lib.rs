@@ -8,7 +8,9 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
 use bigrasp_config::{ConfigError, PipelineConfig};
-use bigrasp_orchestrator::{check_task, evaluate_checkpoint, run_pipeline, Backend, OrchestratorError, RunOptions};
+use bigrasp_orchestrator::{
+    check_task, evaluate_checkpoint, run_pipeline, Backend, BenchParts, OrchestratorError, RunOptions,
+};
 use bigrasp_store::{read_table, RunDir, Value};
 use clap::{Args, Parser, Subcommand};
 
@@ -179,8 +181,11 @@ struct BenchArgs {
     #[arg(long)]
     config: Option<PathBuf>,
     /// Time physics only (random actions) and skip the training loop and its compile.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "loop_only")]
     physics_only: bool,
+    /// Time the training loop only and skip the physics program and its compile.
+    #[arg(long)]
+    loop_only: bool,
     /// Override a config key, as for `run`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
@@ -567,6 +572,14 @@ fn bench_config(args: &BenchArgs) -> Result<bigrasp_config::PipelineConfig> {
     })
 }
 
+fn bench_parts(args: &BenchArgs) -> BenchParts {
+    match (args.physics_only, args.loop_only) {
+        (true, _) => BenchParts::PhysicsOnly,
+        (_, true) => BenchParts::LoopOnly,
+        _ => BenchParts::Both,
+    }
+}
+
 fn cmd_bench(cli: &Cli, args: &BenchArgs, backend: &dyn Backend) -> Result<i32> {
     let cfg = bench_config(args)?;
     backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
@@ -577,7 +590,7 @@ fn cmd_bench(cli: &Cli, args: &BenchArgs, backend: &dyn Backend) -> Result<i32> 
             cfg.task.name, cfg.task.num_envs, args.iters
         );
     }
-    let result = backend.bench(&cfg.to_json(), args.iters, args.physics_only).map_err(OrchestratorError::from)?;
+    let result = backend.bench(&cfg.to_json(), args.iters, bench_parts(args)).map_err(OrchestratorError::from)?;
     println!("{}", if cli.json { result.to_string() } else { serde_json::to_string_pretty(&result)? });
     Ok(0)
 }
@@ -776,6 +789,15 @@ mod tests {
             Command::Bench(args) => args,
             other => panic!("not bench: {other:?}"),
         }
+    }
+
+    #[test]
+    fn bench_times_both_parts_unless_told_one() {
+        assert_eq!(bench_parts(&bench_args(&[])), BenchParts::Both);
+        assert_eq!(bench_parts(&bench_args(&["--physics-only"])), BenchParts::PhysicsOnly);
+        assert_eq!(bench_parts(&bench_args(&["--loop-only"])), BenchParts::LoopOnly);
+        let both = Cli::try_parse_from(["bigrasp-pipeline", "bench", "--physics-only", "--loop-only"]);
+        assert!(both.unwrap_err().to_string().contains("cannot be used with"));
     }
 
     #[test]

@@ -296,7 +296,7 @@ impl Backend for FakeBackend {
     fn new_adapter(&self, _: &str, _: &Path) -> Result<Box<dyn Trainer>, KernelError> {
         Err(KernelError::new("no adapter"))
     }
-    fn bench(&self, _: &str, _: u32, _: bool) -> Result<serde_json::Value, KernelError> {
+    fn bench(&self, _: &str, _: u32, _: bigrasp_orchestrator::BenchParts) -> Result<serde_json::Value, KernelError> {
         Ok(serde_json::Value::Null)
     }
     fn interrupted(&self) -> bool {

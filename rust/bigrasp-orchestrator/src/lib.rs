@@ -115,8 +115,8 @@ pub trait Backend {
     fn new_trainer(&self, config_json: &str) -> Result<Box<dyn Trainer>, KernelError>;
     /// The RMA adaptation phase on top of the base policy checkpointed in `base_checkpoint`.
     fn new_adapter(&self, config_json: &str, base_checkpoint: &Path) -> Result<Box<dyn Trainer>, KernelError>;
-    /// env-steps/s of physics alone and (unless `physics_only`) of the full training iteration, as JSON.
-    fn bench(&self, config_json: &str, iterations: u32, physics_only: bool) -> Result<serde_json::Value, KernelError>;
+    /// env-steps/s of physics alone and of the full training iteration (`parts` says which), as JSON.
+    fn bench(&self, config_json: &str, iterations: u32, parts: BenchParts) -> Result<serde_json::Value, KernelError>;
     /// PNG images of two differently seeded start states of the config's task (`vlm-check`).
     fn render_pair(&self, config_json: &str, size: u32) -> Result<(Vec<u8>, Vec<u8>), KernelError> {
         let _ = (config_json, size);
@@ -428,6 +428,25 @@ pub fn run_pipeline(
 }
 
 /// What a finished (or interrupted) run reports, also written as `summary.json`.
+/// What `bench` times: physics with random actions, the training iteration, or both.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BenchParts {
+    Both,
+    PhysicsOnly,
+    LoopOnly,
+}
+
+impl BenchParts {
+    /// The name the kernels' `bench` takes.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Both => "both",
+            Self::PhysicsOnly => "physics",
+            Self::LoopOnly => "loop",
+        }
+    }
+}
+
 /// The top-level phase fields (flattened, so the JSON keeps them at the top) describe
 /// the base-policy phase; `adaptation` the RMA adaptation phase and its deployment
 /// evaluations, when the config enables it.

@@ -9,7 +9,7 @@ use std::path::Path;
 
 use bigrasp_orchestrator::export::{ColumnData, RowChunk, RowColumn, RowStream};
 use bigrasp_orchestrator::{
-    Backend, KernelError, KernelOutput, KernelValue, MemoryEstimate, QueryImagePairs, TaskInfo, Trainer,
+    Backend, BenchParts, KernelError, KernelOutput, KernelValue, MemoryEstimate, QueryImagePairs, TaskInfo, Trainer,
 };
 use numpy::{PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods};
 use pyo3::prelude::*;
@@ -121,9 +121,9 @@ impl Backend for PyBackend {
         })
     }
 
-    fn bench(&self, config_json: &str, iterations: u32, physics_only: bool) -> Result<serde_json::Value, KernelError> {
+    fn bench(&self, config_json: &str, iterations: u32, parts: BenchParts) -> Result<serde_json::Value, KernelError> {
         with_py(|py| {
-            let result = py.import(API)?.call_method1("bench", (config_json, iterations, physics_only))?;
+            let result = py.import(API)?.call_method1("bench", (config_json, iterations, parts.as_str()))?;
             let json = py.import("json")?.call_method1("dumps", (result,))?.extract::<String>()?;
             serde_json::from_str(&json).map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))
         })
