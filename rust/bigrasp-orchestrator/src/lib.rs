@@ -427,7 +427,6 @@ pub fn run_pipeline(
     }
 }
 
-/// What a finished (or interrupted) run reports, also written as `summary.json`.
 /// What `bench` times: physics with random actions, the training iteration, or both.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BenchParts {
@@ -447,6 +446,7 @@ impl BenchParts {
     }
 }
 
+/// What a finished (or interrupted) run reports, also written as `summary.json`.
 /// The top-level phase fields (flattened, so the JSON keeps them at the top) describe
 /// the base-policy phase; `adaptation` the RMA adaptation phase and its deployment
 /// evaluations, when the config enables it.
@@ -521,7 +521,7 @@ pub struct CheckpointManifest {
     /// The phase's best evaluation so far (success_once, checkpoint name).
     #[serde(default)]
     pub best: Option<(f64, String)>,
-    /// That evaluation's row (absent in manifests written before session 23).
+    /// That evaluation's row (absent in older manifests: their ties never replace `best`).
     #[serde(default)]
     pub best_eval: Option<serde_json::Value>,
     /// The phase's final evaluation row so far.
