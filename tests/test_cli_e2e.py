@@ -215,7 +215,8 @@ def test_missing_run_dir_is_a_clear_error(tmp_path):
 # Trains the first iterations of a run directory's resolved config with the trainer
 # alone (no CLI) and prints their metrics and the device count; with argv[3] = "eval",
 # then evaluates once and prints the evaluation's means and how many times the task's
-# `step` was traced before and after it (the Python body runs once per trace).
+# `advance` (its step without the reset) was traced before and after it (the Python
+# body runs once per trace).
 _TRAIN_ITERATIONS = """
 import importlib, json, sys, tomllib
 from jax_kernels.runtime import configure
@@ -228,11 +229,11 @@ with open(sys.argv[1], "rb") as f:
     cfg = tomllib.load(f)
 _, module, cls, *_ = _REGISTRY[cfg["task"]["name"]]
 env_class = getattr(importlib.import_module(module), cls)
-traces, step = [], env_class.step
-def counting_step(self, *args, **kwargs):
+traces, advance = [], env_class.advance
+def counting_advance(self, *args, **kwargs):
     traces.append(1)
-    return step(self, *args, **kwargs)
-env_class.step = counting_step
+    return advance(self, *args, **kwargs)
+env_class.advance = counting_advance
 trainer = make_trainer(json.dumps(cfg))
 rows = [{k: float(v) for k, v in trainer.train_iteration().items()} for _ in range(int(sys.argv[2]))]
 out = dict(devices=jax.device_count(), rows=rows)

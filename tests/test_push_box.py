@@ -98,6 +98,30 @@ def test_random_rollout_stays_finite_and_resets(env, fns, start):
     assert dones == N * (100 // 16)
 
 
+def test_lazily_resetting_batched_step_is_vmapped_step_bit_for_bit(env, fns, start):
+    """`make_env`'s batched step resets only on steps where some env is done (a
+    `lax.cond` over the batch); across episodes ending apart and a step where none
+    ends, every field equals the plain `vmap(step)`'s exactly."""
+    from jax_kernels.envs import batched_step
+
+    lazy = batched_step(env)
+    actions = jax.random.uniform(jax.random.PRNGKey(3), (4, N, env.spec.action_size), minval=-1.0, maxval=1.0)
+    assert "cond" in str(jax.make_jaxpr(lazy)(start, actions[0]))
+    # Env 0 ends on the first step, env 1 on the third; no env ends on the second or fourth.
+    count = start.step_count.at[0].set(env.episode_length - 1).at[1].set(env.episode_length - 3)
+    want = got = start.replace(step_count=count)
+    dones = []
+    for a in actions:
+        want, got = fns[1](want, a), lazy(got, a)
+        dones.append(np.asarray(got.done).tolist())
+        leaves = [jax.tree_util.tree_leaves_with_path(x) for x in (want, got)]
+        assert len(leaves[0]) == len(leaves[1]) > 20
+        for (path, w), (_, g) in zip(*leaves):
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(w), err_msg=jax.tree_util.keystr(path))
+    assert dones == [[True, False, False, False], [False] * N, [False, True, False, False], [False] * N]
+    assert int(got.step_count[0]) == 3 and int(got.step_count[1]) == 1
+
+
 def test_goal_coverage_of_poses():
     goal = jnp.array([0.01, 0.02, 0.0])
     z = BOX_HALF[2]

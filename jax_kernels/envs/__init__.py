@@ -8,8 +8,9 @@ from __future__ import annotations
 import importlib
 
 import jax
+import jax.numpy as jnp
 
-from jax_kernels.envs.base import EnvState, TaskSpec
+from jax_kernels.envs.base import EnvState, TaskSpec, auto_reset
 
 _REGISTRY: dict[str, tuple] = {
     "two_robot_pick_cube": (
@@ -92,19 +93,35 @@ def make_env(name: str, physics_precision: str | None = PHYSICS_MATMUL_PRECISION
     # `reset` and `step` as jitted functions: every program that contains them (training
     # iteration, evaluation, export) reuses one trace of the MJX step per signature, instead
     # of retracing it (seconds) in each; XLA inlines them, so the compiled code is the same.
-    step = env.step
+    step, advance = env.step, env.advance
     env.reset = _jit_with_precision(env.reset, physics_precision)
     env.step = _jit_with_precision(step, physics_precision)
     # The trainers' batched step, traced under `vmap` in one pass: batching the jitted
     # per-env step's jaxpr instead costs a second pass over it (about 3 s of a 6-9 s
     # trace of Pick Cube on a small CPU, in every process). See `batched_step`.
-    env.batched_step = _jit_with_precision(jax.vmap(step), physics_precision)
+    env.batched_step = _jit_with_precision(_lazily_resetting(env, advance), physics_precision)
     return env
 
 
+def _lazily_resetting(env, advance):
+    """`vmap(env.step)` that computes the batch's resets only on a step where some env is
+    done. Under `vmap` a per-env reset is computed on every step and then discarded by a
+    select; episodes of one batch mostly end together (every `episode_length` steps), so
+    this skips the reset (kinematics, observation and the depth render) on the other
+    steps. The result is `vmap(env.step)`'s, bit for bit."""
+    v_advance = jax.vmap(advance)
+    v_reset = jax.vmap(lambda s: auto_reset(env, s))
+
+    def step(states, actions):
+        stepped = v_advance(states, actions)
+        return jax.lax.cond(jnp.any(stepped.done), v_reset, lambda s: s, stepped)
+
+    return step
+
+
 def batched_step(env):
-    """`env.step` over a leading env axis: `make_env`'s one-pass batched trace, or
-    `vmap(env.step)` for an env built otherwise."""
+    """`env.step` over a leading env axis: `make_env`'s one-pass batched trace (which
+    resets lazily), or `vmap(env.step)` for an env built otherwise."""
     return getattr(env, "batched_step", None) or jax.vmap(env.step)
 
 

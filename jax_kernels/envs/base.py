@@ -4,6 +4,10 @@ Each function works on one env; the trainers `vmap` them. `step` resets an env
 in place when its episode ends (time limit or diverged physics), so a
 rollout is one `lax.scan` with no host round trip. The observation of the
 state before the reset is kept in `final_obs` for value bootstrapping.
+
+`step` is `advance` (one control step, no reset) followed by `auto_reset`. The
+batched step of `make_env` runs the two apart, so that a batch computes its
+resets only on the steps where some episode ended (see `envs.batched_step`).
 """
 
 from __future__ import annotations
@@ -151,9 +155,9 @@ def initial_state(env, data: mjx.Data, task, key, rand_beta, obs_noise) -> EnvSt
 
 
 def finish_step(env, state: EnvState, data: mjx.Data, action: jax.Array, force: jax.Array) -> EnvState:
-    """Everything after physics: observation, reward, counters and the auto-reset.
+    """Everything after physics but the reset: observation, reward, counters, `done`.
 
-    A diverged env keeps its last sound state for this step's outputs, then resets.
+    A diverged env keeps its last sound state for this step's outputs (and is done).
     Counters restart on the step after a done (whose state still shows the old
     episode), so the finished episode's statistics stay readable on the done step.
     """
@@ -169,7 +173,7 @@ def finish_step(env, state: EnvState, data: mjx.Data, action: jax.Array, force: 
     success_once = jnp.where(new_episode, False, state.success_once) | success
     episode_return = jnp.where(new_episode, 0.0, state.episode_return) + reward
     done = (step_count >= env.episode_length) | ~ok
-    stepped = state.replace(
+    return state.replace(
         data=data,
         obs=obs,
         reward=reward,
@@ -187,18 +191,35 @@ def finish_step(env, state: EnvState, data: mjx.Data, action: jax.Array, force: 
         privileged=privileged,
         final_privileged=privileged,
     )
-    fresh = env.reset(state.key, state.rand_beta)
+
+
+def auto_reset(env, stepped: EnvState) -> EnvState:
+    """`stepped` (an `advance` result) with a fresh episode in place where it is done.
+
+    The done step keeps this step's outcome (reward, done, final_obs, success and the
+    episode's statistics) over the new episode's state. The fresh episode is drawn from
+    the env's key, which `advance` leaves unchanged, so doing this now or later in the
+    same step gives the same state.
+    """
+    fresh = env.reset(stepped.key, stepped.rand_beta)
     reset_state = fresh.replace(
-        reward=reward,
-        done=done,
-        terminated=~ok,
-        final_obs=obs,
-        final_privileged=privileged,
-        success=success,
-        success_once=success_once,
-        episode_return=episode_return,
-        stage=stage,
-        step_count=step_count,
+        reward=stepped.reward,
+        done=stepped.done,
+        terminated=stepped.terminated,
+        final_obs=stepped.final_obs,
+        final_privileged=stepped.final_privileged,
+        success=stepped.success,
+        success_once=stepped.success_once,
+        episode_return=stepped.episode_return,
+        stage=stepped.stage,
+        step_count=stepped.step_count,
     )
-    out = select_tree(done, reset_state, stepped)
-    return out.replace(key=jnp.where(done, fresh.key, state.key))
+    out = select_tree(stepped.done, reset_state, stepped)
+    return out.replace(key=jnp.where(stepped.done, fresh.key, stepped.key))
+
+
+class AutoReset:
+    """`step(state, action)`: the task's `advance`, then `auto_reset`."""
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        return auto_reset(self, self.advance(state, action))

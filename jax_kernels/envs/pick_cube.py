@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
-from jax_kernels.envs.base import EnvState, ProprioHistory, TaskSpec, finish_step, initial_state
+from jax_kernels.envs.base import AutoReset, EnvState, ProprioHistory, TaskSpec, finish_step, initial_state
 from jax_kernels.envs.depth import WristDepth
 from jax_kernels.envs.render import SceneCamera, SnapshotRendering
 from jax_kernels.envs.randomization import Randomization, disturbance_step, sample_obs_noise
@@ -149,7 +149,7 @@ def pick_cube_reward(
     return reward / MAX_REWARD, stage, success
 
 
-class PickCubeEnv(ProprioHistory, SnapshotRendering):
+class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
     """Two Robot Pick Cube on MJX; `reset` and `step` are per-env and pure."""
 
     name = "two_robot_pick_cube"
@@ -341,7 +341,8 @@ class PickCubeEnv(ProprioHistory, SnapshotRendering):
         return self.model.mjx_model
 
     # -- step --------------------------------------------------------------------
-    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+    def advance(self, state: EnvState, action: jax.Array) -> EnvState:
+        """One control step without the reset (`AutoReset.step` adds it)."""
         action = jnp.clip(action, -1.0, 1.0)
         ctrl = action_to_ctrl(self.model, state.data.qpos, action)
         # External disturbance on the object while it is grasped (FACTS section 5).

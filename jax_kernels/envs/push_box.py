@@ -75,7 +75,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from jax_kernels.envs.base import EnvState, ProprioHistory, TaskSpec, finish_step, initial_state
+from jax_kernels.envs.base import AutoReset, EnvState, ProprioHistory, TaskSpec, finish_step, initial_state
 from jax_kernels.runtime import local_device
 from jax_kernels.envs.objects import ramp
 from jax_kernels.envs.randomization import Randomization, disturbance_step, sample_obs_noise
@@ -306,7 +306,7 @@ class StickArmIndex:
         self.stick_geom = m.geom(names.stick_geom).id
 
 
-class PushBoxEnv(ProprioHistory, SnapshotRendering):
+class PushBoxEnv(AutoReset, ProprioHistory, SnapshotRendering):
     """Two Robot Push Box on MJX; `reset` and `step` are per-env and pure."""
 
     name = "two_robot_push_box"
@@ -536,7 +536,8 @@ class PushBoxEnv(ProprioHistory, SnapshotRendering):
         return data
 
     # -- step --------------------------------------------------------------------
-    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+    def advance(self, state: EnvState, action: jax.Array) -> EnvState:
+        """One control step without the reset (`AutoReset.step` adds it)."""
         action = jnp.clip(action, -1.0, 1.0)
         ctrl = self.action_to_ctrl(state.data, action)
         k_push = jax.random.fold_in(state.key, state.step_count)
