@@ -7,7 +7,7 @@ returns a dict of numpy arrays (0-d for scalars, 1-d per env for evaluations).
 
 from __future__ import annotations
 
-import functools
+import dataclasses
 import json
 import math
 import os
@@ -22,6 +22,7 @@ from jax_kernels.agents.ppo import PpoConfig, make_ppo
 from jax_kernels.agents.sac import SacConfig, make_sac
 from jax_kernels.preference.trainer import BigraspTrainer as BigraspKernels
 from jax_kernels.rma.adaptation import AdaptConfig, make_adaptation
+from jax_kernels.rma.finetune import make_finetune
 from jax_kernels.envs import batched_step, make_env, task_names
 from jax_kernels.runtime import device_description
 
@@ -406,6 +407,8 @@ class AdaptTrainer(_Trainer):
             self.env, base.actor, latent_size, self.adapt_cfg, env_layout=data_parallel_envs
         )
         policy_params = base.policy_params
+        # PPO's privileged critic, where the fine-tuning phase (`FinetuneTrainer`) starts from.
+        self.base_critic_params = getattr(base.state, "critic_params", None)
         del base
         key = jax.random.fold_in(jax.random.PRNGKey(int(cfg["run"]["seed"])), 1)
         self._train_key, self._eval_key = jax.random.split(key)
@@ -424,12 +427,74 @@ class AdaptTrainer(_Trainer):
         # Deployment at the randomisation the base policy finished with.
         beta = self.env.rand.beta(self.base_env_steps)
         s = self.state
-        run = functools.partial(self._evaluate, s.adapter_vars, s.policy_params, key, self.eval_envs, beta)
-        out = _to_numpy(run(1, False))
-        out.update({f"async_{k}": v for k, v in _to_numpy(run(self.refresh_every, False)).items()})
-        # The frozen base policy with the privileged z on the same envs (same key and beta).
-        out.update({f"base_{k}": v for k, v in _to_numpy(run(1, True)).items()})
-        return out
+        return _deployment_evaluation(self, s.adapter_vars, s.policy_params, s.policy_params, key, beta)
+
+
+def _deployment_evaluation(trainer, adapter_vars, policy_params, reference_params, key, beta) -> dict:
+    """The three deployment variants on the same envs (same key and beta): `policy_params`
+    on z_hat refreshed every step and every `trainer.refresh_every` steps (`async_`), and
+    `reference_params` with the encoder's privileged z (`base_`)."""
+
+    def run(params, refresh_every, privileged):
+        args = (adapter_vars, params, key, trainer.eval_envs, beta, refresh_every, privileged)
+        return _to_numpy(trainer._evaluate(*args))
+
+    out = run(policy_params, 1, False)
+    out.update({f"async_{k}": v for k, v in run(policy_params, trainer.refresh_every, False).items()})
+    out.update({f"base_{k}": v for k, v in run(reference_params, 1, True).items()})
+    return out
+
+
+class FinetuneTrainer(_Trainer):
+    """RMA's optional third phase (report 4.1.5, 6.2): the PPO base policy fine-tuned while
+    it acts on the frozen adapter's z_hat (`rma.finetune`). Built from the base policy's
+    checkpoint (its privileged critic) and the adapter's (the adapter and the policy it
+    was trained against); `[finetune]` sets its length and learning rate, `[ppo]` the rest.
+
+    `evaluate` is the adaptation phase's deployment evaluation with the fine-tuned policy:
+    z_hat only, refreshed every step (`success_once`, ...) and every `refresh_every` steps
+    (`async_success_once`, ...); `base_success_once`, ... is the policy before fine-tuning
+    with the encoder's z on the same envs, the privileged reference.
+    """
+
+    def __init__(self, config_json: str, base_checkpoint_dir: str, adapter_checkpoint_dir: str):
+        cfg = json.loads(config_json)
+        if cfg["train"].get("algorithm", "ppo") != "ppo":
+            raise ValueError("fine-tuning against the adapter needs a PPO base policy (train.algorithm = \"ppo\")")
+        adapt = AdaptTrainer(config_json, base_checkpoint_dir)
+        adapt.load_checkpoint(adapter_checkpoint_dir)
+        self.env, self.actor, self.adapter, self.adapt_cfg = adapt.env, adapt.actor, adapt.adapter, adapt.adapt_cfg
+        self.base_env_steps, self.refresh_every = adapt.base_env_steps, adapt.refresh_every
+        self.eval_envs = adapt.eval_envs
+        # The deployment evaluation, compiled as the adaptation phase compiles it.
+        self._evaluate = adapt._evaluate
+        self.ppo_cfg = dataclasses.replace(_ppo_config(cfg), learning_rate=float(cfg["finetune"]["learning_rate"]))
+        _, critic, _, _, _ = make_ppo(self.env, self.ppo_cfg)
+        init, train_iteration = make_finetune(
+            self.env,
+            self.actor,
+            critic,
+            self.adapter,
+            self.ppo_cfg,
+            use_depth=self.adapt_cfg.use_depth,
+            ramp_start_step=self.base_env_steps,
+        )
+        frozen = (adapt.state.policy_params, adapt.base_critic_params, adapt.state.adapter_vars)
+        del adapt  # its env states
+        key = jax.random.fold_in(jax.random.PRNGKey(int(cfg["run"]["seed"])), 2)
+        self._train_key, self._eval_key = jax.random.split(key)
+        self._build_data_parallel(init, train_iteration, self.ppo_cfg.num_envs, *frozen)
+        self.evaluations = 0
+
+    @property
+    def env_steps_per_iteration(self) -> int:
+        return self.ppo_cfg.batch_size
+
+    def evaluate(self) -> dict[str, np.ndarray]:
+        key = self._next_eval_key()
+        beta = self.env.rand.beta(self.base_env_steps)
+        s = self.state
+        return _deployment_evaluation(self, s.adapter_vars, s.actor_params, s.base_actor_params, key, beta)
 
 
 def render_pair(config_json: str, size: int) -> tuple[bytes, bytes]:

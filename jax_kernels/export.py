@@ -5,7 +5,8 @@ deterministic policy rolled out on fresh envs, handed to Rust a chunk of steps a
 `api.make_trainer` for base and pretraining checkpoints (PPO: the mean action; SAC and
 Bi-GRASP: tanh of the mean, as their evaluations act), `api.AdaptTrainer` for adapter
 checkpoints (the deployment: the frozen policy acts on the adapter's z_hat, refreshed
-every step; no privileged input reaches it). It resets `num_envs` envs with the keys
+every step; no privileged input reaches it) and `api.FinetuneTrainer` for fine-tuning
+checkpoints (the same deployment with the fine-tuned policy). It resets `num_envs` envs with the keys
 `jax.random.split(jax.random.PRNGKey(seed), num_envs)` at the randomisation ramp factor
 the policy's evaluations use, and iterating over it runs one jitted `lax.scan` of
 `chunk_steps` env steps per chunk (compiled once and called again and again; the last
@@ -31,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_kernels.api import AdaptTrainer, make_trainer
+from jax_kernels.api import AdaptTrainer, FinetuneTrainer, make_trainer
 from jax_kernels.envs import batched_step
 from jax_kernels.rma.policy import network_input
 
@@ -103,11 +104,15 @@ class TrajectoryExport:
         cfg = req["config"]
         config_json = json.dumps(cfg)
         phase = req["phase"]
-        if phase == "adaptation":
-            trainer = AdaptTrainer(config_json, req["base_checkpoint"])
+        if phase in ("adaptation", "finetune"):
+            if phase == "adaptation":
+                trainer = AdaptTrainer(config_json, req["base_checkpoint"])
+            else:
+                trainer = FinetuneTrainer(config_json, req["base_checkpoint"], req["adapter_checkpoint"])
             trainer.load_checkpoint(req["checkpoint"])
             act = _deployed_policy(trainer)
-            self.params = (trainer.state.adapter_vars, trainer.state.policy_params)
+            policy = trainer.state.policy_params if phase == "adaptation" else trainer.state.actor_params
+            self.params = (trainer.state.adapter_vars, policy)
             beta = trainer.env.rand.beta(trainer.base_env_steps)
         else:
             trainer = make_trainer(config_json)

@@ -72,8 +72,8 @@ def test_ppo_loss_matches_numpy():
     old_value = rng.normal(size=B).astype(np.float32)
     adv = rng.normal(size=B).astype(np.float32)
     returns = rng.normal(size=B).astype(np.float32)
-    batch = tuple(jnp.asarray(x) for x in (obs, action, old_log_prob, old_value, adv, returns))
-    total, aux = ppo_loss(a_params, c_params, actor, critic, batch, cfg)
+    batch = tuple(jnp.asarray(x) for x in (obs, action, old_log_prob, old_value, adv, returns, obs))
+    total, aux = ppo_loss(a_params, c_params, actor.apply, critic.apply, batch, cfg)
 
     p = jax.tree.map(np.asarray, a_params["params"])
     mean = numpy_mlp(p["MLP_0"], obs)

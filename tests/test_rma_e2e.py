@@ -1,6 +1,6 @@
 """Bimanual RMA: the pipeline end to end through the CLI (base policy with encoder ->
-adapter -> deployment), then the phases' kernels in process on that run's resolved
-config (report Eq. 7 and Algorithm 2).
+adapter -> deployment -> fine-tuning on z_hat), then the phases' kernels in process on
+that run's resolved config (report Eq. 7, Algorithm 2 and 4.1.5).
 
 The in-process trainers are built from the run's own `config.toml`, so they compile the
 programs the CLI run compiled: XLA's persistent cache serves them, and the checks below
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import tomllib
 
 import jax
@@ -19,6 +20,7 @@ import pyarrow.ipc as ipc
 import pytest
 
 from test_cli_e2e import cli
+from test_resume import read_rows, untimed
 
 ADAPT_ITERATIONS = 8
 
@@ -53,8 +55,26 @@ def test_rma_pipeline_chains_base_adaptation_and_deployment(rma_run):
         for key in ("success_once", "success_at_end", "episode_return"):
             assert math.isfinite(deploy[variant + key]), variant + key
         assert deploy[variant + "episode_length"] == 20, variant
-    for name in ("best", "latest", "adapter_best", "adapter_latest"):
+    for name in ("best", "latest", "adapter_best", "adapter_latest", "finetune_best", "finetune_latest"):
         assert (out / "checkpoints" / name / "manifest.json").is_file(), name
+
+
+def test_finetune_phase_follows_adaptation_with_deployment_evaluations(rma_run):
+    out, summary, _ = rma_run
+    finetune = summary["finetune"]
+    assert finetune["iterations"] == 4 and finetune["env_steps"] == 320
+    metrics = _rows(out / "finetune_metrics.arrow")
+    assert [r["iteration"] for r in metrics] == [1, 2, 3, 4]
+    for r in metrics:
+        for key in ("pg_loss", "v_loss", "approx_kl", "reward_mean", "action_std"):
+            assert math.isfinite(r[key]), key
+        assert r["minibatches_applied"] >= 1 and r["rand_beta"] == 1.0
+    (deploy,) = _rows(out / "finetune_eval.arrow")
+    assert deploy["iteration"] == 4
+    for variant in ("", "async_", "base_"):
+        assert math.isfinite(deploy[variant + "episode_return"]), variant
+        assert deploy[variant + "episode_length"] == 20, variant
+    assert json.loads((out / "phases.json").read_text())["finetune"]["iterations"] == 4
 
 
 def test_ppo_with_encoder_updates_the_encoder_and_sees_the_privileged_vector(rma_run):
@@ -150,9 +170,109 @@ def test_deployment_never_reads_the_privileged_vector(adapter_trainer):
     assert not np.array_equal(base["episode_return"], clean["episode_return"])
 
 
+def test_eval_of_a_deployment_checkpoint_says_where_its_evaluations_are(rma_run):
+    out, _, _ = rma_run
+    for name, table in (("adapter_best", "adaptation_eval.arrow"), ("finetune_latest", "finetune_eval.arrow")):
+        proc = cli("eval", str(out), "--checkpoint", name, check=False)
+        assert proc.returncode == 2, proc.stderr
+        assert f"`{name}` is a" in proc.stderr and table in proc.stderr, proc.stderr
+
+
+@pytest.fixture(scope="module")
+def finetune_trainer(rma_run):
+    """The fine-tuning phase as the CLI built it: on `best` and the adapter it chose."""
+    from jax_kernels.api import FinetuneTrainer
+
+    out, summary, config_json = rma_run
+    adapter = summary["adaptation"]["best_checkpoint"]
+    return FinetuneTrainer(config_json, str(out / "checkpoints" / "best"), str(out / "checkpoints" / adapter))
+
+
+def _copy(tree):
+    return jax.tree.map(lambda x: np.array(x, copy=True), jax.device_get(tree))
+
+
+def test_finetune_trains_the_policy_on_z_hat_and_keeps_adapter_and_encoder(rma_run, finetune_trainer):
+    out, _, config_json = rma_run
+    trainer = finetune_trainer
+    before = _copy(trainer.state)
+    metrics = trainer.train_iteration()
+    # The in-process iteration is the CLI run's first fine-tuning iteration, bit for bit.
+    first = _rows(out / "finetune_metrics.arrow")[0]
+    for key in ("pg_loss", "v_loss", "approx_kl", "reward_mean", "explained_variance"):
+        assert float(metrics[key]) == first[key], key
+    after = jax.device_get(trainer.state)
+
+    def equal(a, b):
+        return all(jax.tree.leaves(jax.tree.map(lambda x, y: bool(np.array_equal(x, y)), a, b)))
+
+    # Frozen: the adapter (weights and batch statistics), the actor's encoder, the reference.
+    assert equal(after.adapter_vars, before.adapter_vars)
+    assert equal(after.actor_params["params"]["encoder"], before.actor_params["params"]["encoder"])
+    assert equal(after.base_actor_params, before.base_actor_params)
+    assert equal(before.base_actor_params, before.actor_params), "fine-tuning starts from the adapted policy"
+    # Trained: the policy layers and the privileged critic.
+    assert not equal(after.actor_params["params"]["policy"], before.actor_params["params"]["policy"])
+    assert not equal(after.critic_params, before.critic_params)
+    # Where it starts: the adapter checkpoint's policy and the base checkpoint's critic.
+    from jax_kernels.api import PpoTrainer
+
+    base = PpoTrainer(config_json)
+    base.load_checkpoint(str(out / "checkpoints" / "best"))
+    assert equal(jax.device_get(base.state.critic_params), before.critic_params)
+    assert equal(jax.device_get(base.state.actor_params), before.actor_params)
+
+
+def test_finetuned_actor_never_reads_the_privileged_vector(finetune_trainer):
+    """With the actor's encoder poisoned, the fine-tuning iteration is the same bit for
+    bit: the actor sees [x, g, z_hat] only (the critic's own encoder does read e, s)."""
+    trainer = finetune_trainer
+    state = _copy(trainer.state)
+    poisoned = jax.tree.map(lambda x: x * np.nan, state.actor_params["params"]["encoder"])
+    params = dict(state.actor_params, params=dict(state.actor_params["params"], encoder=poisoned))
+    # Placed as the trainer places its state: the compiled iteration serves all three.
+    put = lambda s: jax.device_put(s, trainer._shardings)  # noqa: E731
+    _, clean = trainer._train_iteration(put(state))
+    _, dirty = trainer._train_iteration(put(state.replace(actor_params=params)))
+    for k in clean:
+        np.testing.assert_array_equal(np.asarray(clean[k]), np.asarray(dirty[k]), err_msg=k)
+    poisoned_critic = jax.tree.map(lambda x: x * np.nan, state.critic_params["params"]["encoder"])
+    critic = dict(state.critic_params, params=dict(state.critic_params["params"], encoder=poisoned_critic))
+    _, blind = trainer._train_iteration(put(state.replace(critic_params=critic)))
+    assert not np.isfinite(float(blind["v_loss"])), "the critic's value goes through the privileged encoder"
+
+
+def test_finetune_cut_after_its_checkpoint_resumes_to_the_uninterrupted_run(rma_run, tmp_path):
+    """A run stopped in the fine-tuning phase after its iteration-2 checkpoint, its tables
+    already holding later rows (what a SIGKILL there leaves; tests/test_resume.py kills real
+    processes), goes on with `run --resume` from that checkpoint: the earlier phases are
+    skipped, the later rows cut back and made again, and the end is the uninterrupted
+    run's, bit for bit."""
+    reference, _, _ = rma_run
+    out = tmp_path / "rma"
+    shutil.copytree(reference, out)
+    (out / "summary.json").unlink()  # written when a run ends
+    phases = json.loads((out / "phases.json").read_text())
+    del phases["finetune"]
+    (out / "phases.json").write_text(json.dumps(phases))
+    ckpt = out / "checkpoints"
+    shutil.rmtree(ckpt / "finetune_best")
+    shutil.rmtree(ckpt / "finetune_latest")
+    (ckpt / ".finetune_latest.prev").rename(ckpt / "finetune_latest")
+    assert json.loads((ckpt / "finetune_latest" / "manifest.json").read_text())["iteration"] == 2
+    proc = cli("--json", "run", "--resume", str(out))
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["finetune"]["iterations"] == 4 and summary["adaptation"]["iterations"] == 2
+    assert "resuming" in proc.stderr and "finetune_latest" in proc.stderr, proc.stderr
+    for table in ("finetune_metrics.arrow", "finetune_eval.arrow"):
+        assert untimed(read_rows(out / table)) == untimed(read_rows(reference / table)), table
+    assert read_rows(out / "adaptation_metrics.arrow") == read_rows(reference / "adaptation_metrics.arrow")
+
+
 @pytest.mark.parametrize(
     "overrides, message",
     [
+        (["adaptation.enabled=false"], "key `finetune.enabled` = true"),
         (["encoder.enabled=false"], "key `adaptation.enabled` = true"),
         (["task.history_length=10"], "key `task.history_length` = 10"),
         (["adaptation.use_depth=true"], "key `adaptation.use_depth` = true"),

@@ -91,6 +91,8 @@ class Transition(NamedTuple):
     success: jax.Array
     episode_return: jax.Array
     stage: jax.Array
+    # The critic's input where it differs from the actor's (`obs`); None: the same.
+    critic_obs: Any = None
 
 
 def gaussian_log_prob(mean, log_std, x):
@@ -124,17 +126,23 @@ def action_bound_loss(mean):
     return jnp.sum(jnp.square(jnp.maximum(jnp.abs(mean) - 1.0, 0.0)), axis=-1).mean()
 
 
-def ppo_loss(actor_params, critic_params, actor, critic, batch, cfg: PpoConfig):
-    """Clipped PPO loss; returns (total, aux dict)."""
-    obs, action, old_log_prob, old_value, advantages, returns = batch
-    mean, log_std = actor.apply(actor_params, obs)
+def ppo_loss(actor_params, critic_params, policy, value_fn, batch, cfg: PpoConfig):
+    """Clipped PPO loss; returns (total, aux dict).
+
+    `policy(params, actor_input) -> (mean, log_std)` and `value_fn(params, critic_input)`:
+    the two networks' inputs may differ (the fine-tuning phase's actor sees the adapter's
+    z_hat, its critic the privileged vector). `batch`: (actor_input, action, old_log_prob,
+    old_value, advantages, returns, critic_input).
+    """
+    obs, action, old_log_prob, old_value, advantages, returns, critic_obs = batch
+    mean, log_std = policy(actor_params, obs)
     log_prob = gaussian_log_prob(mean, log_std, action)
     log_ratio = log_prob - old_log_prob
     ratio = jnp.exp(log_ratio)
     if cfg.normalize_advantages:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     pg_loss = jnp.maximum(-advantages * ratio, -advantages * jnp.clip(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)).mean()
-    value = critic.apply(critic_params, obs)
+    value = value_fn(critic_params, critic_obs)
     if cfg.clip_value_loss:
         clipped = old_value + jnp.clip(value - old_value, -cfg.clip_coef, cfg.clip_coef)
         v_loss = 0.5 * jnp.maximum((value - returns) ** 2, (clipped - returns) ** 2).mean()
@@ -147,6 +155,93 @@ def ppo_loss(actor_params, critic_params, actor, critic, batch, cfg: PpoConfig):
     approx_kl = ((ratio - 1.0) - log_ratio).mean()
     clip_frac = (jnp.abs(ratio - 1.0) > cfg.clip_coef).mean()
     return total, dict(pg_loss=pg_loss, v_loss=v_loss, entropy=entropy, approx_kl=approx_kl, clip_frac=clip_frac)
+
+
+def make_optimiser(cfg: PpoConfig):
+    return optax.chain(
+        optax.clip_by_global_norm(cfg.max_grad_norm),
+        optax.adam(cfg.learning_rate, eps=cfg.adam_eps),
+    )
+
+
+def make_ppo_update(policy, value_fn, optimiser, cfg: PpoConfig):
+    """`update(actor_params, critic_params, opt_state, traj, key) -> ((actor_params,
+    critic_params), opt_state, stats)`: GAE, then `update_epochs` passes of shuffled
+    minibatches with the KL early stop. `traj.critic_obs` None: the critic sees `traj.obs`."""
+
+    def update(actor_params, critic_params, opt_state, traj: Transition, key):
+        critic_obs = traj.obs if traj.critic_obs is None else traj.critic_obs
+        next_values = value_fn(critic_params, traj.final_obs)
+        advantages, returns = compute_gae(
+            traj.reward, traj.value, next_values, traj.done, traj.terminated, cfg.gamma, cfg.gae_lambda
+        )
+        flat = jax.tree.map(
+            lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]),
+            (traj.obs, traj.action, traj.log_prob, traj.value, advantages, returns, critic_obs),
+        )
+
+        def minibatch_step(carry, batch):
+            params, opt_state, stop = carry
+            grad_fn = jax.value_and_grad(
+                lambda p: ppo_loss(p[0], p[1], policy, value_fn, batch, cfg), has_aux=True
+            )
+            (loss, aux), grads = grad_fn(params)
+            updates, new_opt_state = optimiser.update(grads, opt_state, params)
+            new_params = optax.apply_updates(params, updates)
+            # KL early stop: once a minibatch exceeds target_kl, skip the rest of the update.
+            params, opt_state = jax.tree.map(
+                lambda new, old: jnp.where(stop, old, new), (new_params, new_opt_state), (params, opt_state)
+            )
+            applied = ~stop
+            stop = stop | (aux["approx_kl"] > cfg.target_kl)
+            aux = dict(aux, loss=loss, applied=applied.astype(jnp.float32))
+            return (params, opt_state, stop), aux
+
+        def epoch(carry, k):
+            perm = jax.random.permutation(k, cfg.batch_size)
+            batches = jax.tree.map(
+                lambda x: x[perm].reshape((cfg.num_minibatches, cfg.minibatch_size) + x.shape[1:]), flat
+            )
+            return jax.lax.scan(minibatch_step, carry, batches)
+
+        params = (actor_params, critic_params)
+        (params, opt_state, _), aux = jax.lax.scan(
+            epoch, (params, opt_state, jnp.zeros((), bool)), jax.random.split(key, cfg.update_epochs)
+        )
+        applied = aux.pop("applied")
+        n_applied = jnp.maximum(applied.sum(), 1.0)
+        stats = {k: (v * applied).sum() / n_applied for k, v in aux.items()}
+        stats["minibatches_applied"] = applied.sum()
+        var_returns = returns.var()
+        stats["explained_variance"] = jnp.where(
+            var_returns > 0, 1.0 - (returns - traj.value).var() / var_returns, 0.0
+        )
+        return params, opt_state, stats
+
+    return update
+
+
+def rollout_metrics(traj: Transition, log_std, spec) -> dict:
+    """Per-iteration statistics of a rollout: episodes that ended in it, rewards, stages and
+    the policy's current noise (`log_std`)."""
+    done = traj.done
+    n_done = done.sum()
+    safe = jnp.maximum(n_done, 1.0)
+    metrics = dict(
+        reward_mean=traj.reward.mean(),
+        episodes_done=n_done,
+        episode_return=(traj.episode_return * done).sum() / safe,
+        success_once=(traj.success_once * done).sum() / safe,
+        success_at_end=(traj.success * done).sum() / safe,
+        nonfinite_resets=traj.terminated.sum(),
+        stage_mean=traj.stage.mean(),
+        stage_max=traj.stage.max().astype(jnp.float32),
+        action_std=jnp.exp(log_std).mean(),
+    )
+    if spec.gripper_actions:
+        # Whether the grippers' noise can still reach "close" (the mean is over all actions).
+        metrics["gripper_action_std"] = jnp.exp(log_std[..., list(spec.gripper_actions)]).mean()
+    return metrics
 
 
 def initial_log_std(spec, cfg: PpoConfig) -> float | tuple[float, ...]:
@@ -183,10 +278,8 @@ def make_ppo(env, cfg: PpoConfig, env_layout: Callable | None = None):
     def final_input(env_state):
         return network_input(env_state, cfg.encoder, final=True)
 
-    optimiser = optax.chain(
-        optax.clip_by_global_norm(cfg.max_grad_norm),
-        optax.adam(cfg.learning_rate, eps=cfg.adam_eps),
-    )
+    optimiser = make_optimiser(cfg)
+    update = make_ppo_update(actor.apply, critic.apply, optimiser, cfg)
     v_reset = jax.vmap(env.reset)
     v_step = batched_step(env)
     if cfg.batch_size % cfg.num_minibatches:
@@ -236,78 +329,18 @@ def make_ppo(env, cfg: PpoConfig, env_layout: Callable | None = None):
         (env_state, key), traj = jax.lax.scan(one_step, (start, state.key), None, length=cfg.rollout_steps)
         return env_state, key, traj
 
-    def update(state: PpoState, traj: Transition, key):
-        next_values = critic.apply(state.critic_params, traj.final_obs)
-        advantages, returns = compute_gae(
-            traj.reward, traj.value, next_values, traj.done, traj.terminated, cfg.gamma, cfg.gae_lambda
-        )
-        flat = jax.tree.map(
-            lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]),
-            (traj.obs, traj.action, traj.log_prob, traj.value, advantages, returns),
-        )
-
-        def minibatch_step(carry, batch):
-            params, opt_state, stop = carry
-            grad_fn = jax.value_and_grad(
-                lambda p: ppo_loss(p[0], p[1], actor, critic, batch, cfg), has_aux=True
-            )
-            (loss, aux), grads = grad_fn(params)
-            updates, new_opt_state = optimiser.update(grads, opt_state, params)
-            new_params = optax.apply_updates(params, updates)
-            # KL early stop: once a minibatch exceeds target_kl, skip the rest of the update.
-            params, opt_state = jax.tree.map(
-                lambda new, old: jnp.where(stop, old, new), (new_params, new_opt_state), (params, opt_state)
-            )
-            applied = ~stop
-            stop = stop | (aux["approx_kl"] > cfg.target_kl)
-            aux = dict(aux, loss=loss, applied=applied.astype(jnp.float32))
-            return (params, opt_state, stop), aux
-
-        def epoch(carry, k):
-            perm = jax.random.permutation(k, cfg.batch_size)
-            batches = jax.tree.map(
-                lambda x: x[perm].reshape((cfg.num_minibatches, cfg.minibatch_size) + x.shape[1:]), flat
-            )
-            return jax.lax.scan(minibatch_step, carry, batches)
-
-        params = (state.actor_params, state.critic_params)
-        (params, opt_state, _), aux = jax.lax.scan(
-            epoch, (params, state.opt_state, jnp.zeros((), bool)), jax.random.split(key, cfg.update_epochs)
-        )
-        applied = aux.pop("applied")
-        n_applied = jnp.maximum(applied.sum(), 1.0)
-        stats = {k: (v * applied).sum() / n_applied for k, v in aux.items()}
-        stats["minibatches_applied"] = applied.sum()
-        var_returns = returns.var()
-        stats["explained_variance"] = jnp.where(
-            var_returns > 0, 1.0 - (returns - traj.value).var() / var_returns, 0.0
-        )
-        return params, opt_state, stats
-
     def train_iteration(state: PpoState):
         env_state, key, traj = rollout(state)
         key, k_update = jax.random.split(key)
-        (actor_params, critic_params), opt_state, stats = update(state, traj, k_update)
-        done = traj.done
-        n_done = done.sum()
-        safe = jnp.maximum(n_done, 1.0)
+        (actor_params, critic_params), opt_state, stats = update(
+            state.actor_params, state.critic_params, state.opt_state, traj, k_update
+        )
         _, log_std = actor.apply(actor_params, traj.obs[0, :1])
         metrics = dict(
             stats,
-            reward_mean=traj.reward.mean(),
-            episodes_done=n_done,
-            episode_return=(traj.episode_return * done).sum() / safe,
-            success_once=(traj.success_once * done).sum() / safe,
-            success_at_end=(traj.success * done).sum() / safe,
-            nonfinite_resets=traj.terminated.sum(),
-            stage_mean=traj.stage.mean(),
-            stage_max=traj.stage.max().astype(jnp.float32),
-            action_std=jnp.exp(log_std).mean(),
+            **rollout_metrics(traj, log_std, env.spec),
             rand_beta=env.rand.beta(state.iteration * cfg.batch_size),
         )
-        if env.spec.gripper_actions:
-            # Whether the grippers' noise can still reach "close" (the mean is over all actions).
-            metrics["gripper_action_std"] = jnp.exp(log_std[..., list(env.spec.gripper_actions)]).mean()
         new_state = PpoState(actor_params, critic_params, opt_state, env_state, key, state.iteration + 1)
         return new_state, metrics
 

@@ -78,7 +78,7 @@ struct ExportArgs {
     /// Value of the run_id column (default: the run directory's name).
     #[arg(long)]
     run_id: Option<String>,
-    /// Trajectories: the checkpoint to roll out, any phase's (best, latest, adapter_best, adapter_latest, pretrain_latest, ...).
+    /// Trajectories: the checkpoint to roll out, any phase's (best, latest, adapter_best, adapter_latest, finetune_best, pretrain_latest, ...).
     #[arg(long, default_value = "best")]
     checkpoint: String,
     /// Trajectories: parallel envs (default: the run's eval.num_envs).

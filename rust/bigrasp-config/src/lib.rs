@@ -75,6 +75,8 @@ pub struct PipelineConfig {
     #[serde(default)]
     pub adaptation: AdaptationConfig,
     #[serde(default)]
+    pub finetune: FinetuneConfig,
+    #[serde(default)]
     pub sac: SacConfig,
     #[serde(default)]
     pub preference: PreferenceConfig,
@@ -218,6 +220,27 @@ impl Default for AdaptationConfig {
             eval_every: 10,
             ramp: AdaptationRamp::Continue,
         }
+    }
+}
+
+/// RMA's optional third phase (report 4.1.5, 6.2) after adaptation: PPO fine-tunes the
+/// base policy while it acts on the frozen adapter's z_hat (the adapter and the actor's
+/// encoder stay as they are; the critic keeps the privileged input). `[ppo]` gives every
+/// other hyperparameter; the evaluations are deployment evaluations, as adaptation's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FinetuneConfig {
+    pub enabled: bool,
+    pub total_env_steps: u64,
+    /// Lower than the base phase's: the policy starts trained and should move little.
+    pub learning_rate: f64,
+    /// Fine-tuning iterations between deployment evaluations (0: only at the end).
+    pub eval_every: u32,
+}
+
+impl Default for FinetuneConfig {
+    fn default() -> Self {
+        Self { enabled: false, total_env_steps: 10_000_000, learning_rate: 1e-4, eval_every: 10 }
     }
 }
 
@@ -521,13 +544,14 @@ impl PipelineConfig {
         self.train.total_env_steps.div_ceil(self.steps_per_iteration()).max(1)
     }
 
-    /// This config with the `ppo`, `sac` and `adaptation` learning rates times `factor`
+    /// This config with the `ppo`, `sac`, `adaptation` and `finetune` learning rates times `factor`
     /// (a rollback after non-finite losses).
     pub fn with_learning_rates_scaled(&self, factor: f64) -> Self {
         let mut cfg = self.clone();
         cfg.ppo.learning_rate *= factor;
         cfg.sac.learning_rate *= factor;
         cfg.adaptation.learning_rate *= factor;
+        cfg.finetune.learning_rate *= factor;
         cfg
     }
 
@@ -761,6 +785,23 @@ impl PipelineConfig {
                 ));
             }
         }
+        let t = &self.finetune;
+        check!("finetune.total_env_steps", t.total_env_steps, |v| v >= 1, "at least 1");
+        check!("finetune.learning_rate", t.learning_rate, |v: f64| v > 0.0 && v <= 1.0, "greater than 0, at most 1");
+        if t.enabled && !a.enabled {
+            return Err(range(
+                "finetune.enabled",
+                "true".into(),
+                "true only with adaptation.enabled = true (the policy is fine-tuned on the adapter's z_hat)",
+            ));
+        }
+        if t.enabled && self.train.algorithm != Algorithm::Ppo {
+            return Err(range(
+                "finetune.enabled",
+                "true".into(),
+                "true only with train.algorithm = \"ppo\" (the fine-tuning phase is PPO on the base policy)",
+            ));
+        }
         let batch = self.steps_per_iteration();
         if self.train.algorithm == Algorithm::Ppo && !batch.is_multiple_of(u64::from(p.num_minibatches)) {
             return Err(ConfigError::Inconsistent {
@@ -859,6 +900,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
         randomization: RandomizationConfig::default(),
         encoder: EncoderConfig::default(),
         adaptation: AdaptationConfig::default(),
+        finetune: FinetuneConfig::default(),
         sac: SacConfig::default(),
         preference: PreferenceConfig::default(),
         scripted_teacher: ScriptedTeacherConfig::default(),
@@ -971,6 +1013,26 @@ mod tests {
             }
         }
         assert!(n >= 9, "found {n} pipelines in {}", dir.display());
+    }
+
+    #[test]
+    fn finetune_needs_an_adapter_and_ppo() {
+        let rma = ["encoder.enabled=true", "task.history_length=50", "adaptation.enabled=true"];
+        let with = |extra: &[&'static str]| -> Vec<&'static str> { [&rma[..], extra].concat() };
+        let cfg = parse_str(MINIMAL, &with(&["finetune.enabled=true", "finetune.total_env_steps=640"])).unwrap();
+        assert!(cfg.finetune.enabled && cfg.finetune.total_env_steps == 640);
+        assert_eq!(cfg.finetune.learning_rate, 1e-4);
+        let err = parse_str(MINIMAL, &["finetune.enabled=true"]).unwrap_err().to_string();
+        assert!(err.contains("key `finetune.enabled` = true") && err.contains("adaptation.enabled = true"), "{err}");
+        let err =
+            parse_str(MINIMAL, &with(&["finetune.enabled=true", "train.algorithm=\"sac\""])).unwrap_err().to_string();
+        assert!(err.contains("key `finetune.enabled` = true") && err.contains("train.algorithm = \"ppo\""), "{err}");
+        let err = parse_str(MINIMAL, &["finetune.learning_rate=0"]).unwrap_err().to_string();
+        assert!(err.contains("key `finetune.learning_rate` = 0"), "{err}");
+        let err = parse_str(MINIMAL, &["finetune.steps=3"]).unwrap_err().to_string();
+        assert!(err.contains("steps"), "{err}");
+        // A rollback scales the fine-tuning learning rate with the others.
+        assert_eq!(cfg.with_learning_rates_scaled(0.5).finetune.learning_rate, 5e-5);
     }
 
     #[test]

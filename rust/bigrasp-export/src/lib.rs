@@ -249,15 +249,27 @@ fn export_trajectories(
         return Err(no_checkpoint(run, name, "")?);
     }
     let phase = schema::checkpoint_phase(name);
-    // An adapter checkpoint holds the frozen policy, but its trainer is built on a base one.
-    let base = if phase == schema::PHASE_ADAPTATION {
-        let base = ["best", "latest"].into_iter().find(|b| run.checkpoint(b).join(CHECKPOINT_MANIFEST).is_file());
-        match base {
-            Some(b) => Some(run.checkpoint(b)),
-            None => return Err(no_checkpoint(run, "best", " (an adapter checkpoint's base policy)")?),
+    // An adapter checkpoint holds the frozen policy, but its trainer is built on a base one;
+    // a fine-tuning one's on a base and an adapter one.
+    let complete = |names: [&'static str; 2]| {
+        names.into_iter().find(|b| run.checkpoint(b).join(CHECKPOINT_MANIFEST).is_file()).map(|b| run.checkpoint(b))
+    };
+    let (base, adapter) = match phase {
+        schema::PHASE_ADAPTATION | schema::PHASE_FINETUNE => {
+            let Some(base) = complete(["best", "latest"]) else {
+                return Err(no_checkpoint(run, "best", &format!(" (a {phase} checkpoint's base policy)"))?);
+            };
+            let adapter = if phase == schema::PHASE_FINETUNE {
+                match complete(["adapter_best", "adapter_latest"]) {
+                    Some(a) => Some(a),
+                    None => return Err(no_checkpoint(run, "adapter_best", " (a finetune checkpoint's adapter)")?),
+                }
+            } else {
+                None
+            };
+            (Some(base), adapter)
         }
-    } else {
-        None
+        _ => (None, None),
     };
     if opts.depth && !cfg.task.depth_cameras {
         return Err(ExportError::BadInput(format!(
@@ -276,6 +288,7 @@ fn export_trajectories(
         "checkpoint": dir,
         "phase": phase,
         "base_checkpoint": base,
+        "adapter_checkpoint": adapter,
         "num_envs": num_envs,
         "steps": opts.steps.unwrap_or(0),
         "seed": opts.seed,

@@ -17,17 +17,23 @@ pub const PHASE: &str = "phase";
 pub const PHASE_PRETRAIN: &str = "pretrain";
 pub const PHASE_BASE: &str = "base";
 pub const PHASE_ADAPTATION: &str = "adaptation";
+pub const PHASE_FINETUNE: &str = "finetune";
 
 /// (phase, file) of the per-iteration metrics tables.
-pub const METRICS_TABLES: [(&str, &str); 3] = [
+pub const METRICS_TABLES: [(&str, &str); 4] = [
     (PHASE_PRETRAIN, "pretrain_metrics.arrow"),
     (PHASE_BASE, "metrics.arrow"),
     (PHASE_ADAPTATION, "adaptation_metrics.arrow"),
+    (PHASE_FINETUNE, "finetune_metrics.arrow"),
 ];
 
 /// (phase, file) of the evaluation tables.
-pub const EVAL_TABLES: [(&str, &str); 3] =
-    [(PHASE_PRETRAIN, "pretrain_eval.arrow"), (PHASE_BASE, "eval.arrow"), (PHASE_ADAPTATION, "adaptation_eval.arrow")];
+pub const EVAL_TABLES: [(&str, &str); 4] = [
+    (PHASE_PRETRAIN, "pretrain_eval.arrow"),
+    (PHASE_BASE, "eval.arrow"),
+    (PHASE_ADAPTATION, "adaptation_eval.arrow"),
+    (PHASE_FINETUNE, "finetune_eval.arrow"),
+];
 
 pub const PREFERENCES_TABLE: &str = "preferences.arrow";
 
@@ -37,6 +43,8 @@ pub fn checkpoint_phase(name: &str) -> &'static str {
         PHASE_PRETRAIN
     } else if name.starts_with("adapter_") {
         PHASE_ADAPTATION
+    } else if name.starts_with("finetune_") {
+        PHASE_FINETUNE
     } else {
         PHASE_BASE
     }

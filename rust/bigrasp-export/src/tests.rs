@@ -421,6 +421,22 @@ fn export_trajectories_streams_chunks_and_checks_its_input() {
     assert_eq!(batches.len(), 3);
     assert_eq!(batches[0].column_by_name("phase").unwrap().as_string::<i32>().value(0), "adaptation");
 
+    // A fine-tuning checkpoint: phase finetune, built on the base `best` and an adapter one.
+    let out = dir.path().join("finetune.arrow");
+    let mut opts = options(What::Trajectories, Format::Arrow, &out);
+    opts.checkpoint = "finetune_latest".into();
+    let err = export(&backend, &cfg, &run, &opts).unwrap_err().to_string();
+    assert!(err.contains("no complete checkpoint `finetune_latest`"), "{err}");
+    publish_checkpoint(&run.checkpoint("finetune_latest"), &serde_json::json!({"iteration": 4}), |_| Ok(())).unwrap();
+    let s = export(&backend, &cfg, &run, &opts).unwrap();
+    assert_eq!((s.phases[0].as_str(), s.iteration), ("finetune", Some(4)));
+    let req = backend.request.borrow().clone().unwrap();
+    assert!(req["base_checkpoint"].as_str().unwrap().ends_with("checkpoints/best"));
+    assert!(req["adapter_checkpoint"].as_str().unwrap().ends_with("checkpoints/adapter_latest"));
+    std::fs::remove_dir_all(run.checkpoint("finetune_latest")).unwrap();
+    let mut opts = options(What::Trajectories, Format::Arrow, &dir.path().join("adapter.arrow"));
+    opts.checkpoint = "adapter_latest".into();
+
     // Bad input, nothing written: output exists, unknown checkpoint, depth without cameras.
     let err = export(&backend, &cfg, &run, &opts).unwrap_err();
     assert!(matches!(err, ExportError::BadInput(_)) && err.to_string().contains("already exists"), "{err}");

@@ -115,6 +115,16 @@ pub trait Backend {
     fn new_trainer(&self, config_json: &str) -> Result<Box<dyn Trainer>, KernelError>;
     /// The RMA adaptation phase on top of the base policy checkpointed in `base_checkpoint`.
     fn new_adapter(&self, config_json: &str, base_checkpoint: &Path) -> Result<Box<dyn Trainer>, KernelError>;
+    /// RMA's fine-tuning phase: the base policy of `base_checkpoint` trained with PPO on the
+    /// z_hat of the adapter checkpointed in `adapter_checkpoint`.
+    fn new_finetuner(
+        &self,
+        _config_json: &str,
+        _base_checkpoint: &Path,
+        _adapter_checkpoint: &Path,
+    ) -> Result<Box<dyn Trainer>, KernelError> {
+        Err(KernelError::new("this backend has no fine-tuning phase"))
+    }
     /// env-steps/s of physics alone and of the full training iteration (`parts` says which), as JSON.
     fn bench(&self, config_json: &str, iterations: u32, parts: BenchParts) -> Result<serde_json::Value, KernelError>;
     /// PNG images of two differently seeded start states of the config's task (`vlm-check`).
@@ -449,7 +459,7 @@ impl BenchParts {
 /// What a finished (or interrupted) run reports, also written as `summary.json`.
 /// The top-level phase fields (flattened, so the JSON keeps them at the top) describe
 /// the base-policy phase; `adaptation` the RMA adaptation phase and its deployment
-/// evaluations, when the config enables it.
+/// evaluations, and `finetune` the fine-tuning phase after it, when the config enables them.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RunSummary {
     pub run_dir: PathBuf,
@@ -459,6 +469,9 @@ pub struct RunSummary {
     pub base: PhaseSummary,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub adaptation: Option<PhaseSummary>,
+    /// RMA's fine-tuning of the policy on the adapter's z_hat (`[finetune]`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub finetune: Option<PhaseSummary>,
     /// Bi-GRASP's unsupervised pretraining phase.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pretraining: Option<PhaseSummary>,
@@ -514,7 +527,7 @@ impl PhaseSummary {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CheckpointManifest {
     pub format: u32,
-    /// "pretrain", "base" or "adaptation".
+    /// "pretrain", "base", "adaptation" or "finetune".
     pub phase: String,
     pub iteration: u64,
     pub env_steps: u64,
@@ -576,6 +589,8 @@ struct FinishedPhases {
     base: Option<PhaseSummary>,
     #[serde(default)]
     adaptation: Option<PhaseSummary>,
+    #[serde(default)]
+    finetune: Option<PhaseSummary>,
 }
 
 const PHASES_FILE: &str = "phases.json";
@@ -613,7 +628,8 @@ impl FinishedPhases {
             let slot = match name {
                 "pretrain" => &mut self.pretrain,
                 "base" => &mut self.base,
-                _ => &mut self.adaptation,
+                "adaptation" => &mut self.adaptation,
+                _ => &mut self.finetune,
             };
             *slot = Some(summary);
             self.write(run)?;
@@ -638,6 +654,29 @@ struct Phase {
     /// Evaluations before this many env steps never become `best` (report 4.1.1: the
     /// base policy is chosen among those trained on the full randomisation).
     best_after_env_steps: u64,
+}
+
+impl Phase {
+    /// A phase after the base policy's whose evaluations are deployment evaluations
+    /// (`<name>_metrics.arrow`, `<name>_eval.arrow`): every evaluation may become `best`.
+    fn deployment(
+        run: &RunDir,
+        name: &'static str,
+        checkpoint_prefix: &'static str,
+        total_env_steps: u64,
+        steps_per_iteration: u64,
+        eval_every: u32,
+    ) -> Self {
+        Self {
+            name,
+            metrics: run.root.join(format!("{name}_metrics.arrow")),
+            eval: run.root.join(format!("{name}_eval.arrow")),
+            checkpoint_prefix,
+            iterations: total_env_steps.div_ceil(steps_per_iteration).max(1),
+            eval_every: u64::from(eval_every),
+            best_after_env_steps: 0,
+        }
+    }
 }
 
 /// Train a base policy (and, when `[adaptation]` is enabled, its RMA adapter next):
@@ -744,26 +783,50 @@ pub fn run_training(
 
     if cfg.adaptation.enabled && !interrupted && finished.adaptation.is_none() {
         // Report 4.1.3: the adapter learns from the base policy chosen by evaluation.
-        let base_best = finished.base.as_ref().and_then(|b| b.best_checkpoint.as_ref());
-        let base_ckpt = if base_best.is_some() { "best" } else { "latest" };
+        let base_ckpt = best_or_latest(finished.base.as_ref(), "best", "latest");
         tracing::info!(base_checkpoint = base_ckpt, "adaptation phase (base policy and encoder frozen)");
         if let Some(message) = short_adaptation_ramp(cfg) {
             tracing::warn!("{message}");
         }
         let mut adapter = backend.new_adapter(&cfg.to_json(), &run.checkpoint(base_ckpt))?;
         let steps = adapter.env_steps_per_iteration()?.max(1);
-        let phase = Phase {
-            name: "adaptation",
-            metrics: run.root.join("adaptation_metrics.arrow"),
-            eval: run.root.join("adaptation_eval.arrow"),
-            checkpoint_prefix: "adapter_",
-            iterations: cfg.adaptation.total_env_steps.div_ceil(steps).max(1),
-            eval_every: u64::from(cfg.adaptation.eval_every),
-            best_after_env_steps: 0,
-        };
+        let phase = Phase::deployment(
+            run,
+            "adaptation",
+            "adapter_",
+            cfg.adaptation.total_env_steps,
+            steps,
+            cfg.adaptation.eval_every,
+        );
         let start = load_resume_point(adapter.as_mut(), run, "adapter_latest", checkpoint("adapter_latest"))?;
         let outcome = run_phase(backend, cfg, run, opts, adapter.as_mut(), &phase, None, start)?;
         interrupted = finished.record(run, &mut cut, "adaptation", outcome)?;
+    }
+
+    if cfg.finetune.enabled && !interrupted && finished.finetune.is_none() {
+        // Report 4.1.5: the policy learns to act on the adapter's estimate. Built on the
+        // checkpoints the adaptation phase used and chose (its critic, the adapter).
+        let base_ckpt = best_or_latest(finished.base.as_ref(), "best", "latest");
+        let adapter_ckpt = best_or_latest(finished.adaptation.as_ref(), "adapter_best", "adapter_latest");
+        tracing::info!(
+            base_checkpoint = base_ckpt,
+            adapter_checkpoint = adapter_ckpt,
+            "fine-tuning phase (adapter frozen)"
+        );
+        let mut finetuner =
+            backend.new_finetuner(&cfg.to_json(), &run.checkpoint(base_ckpt), &run.checkpoint(adapter_ckpt))?;
+        let steps = finetuner.env_steps_per_iteration()?.max(1);
+        let phase = Phase::deployment(
+            run,
+            "finetune",
+            "finetune_",
+            cfg.finetune.total_env_steps,
+            steps,
+            cfg.finetune.eval_every,
+        );
+        let start = load_resume_point(finetuner.as_mut(), run, "finetune_latest", checkpoint("finetune_latest"))?;
+        let outcome = run_phase(backend, cfg, run, opts, finetuner.as_mut(), &phase, None, start)?;
+        interrupted = finished.record(run, &mut cut, "finetune", outcome)?;
     }
 
     let mut cut_phase = |name: &str| cut.take_if(|(n, _)| *n == name).map(|(_, s)| s);
@@ -774,12 +837,23 @@ pub fn run_training(
         pretraining: finished.pretrain.or_else(|| cut_phase("pretrain")),
         base: finished.base.or_else(|| cut_phase("base")).unwrap_or_else(PhaseSummary::empty),
         adaptation: finished.adaptation.or_else(|| cut_phase("adaptation")),
+        finetune: finished.finetune.or_else(|| cut_phase("finetune")),
         preference,
         interrupted,
         rollbacks: 0,
     };
     write_atomic(&run.summary(), &serde_json::to_vec_pretty(&summary).expect("summary serialises"))?;
     Ok(summary)
+}
+
+/// The checkpoint of a finished phase that the next phase builds on: the best evaluation's
+/// when the phase saved one, else its last.
+fn best_or_latest(phase: Option<&PhaseSummary>, best: &'static str, latest: &'static str) -> &'static str {
+    if phase.and_then(|p| p.best_checkpoint.as_ref()).is_some() {
+        best
+    } else {
+        latest
+    }
 }
 
 /// Load checkpoint `name` into `trainer` when resuming from it; a damaged one (manifest
@@ -1131,6 +1205,22 @@ pub fn evaluate_checkpoint(
             run.root.display(),
             if have.is_empty() { "none".to_string() } else { have.join(", ") }
         )));
+    }
+    if let Some(m) = CheckpointManifest::read(run, checkpoint)? {
+        let table = match m.phase.as_str() {
+            "adaptation" => Some("adaptation_eval.arrow"),
+            "finetune" => Some("finetune_eval.arrow"),
+            _ => None,
+        };
+        if let Some(table) = table {
+            return Err(OrchestratorError::Invalid(format!(
+                "{}: `{checkpoint}` is a {} checkpoint; `eval` evaluates base-policy checkpoints (best, latest). \
+                 Its deployment evaluations are in {table}; `export --what trajectories --checkpoint {checkpoint}` \
+                 rolls it out",
+                run.root.display(),
+                m.phase
+            )));
+        }
     }
     let mut trainer = backend.new_trainer(&cfg.to_json())?;
     trainer.load_checkpoint(&dir)?;

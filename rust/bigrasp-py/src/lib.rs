@@ -121,6 +121,20 @@ impl Backend for PyBackend {
         })
     }
 
+    fn new_finetuner(
+        &self,
+        config_json: &str,
+        base_checkpoint: &Path,
+        adapter_checkpoint: &Path,
+    ) -> Result<Box<dyn Trainer>, KernelError> {
+        with_py(|py| {
+            let base = base_checkpoint.to_string_lossy().into_owned();
+            let adapter = adapter_checkpoint.to_string_lossy().into_owned();
+            let trainer = py.import(API)?.getattr("FinetuneTrainer")?.call1((config_json, base, adapter))?;
+            Ok(Box::new(PyTrainer { handle: trainer.unbind() }) as Box<dyn Trainer>)
+        })
+    }
+
     fn bench(&self, config_json: &str, iterations: u32, parts: BenchParts) -> Result<serde_json::Value, KernelError> {
         with_py(|py| {
             let result = py.import(API)?.call_method1("bench", (config_json, iterations, parts.as_str()))?;

@@ -121,8 +121,20 @@ const PRETRAIN_METRICS: &str = "pretrain_metrics.arrow";
 const PRETRAIN_EVAL: &str = "pretrain_eval.arrow";
 const ADAPT_METRICS: &str = "adaptation_metrics.arrow";
 const ADAPT_EVAL: &str = "adaptation_eval.arrow";
+const FINETUNE_METRICS: &str = "finetune_metrics.arrow";
+const FINETUNE_EVAL: &str = "finetune_eval.arrow";
 const PREFERENCES: &str = "preferences.arrow";
-const TABLES: [&str; 7] = [METRICS, EVAL, PRETRAIN_METRICS, PRETRAIN_EVAL, ADAPT_METRICS, ADAPT_EVAL, PREFERENCES];
+const TABLES: [&str; 9] = [
+    METRICS,
+    EVAL,
+    PRETRAIN_METRICS,
+    PRETRAIN_EVAL,
+    ADAPT_METRICS,
+    ADAPT_EVAL,
+    FINETUNE_METRICS,
+    FINETUNE_EVAL,
+    PREFERENCES,
+];
 
 /// One run directory's tables, summary and config facts.
 #[derive(Debug, Clone)]
@@ -292,9 +304,12 @@ struct PhaseSpec {
     eval_label: &'static str,
     /// The deployment evaluation's async variant (z_hat refreshed every k steps).
     async_label: Option<&'static str>,
+    /// A phase few configs enable: when no run has its tables, the report leaves it out
+    /// instead of listing its plots as not plotted.
+    optional: bool,
 }
 
-const PHASES: [PhaseSpec; 3] = [
+const PHASES: [PhaseSpec; 4] = [
     PhaseSpec {
         key: "pretrain",
         title: "Bi-GRASP pretraining (state entropy)",
@@ -303,6 +318,7 @@ const PHASES: [PhaseSpec; 3] = [
         train_label: "train rollouts",
         eval_label: "evaluation (deterministic policy)",
         async_label: None,
+        optional: false,
     },
     PhaseSpec {
         key: "base",
@@ -312,6 +328,7 @@ const PHASES: [PhaseSpec; 3] = [
         train_label: "train rollouts",
         eval_label: "evaluation (deterministic policy)",
         async_label: None,
+        optional: false,
     },
     PhaseSpec {
         key: "adaptation",
@@ -321,6 +338,17 @@ const PHASES: [PhaseSpec; 3] = [
         train_label: "adaptation rollouts (z_hat)",
         eval_label: "deployment (z_hat every step)",
         async_label: Some("deployment (z_hat every k steps)"),
+        optional: false,
+    },
+    PhaseSpec {
+        key: "finetune",
+        title: "RMA fine-tuning on z_hat",
+        metrics: FINETUNE_METRICS,
+        eval: FINETUNE_EVAL,
+        train_label: "fine-tuning rollouts (z_hat)",
+        eval_label: "deployment (z_hat every step)",
+        async_label: Some("deployment (z_hat every k steps)"),
+        optional: true,
     },
 ];
 
@@ -346,6 +374,9 @@ fn plan(runs: &[RunData]) -> Vec<Planned> {
     let sfx = suffix(runs);
     let mut out = Vec::new();
     for phase in &PHASES {
+        if phase.optional && runs.iter().all(|r| r.table(phase.metrics).is_none()) {
+            continue;
+        }
         for (metric, y_label, y_range) in
             [("success_once", "success_once", Some((0.0, 1.0))), ("episode_return", "mean episode return", None)]
         {
@@ -587,6 +618,23 @@ const NUMBERS: &[NumberSpec] = &[
         name: "deployment: async_episode_return",
         fmt: Fmt::Fixed(3),
         get: |r| last_eval(r, ADAPT_EVAL, "async_episode_return", Some("adaptation")),
+    },
+    NumberSpec {
+        name: "fine-tuning: env steps",
+        fmt: Fmt::Int,
+        get: |r| {
+            r.summary_f64(&["finetune", "env_steps"]).or_else(|| last_finite(r.table(FINETUNE_METRICS), "env_steps"))
+        },
+    },
+    NumberSpec {
+        name: "fine-tuned deployment: success_once",
+        fmt: Fmt::Fixed(3),
+        get: |r| last_eval(r, FINETUNE_EVAL, "success_once", Some("finetune")),
+    },
+    NumberSpec {
+        name: "fine-tuned deployment: async_success_once",
+        fmt: Fmt::Fixed(3),
+        get: |r| last_eval(r, FINETUNE_EVAL, "async_success_once", Some("finetune")),
     },
     NumberSpec {
         name: "Bi-GRASP: teacher accuracy",

@@ -106,6 +106,27 @@ fn png_size(path: &Path) -> (u32, u32) {
 }
 
 #[test]
+fn finetune_phase_is_plotted_when_a_run_has_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run0");
+    fake_run(&run, 0, 0.0, false);
+    // The fine-tuning tables have the adaptation tables' deployment columns.
+    std::fs::copy(run.join(ADAPT_METRICS), run.join(FINETUNE_METRICS)).unwrap();
+    std::fs::copy(run.join(ADAPT_EVAL), run.join(FINETUNE_EVAL)).unwrap();
+    let summary =
+        write_report(std::slice::from_ref(&run), &dir.path().join("report"), &ReportOptions::default()).unwrap();
+    let files: Vec<&str> = summary.plots.iter().map(|p| p.file.as_str()).collect();
+    assert!(
+        files.contains(&"finetune_success_once.png") && files.contains(&"finetune_episode_return.png"),
+        "{files:?}"
+    );
+    let number = |name: &str| summary.numbers.iter().find(|n| n.name == name).and_then(|n| n.mean);
+    assert_eq!(number("fine-tuned deployment: success_once"), Some(0.5));
+    assert_eq!(number("fine-tuned deployment: async_success_once"), Some(0.25));
+    assert_eq!(number("fine-tuning: env steps"), Some(48.0));
+}
+
+#[test]
 fn single_run_report_has_plots_of_the_stated_size_and_names_them() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run0");
@@ -130,7 +151,8 @@ fn single_run_report_has_plots_of_the_stated_size_and_names_them() {
         assert_eq!(png_size(&out.join(&p.file)), (PLOT_WIDTH, PLOT_HEIGHT), "{}", p.file);
         assert!(md.contains(&format!("](./{})", p.file)), "report.md does not embed {}", p.file);
     }
-    // No pretraining tables: those plots are skipped, and the report says why.
+    // No pretraining tables: those plots are skipped, and the report says why (no
+    // fine-tuning tables either: an optional phase, left out without a word).
     let skipped: Vec<&str> = summary.skipped.iter().map(|s| s.file.as_str()).collect();
     assert_eq!(skipped, vec!["pretrain_success_once.png", "pretrain_episode_return.png"]);
     assert!(md.contains("## Not plotted") && md.contains("no run has pretrain_metrics.arrow"), "{md}");
