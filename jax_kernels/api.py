@@ -217,6 +217,22 @@ def _read_portable_leaves(leaves, portable: list[bool], directory: str):
         return new, _stored_counters(z)
 
 
+def _read_portable_only(leaves, portable: list[bool], directory: str) -> list[np.ndarray]:
+    """The portable leaves of a state (`leaves` in flatten order, shapes to check against)
+    from `state.npz`, else `portable.npz`. An .npz reads its members one by one: the
+    env states and replay buffer a full checkpoint also holds are never read."""
+    full = os.path.join(directory, CHECKPOINT_FILE)
+    path = full if os.path.exists(full) else os.path.join(directory, PORTABLE_CHECKPOINT_FILE)
+    with np.load(path) as z:
+        stored = [k for k in z.files if k.startswith("leaf_")]
+        total = int(z["num_leaves"]) if "num_leaves" in z.files else len(stored)
+        if total != len(leaves):
+            raise ValueError(f"{path}: a checkpoint of a state with {total} arrays, this config's state has {len(leaves)}")
+        return [
+            _stored_leaf(z, path, f"leaf_{i:05d}", ref) for i, (ref, keep) in enumerate(zip(leaves, portable)) if keep
+        ]
+
+
 def _data_parallel(init, key, num_envs: int):
     """The data-parallel layout of a trainer state `init(key)` builds: its `env_state`
     split over the devices along the env axis, everything else replicated (see
@@ -246,7 +262,11 @@ class _Trainer:
     def _build_data_parallel(self, init, train_iteration, num_envs: int, *init_args) -> None:
         """`state` from `init(self._train_key, *init_args)` and a jitted `_train_iteration`,
         both in the data-parallel layout (`_data_parallel`). The state is donated: each
-        iteration updates env states, optimisers and any replay buffer in place."""
+        iteration updates env states, optimisers and any replay buffer in place. An abstract
+        trainer keeps the state's shapes only (`load_parameters`)."""
+        if self._abstract:
+            self.state = jax.eval_shape(init, self._train_key, *init_args)
+            return
         self._shardings, replicated = _data_parallel(lambda key: init(key, *init_args), self._train_key, num_envs)
         self._train_iteration = jax.jit(
             train_iteration, donate_argnums=0, out_shardings=(self._shardings, replicated)
@@ -276,6 +296,9 @@ class _Trainer:
 
     # Host-side attributes a resumed trainer needs besides `state` (all numbers).
     _counters = ("evaluations",)
+    # Built with `abstract=True`: `state` is its shape tree (`jax.eval_shape`); nothing is
+    # compiled, allocated or trained; `load_parameters` fills in what a later phase reads.
+    _abstract = False
     # The state's layout over the devices (`_build_data_parallel`); None: default device.
     _shardings = None
 
@@ -287,6 +310,31 @@ class _Trainer:
         for k in self._counters:
             if k in counters:
                 setattr(self, k, type(getattr(self, k))(counters[k]))
+
+    def load_parameters(self, directory: str) -> None:
+        """Of an abstract trainer: every portable leaf of a checkpoint (full or portable) as
+        host arrays: parameters, optimiser states, keys, iteration. Env states and the
+        replay buffer are neither read nor built; they stay abstract. What a later phase
+        takes from an earlier phase's checkpoint, at the cost of a few MB where the whole
+        state is hundreds at GPU scale."""
+        if not self._abstract:
+            raise ValueError("load_parameters is for trainers built with abstract=True; use load_checkpoint")
+        leaves, treedef = jax.tree.flatten(self.state)
+        portable = portable_mask(self.state)
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            # Process 0 alone reads the file, as `_load_leaves` does.
+            kept = [x for x, keep in zip(leaves, portable) if keep]
+            if jax.process_index() == 0:
+                kept = _read_portable_only(leaves, portable, directory)
+            else:
+                kept = [np.zeros(x.shape, x.dtype) for x in kept]
+            kept = [np.asarray(x) for x in multihost_utils.broadcast_one_to_all(kept)]
+        else:
+            kept = _read_portable_only(leaves, portable, directory)
+        values = iter(kept)
+        self.state = jax.tree.unflatten(treedef, [next(values) if keep else x for x, keep in zip(leaves, portable)])
 
     @property
     def policy_params(self):
@@ -302,9 +350,10 @@ class _Trainer:
 class PpoTrainer(_Trainer):
     """PPO on one task: jitted iteration, jitted evaluation."""
 
-    def __init__(self, config_json: str):
+    def __init__(self, config_json: str, abstract: bool = False):
         cfg = json.loads(config_json)
         self.cfg = cfg
+        self._abstract = abstract
         self.env = _make_task(cfg)
         self.ppo_cfg = _ppo_config(cfg)
         self.eval_envs = int(cfg["eval"]["num_envs"])
@@ -328,9 +377,10 @@ class PpoTrainer(_Trainer):
 class SacTrainer(_Trainer):
     """SAC on one task: jitted collect + updates per iteration over a device replay buffer."""
 
-    def __init__(self, config_json: str):
+    def __init__(self, config_json: str, abstract: bool = False):
         cfg = json.loads(config_json)
         self.cfg = cfg
+        self._abstract = abstract
         self.env = _make_task(cfg)
         self.sac_cfg = SacConfig.from_pipeline(cfg)
         self.eval_envs = int(cfg["eval"]["num_envs"])
@@ -357,21 +407,52 @@ class BigraspTrainer(BigraspKernels, _Trainer):
 
     _counters = ("evaluations", "rounds", "recent_episode_return")
 
-    def __init__(self, config_json: str):
-        BigraspKernels.__init__(self, config_json, _make_task)
+    def __init__(self, config_json: str, abstract: bool = False):
+        self._abstract = abstract
+        BigraspKernels.__init__(self, config_json, _make_task, abstract=abstract)
 
 
-def make_trainer(config_json: str):
+def make_trainer(config_json: str, abstract: bool = False):
     """The base-policy trainer the config names: Bi-GRASP with `preference.enabled`, else
-    the learner of `train.algorithm`."""
+    the learner of `train.algorithm`. `abstract`: see `_Trainer.load_parameters`."""
     cfg = json.loads(config_json)
     if (cfg.get("preference") or {}).get("enabled"):
-        return BigraspTrainer(config_json)
+        return BigraspTrainer(config_json, abstract)
     algorithm = cfg["train"].get("algorithm", "ppo")
-    return {"ppo": PpoTrainer, "sac": SacTrainer}[algorithm](config_json)
+    return {"ppo": PpoTrainer, "sac": SacTrainer}[algorithm](config_json, abstract)
 
 
-class AdaptTrainer(_Trainer):
+class _DeploymentTrainer(_Trainer):
+    """A phase whose evaluation is RMA's deployment evaluation (adaptation, fine-tuning).
+    Subclasses set `env`, `base_env_steps`, `eval_envs`, `refresh_every` and a jitted
+    `_evaluate(adapter_vars, params, key, num_envs, beta, refresh_every, privileged)`, and
+    say which parameters are deployed and which are the privileged reference."""
+
+    def _deployed_params(self):
+        """(the policy deployed on z_hat, the reference acting with the encoder's z)."""
+        raise NotImplementedError
+
+    def evaluate(self) -> dict[str, np.ndarray]:
+        """The three variants on the same envs (same key and beta): the deployed policy on
+        z_hat refreshed every step and every `refresh_every` steps (`async_`), and the
+        reference on the encoder's privileged z (`base_`). All at the randomisation the
+        base policy finished with."""
+        key = self._next_eval_key()
+        beta = self.env.rand.beta(self.base_env_steps)
+        policy_params, reference_params = self._deployed_params()
+        adapter_vars = self.state.adapter_vars
+
+        def run(params, refresh_every, privileged):
+            args = (adapter_vars, params, key, self.eval_envs, beta, refresh_every, privileged)
+            return _to_numpy(self._evaluate(*args))
+
+        out = run(policy_params, 1, False)
+        out.update({f"async_{k}": v for k, v in run(policy_params, self.refresh_every, False).items()})
+        out.update({f"base_{k}": v for k, v in run(reference_params, 1, True).items()})
+        return out
+
+
+class AdaptTrainer(_DeploymentTrainer):
     """RMA adaptation phase over a frozen base policy (PPO or SAC, as `train.algorithm`
     says; loaded from its checkpoint directory).
 
@@ -381,10 +462,12 @@ class AdaptTrainer(_Trainer):
     encoder's z on the same envs, the reference the deployment gap is measured against.
     """
 
-    def __init__(self, config_json: str, base_checkpoint_dir: str):
+    def __init__(self, config_json: str, base_checkpoint_dir: str, abstract: bool = False):
         cfg = json.loads(config_json)
-        base = make_trainer(config_json)
-        base.load_checkpoint(base_checkpoint_dir)
+        self._abstract = abstract
+        # The frozen base policy's parameters, read without building its envs or buffer.
+        base = make_trainer(config_json, abstract=True)
+        base.load_parameters(base_checkpoint_dir)
         self.env = base.env
         # The base policy's global env step, where its randomisation ramp ended up.
         self.base_env_steps = base.global_env_steps
@@ -412,8 +495,8 @@ class AdaptTrainer(_Trainer):
         del base
         key = jax.random.fold_in(jax.random.PRNGKey(int(cfg["run"]["seed"])), 1)
         self._train_key, self._eval_key = jax.random.split(key)
-        # Laid out as the base trainers lay out theirs (the frozen policy's parameters come
-        # replicated from one), so that evaluation shares the training iteration's env trace.
+        # Laid out as the base trainers lay out theirs (the frozen policy's parameters, host
+        # arrays here, replicated), so that evaluation shares the training iteration's env trace.
         self._build_data_parallel(init, train_iteration, self.adapt_cfg.num_envs, policy_params)
         self._evaluate = jax.jit(evaluate, static_argnums=3)
         self.evaluations = 0
@@ -422,30 +505,12 @@ class AdaptTrainer(_Trainer):
     def env_steps_per_iteration(self) -> int:
         return self.adapt_cfg.batch_size
 
-    def evaluate(self) -> dict[str, np.ndarray]:
-        key = self._next_eval_key()
-        # Deployment at the randomisation the base policy finished with.
-        beta = self.env.rand.beta(self.base_env_steps)
-        s = self.state
-        return _deployment_evaluation(self, s.adapter_vars, s.policy_params, s.policy_params, key, beta)
+    def _deployed_params(self):
+        # The frozen base policy is both the deployed policy and the privileged reference.
+        return self.state.policy_params, self.state.policy_params
 
 
-def _deployment_evaluation(trainer, adapter_vars, policy_params, reference_params, key, beta) -> dict:
-    """The three deployment variants on the same envs (same key and beta): `policy_params`
-    on z_hat refreshed every step and every `trainer.refresh_every` steps (`async_`), and
-    `reference_params` with the encoder's privileged z (`base_`)."""
-
-    def run(params, refresh_every, privileged):
-        args = (adapter_vars, params, key, trainer.eval_envs, beta, refresh_every, privileged)
-        return _to_numpy(trainer._evaluate(*args))
-
-    out = run(policy_params, 1, False)
-    out.update({f"async_{k}": v for k, v in run(policy_params, trainer.refresh_every, False).items()})
-    out.update({f"base_{k}": v for k, v in run(reference_params, 1, True).items()})
-    return out
-
-
-class FinetuneTrainer(_Trainer):
+class FinetuneTrainer(_DeploymentTrainer):
     """RMA's optional third phase (report 4.1.5, 6.2): the PPO base policy fine-tuned while
     it acts on the frozen adapter's z_hat (`rma.finetune`). Built from the base policy's
     checkpoint (its privileged critic) and the adapter's (the adapter and the policy it
@@ -461,8 +526,9 @@ class FinetuneTrainer(_Trainer):
         cfg = json.loads(config_json)
         if cfg["train"].get("algorithm", "ppo") != "ppo":
             raise ValueError("fine-tuning against the adapter needs a PPO base policy (train.algorithm = \"ppo\")")
-        adapt = AdaptTrainer(config_json, base_checkpoint_dir)
-        adapt.load_checkpoint(adapter_checkpoint_dir)
+        # The adapter and the frozen parts, read without building the adaptation's envs.
+        adapt = AdaptTrainer(config_json, base_checkpoint_dir, abstract=True)
+        adapt.load_parameters(adapter_checkpoint_dir)
         self.env, self.actor, self.adapter, self.adapt_cfg = adapt.env, adapt.actor, adapt.adapter, adapt.adapt_cfg
         self.base_env_steps, self.refresh_every = adapt.base_env_steps, adapt.refresh_every
         self.eval_envs = adapt.eval_envs
@@ -480,7 +546,7 @@ class FinetuneTrainer(_Trainer):
             ramp_start_step=self.base_env_steps,
         )
         frozen = (adapt.state.policy_params, adapt.base_critic_params, adapt.state.adapter_vars)
-        del adapt  # its env states
+        del adapt
         key = jax.random.fold_in(jax.random.PRNGKey(int(cfg["run"]["seed"])), 2)
         self._train_key, self._eval_key = jax.random.split(key)
         self._build_data_parallel(init, train_iteration, self.ppo_cfg.num_envs, *frozen)
@@ -490,11 +556,8 @@ class FinetuneTrainer(_Trainer):
     def env_steps_per_iteration(self) -> int:
         return self.ppo_cfg.batch_size
 
-    def evaluate(self) -> dict[str, np.ndarray]:
-        key = self._next_eval_key()
-        beta = self.env.rand.beta(self.base_env_steps)
-        s = self.state
-        return _deployment_evaluation(self, s.adapter_vars, s.actor_params, s.base_actor_params, key, beta)
+    def _deployed_params(self):
+        return self.state.actor_params, self.state.base_actor_params
 
 
 def render_pair(config_json: str, size: int) -> tuple[bytes, bytes]:

@@ -107,6 +107,34 @@ def test_ppo_with_encoder_updates_the_encoder_and_sees_the_privileged_vector(rma
     assert not np.allclose(np.asarray(mean), np.asarray(mean_other))
 
 
+def test_later_phases_read_parameters_without_building_the_earlier_state(rma_run, tmp_path):
+    """What adaptation and fine-tuning read of an earlier checkpoint (`load_parameters`):
+    the portable leaves as host arrays; the env states stay shapes, neither built nor read."""
+    from jax_kernels.api import PORTABLE_CHECKPOINT_FILE, make_trainer
+
+    out, _, config_json = rma_run
+    best = out / "checkpoints" / "best"
+    full = make_trainer(config_json, abstract=True)
+    full.load_parameters(str(best))
+    assert all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(full.state.env_state))
+    assert all(isinstance(x, np.ndarray) for x in jax.tree.leaves(full.state.actor_params))
+    # The portable file alone gives the same parameters.
+    only_portable = tmp_path / "portable"
+    only_portable.mkdir()
+    shutil.copy(best / PORTABLE_CHECKPOINT_FILE, only_portable)
+    portable = make_trainer(config_json, abstract=True)
+    portable.load_parameters(str(only_portable))
+    def parameters(trainer):
+        return jax.tree.leaves((trainer.state.actor_params, trainer.state.critic_params, trainer.state.iteration))
+
+    for a, b in zip(parameters(full), parameters(portable), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert full.global_env_steps == portable.global_env_steps > 0
+    # Another phase's checkpoint does not fit this state.
+    with pytest.raises(ValueError, match="this config's state has"):
+        make_trainer(config_json, abstract=True).load_parameters(str(out / "checkpoints" / "adapter_best"))
+
+
 @pytest.fixture(scope="module")
 def adapter_trainer(rma_run):
     """The adaptation phase over the run's `best` base policy, as the CLI builds it."""

@@ -18,6 +18,7 @@ import optax
 from flax import struct
 
 from jax_kernels.agents.evaluation import evaluate_episodes
+from jax_kernels.agents.metrics import episode_metrics
 from jax_kernels.agents.networks import Critic, GaussianActor
 from jax_kernels.envs import batched_step
 from jax_kernels.rma.policy import network_input, RmaActor, RmaCritic
@@ -224,18 +225,9 @@ def make_ppo_update(policy, value_fn, optimiser, cfg: PpoConfig):
 def rollout_metrics(traj: Transition, log_std, spec) -> dict:
     """Per-iteration statistics of a rollout: episodes that ended in it, rewards, stages and
     the policy's current noise (`log_std`)."""
-    done = traj.done
-    n_done = done.sum()
-    safe = jnp.maximum(n_done, 1.0)
     metrics = dict(
+        episode_metrics(traj),
         reward_mean=traj.reward.mean(),
-        episodes_done=n_done,
-        episode_return=(traj.episode_return * done).sum() / safe,
-        success_once=(traj.success_once * done).sum() / safe,
-        success_at_end=(traj.success * done).sum() / safe,
-        nonfinite_resets=traj.terminated.sum(),
-        stage_mean=traj.stage.mean(),
-        stage_max=traj.stage.max().astype(jnp.float32),
         action_std=jnp.exp(log_std).mean(),
     )
     if spec.gripper_actions:

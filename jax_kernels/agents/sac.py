@@ -55,6 +55,7 @@ from flax import struct
 
 from jax_kernels.agents import replay
 from jax_kernels.agents.evaluation import evaluate_episodes
+from jax_kernels.agents.metrics import episode_metrics
 from jax_kernels.agents.replay import ReplayBuffer, Transition
 from jax_kernels.agents.sac_networks import LOG_STD_MAX, LOG_STD_MIN, TanhGaussianActor, TwinQ
 from jax_kernels.envs import batched_step
@@ -471,22 +472,13 @@ def make_sac(
         (actor_p, critic_p, target_p, log_alpha, a_opt, c_opt, al_opt), stats, applied = update(
             state, buffer, k_update
         )
-        done = traj.done
-        n_done = done.sum()
-        safe = jnp.maximum(n_done, 1.0)
         metrics = dict(
             stats,
+            **episode_metrics(traj),
             alpha=jnp.exp(log_alpha),
             updates_applied=applied,
             buffer_size=buffer.size.astype(jnp.float32),
             reward_mean=reward.mean(),
-            episodes_done=n_done,
-            episode_return=(traj.episode_return * done).sum() / safe,
-            success_once=(traj.success_once * done).sum() / safe,
-            success_at_end=(traj.success * done).sum() / safe,
-            nonfinite_resets=traj.terminated.sum(),
-            stage_mean=traj.stage.mean(),
-            stage_max=traj.stage.max().astype(jnp.float32),
             rand_beta=beta,
             # Largest |policy input| collected (diagnoses exploding observations).
             obs_absmax=jnp.max(jnp.abs(flat.obs)),

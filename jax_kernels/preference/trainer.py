@@ -89,7 +89,7 @@ class BigraspState:
 
 
 class BigraspTrainer:
-    def __init__(self, config_json: str, make_task):
+    def __init__(self, config_json: str, make_task, abstract: bool = False):
         cfg = json.loads(config_json)
         self.cfg = cfg
         pref = cfg["preference"]
@@ -268,7 +268,8 @@ class BigraspTrainer:
         self._add = jax.jit(add, donate_argnums=0)
         self._fit = jax.jit(fit, donate_argnums=0)
         self._evaluate = jax.jit(evaluate, static_argnums=2)
-        self.state = jax.jit(init)(self._train_key)
+        # Abstract (`api.make_trainer(..., abstract=True)`): the state's shapes only.
+        self.state = jax.eval_shape(init, self._train_key) if abstract else jax.jit(init)(self._train_key)
         self.evaluations = 0
         self.rounds = 0
         self.recent_episode_return = float("nan")

@@ -656,9 +656,17 @@ struct Phase {
     best_after_env_steps: u64,
 }
 
+/// The phases after the base policy's, whose evaluations are deployment evaluations.
+const DEPLOYMENT_PHASES: [&str; 2] = ["adaptation", "finetune"];
+
+/// A deployment phase's tables in the run directory: (metrics, eval).
+fn deployment_tables(name: &str) -> (String, String) {
+    (format!("{name}_metrics.arrow"), format!("{name}_eval.arrow"))
+}
+
 impl Phase {
     /// A phase after the base policy's whose evaluations are deployment evaluations
-    /// (`<name>_metrics.arrow`, `<name>_eval.arrow`): every evaluation may become `best`.
+    /// (`deployment_tables`): every evaluation may become `best`.
     fn deployment(
         run: &RunDir,
         name: &'static str,
@@ -667,10 +675,11 @@ impl Phase {
         steps_per_iteration: u64,
         eval_every: u32,
     ) -> Self {
+        let (metrics, eval) = deployment_tables(name);
         Self {
             name,
-            metrics: run.root.join(format!("{name}_metrics.arrow")),
-            eval: run.root.join(format!("{name}_eval.arrow")),
+            metrics: run.root.join(metrics),
+            eval: run.root.join(eval),
             checkpoint_prefix,
             iterations: total_env_steps.div_ceil(steps_per_iteration).max(1),
             eval_every: u64::from(eval_every),
@@ -1207,12 +1216,8 @@ pub fn evaluate_checkpoint(
         )));
     }
     if let Some(m) = CheckpointManifest::read(run, checkpoint)? {
-        let table = match m.phase.as_str() {
-            "adaptation" => Some("adaptation_eval.arrow"),
-            "finetune" => Some("finetune_eval.arrow"),
-            _ => None,
-        };
-        if let Some(table) = table {
+        if DEPLOYMENT_PHASES.contains(&m.phase.as_str()) {
+            let (_, table) = deployment_tables(&m.phase);
             return Err(OrchestratorError::Invalid(format!(
                 "{}: `{checkpoint}` is a {} checkpoint; `eval` evaluates base-policy checkpoints (best, latest). \
                  Its deployment evaluations are in {table}; `export --what trajectories --checkpoint {checkpoint}` \
