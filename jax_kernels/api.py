@@ -201,36 +201,24 @@ def _read_leaves(leaves, directory: str):
         return new, _stored_counters(z)
 
 
-def _read_portable_leaves(leaves, portable: list[bool], directory: str):
+def _read_portable_leaves(leaves, portable: list[bool], directory: str, from_full: bool = False):
     """`leaves` with every portable one replaced by its stored value; the others (env
-    states, replay buffer) stay as given, i.e. as the trainer initialised them."""
-    path = os.path.join(directory, PORTABLE_CHECKPOINT_FILE)
+    states, replay buffer) stay as given, i.e. as the trainer initialised them. Read from
+    `portable.npz`, or with `from_full` from `state.npz`, whose other members are then
+    never read (an .npz reads its members one by one)."""
+    path = os.path.join(directory, CHECKPOINT_FILE if from_full else PORTABLE_CHECKPOINT_FILE)
     with np.load(path) as z:
         expected = [f"leaf_{i:05d}" for i, keep in enumerate(portable) if keep]
         stored = sorted(k for k in z.files if k.startswith("leaf_"))
-        if int(z["num_leaves"]) != len(leaves) or stored != expected:
+        if from_full and len(stored) != len(leaves):
+            raise ValueError(f"{path}: holds {len(stored)} arrays, this config's state has {len(leaves)}")
+        if not from_full and (int(z["num_leaves"]) != len(leaves) or stored != expected):
             raise ValueError(
                 f"{path}: a portable checkpoint of a state with {int(z['num_leaves'])} arrays "
                 f"({len(stored)} kept), this config's state has {len(leaves)} ({len(expected)} portable)"
             )
         new = [_stored_leaf(z, path, f"leaf_{i:05d}", ref) if keep else ref for i, (keep, ref) in enumerate(zip(portable, leaves))]
         return new, _stored_counters(z)
-
-
-def _read_portable_only(leaves, portable: list[bool], directory: str) -> list[np.ndarray]:
-    """The portable leaves of a state (`leaves` in flatten order, shapes to check against)
-    from `state.npz`, else `portable.npz`. An .npz reads its members one by one: the
-    env states and replay buffer a full checkpoint also holds are never read."""
-    full = os.path.join(directory, CHECKPOINT_FILE)
-    path = full if os.path.exists(full) else os.path.join(directory, PORTABLE_CHECKPOINT_FILE)
-    with np.load(path) as z:
-        stored = [k for k in z.files if k.startswith("leaf_")]
-        total = int(z["num_leaves"]) if "num_leaves" in z.files else len(stored)
-        if total != len(leaves):
-            raise ValueError(f"{path}: a checkpoint of a state with {total} arrays, this config's state has {len(leaves)}")
-        return [
-            _stored_leaf(z, path, f"leaf_{i:05d}", ref) for i, (ref, keep) in enumerate(zip(leaves, portable)) if keep
-        ]
 
 
 def _data_parallel(init, key, num_envs: int):
@@ -321,20 +309,20 @@ class _Trainer:
             raise ValueError("load_parameters is for trainers built with abstract=True; use load_checkpoint")
         leaves, treedef = jax.tree.flatten(self.state)
         portable = portable_mask(self.state)
+        from_full = os.path.exists(os.path.join(directory, CHECKPOINT_FILE))
         if jax.process_count() > 1:
             from jax.experimental import multihost_utils
 
-            # Process 0 alone reads the file, as `_load_leaves` does.
-            kept = [x for x, keep in zip(leaves, portable) if keep]
+            # Process 0 alone reads the file, as `_load_leaves` does; the portable leaves travel.
             if jax.process_index() == 0:
-                kept = _read_portable_only(leaves, portable, directory)
+                new, _ = _read_portable_leaves(leaves, portable, directory, from_full)
             else:
-                kept = [np.zeros(x.shape, x.dtype) for x in kept]
-            kept = [np.asarray(x) for x in multihost_utils.broadcast_one_to_all(kept)]
+                new = [np.zeros(x.shape, x.dtype) if keep else x for x, keep in zip(leaves, portable)]
+            sent = iter(multihost_utils.broadcast_one_to_all([x for x, keep in zip(new, portable) if keep]))
+            new = [np.asarray(next(sent)) if keep else x for x, keep in zip(leaves, portable)]
         else:
-            kept = _read_portable_only(leaves, portable, directory)
-        values = iter(kept)
-        self.state = jax.tree.unflatten(treedef, [next(values) if keep else x for x, keep in zip(leaves, portable)])
+            new, _ = _read_portable_leaves(leaves, portable, directory, from_full)
+        self.state = jax.tree.unflatten(treedef, new)
 
     @property
     def policy_params(self):
