@@ -5,7 +5,9 @@ test_vlm_e2e, with the VLM teacher on a loopback server."""
 
 from __future__ import annotations
 
+import json
 import math
+import statistics
 
 import pyarrow.ipc as ipc
 import pytest
@@ -56,6 +58,28 @@ def test_bigrasp_pipeline_pretrains_queries_learns_a_reward_and_adapts(smoke_big
     (deploy,) = _rows(out / "adaptation_eval.arrow")
     assert math.isfinite(deploy["success_once"]) and math.isfinite(deploy["async_episode_return"])
     assert (out / "checkpoints" / "adapter_latest" / "manifest.json").is_file()
+
+
+def test_inspect_reports_every_phase_from_its_tables(smoke_bigrasp_run):
+    """`inspect` reads each phase's progress back from the run directory: rows done and
+    planned, the last env steps, the median speed after the compiling first iteration,
+    `phases.json`'s verdict and the last evaluation."""
+    out, summary = smoke_bigrasp_run
+    info = json.loads(cli("--json", "inspect", str(out)).stdout)
+    phases = info["phases"]
+    assert [p["phase"] for p in phases] == ["pretrain", "base", "adaptation"]
+    planned = {"pretrain": summary["pretraining"]["iterations"], "base": 4, "adaptation": summary["adaptation"]["iterations"]}
+    tables = {"pretrain": "pretrain_", "base": "", "adaptation": "adaptation_"}
+    for p in phases:
+        rows = _rows(out / f"{tables[p['phase']]}metrics.arrow")
+        evals = _rows(out / f"{tables[p['phase']]}eval.arrow")
+        assert p["finished"] and p["iterations_done"] == len(rows) == p["iterations_planned"] == planned[p["phase"]]
+        assert p["env_steps"] == rows[-1]["env_steps"]
+        assert p["env_steps_per_s"] == pytest.approx(statistics.median(r["env_steps_per_s"] for r in rows[1:]))
+        assert p["last_eval"]["success_once"] == evals[-1]["success_once"]
+    assert "base_success_once" in phases[-1]["last_eval"], "the deployment evaluation's reference"
+    text = cli("inspect", str(out)).stdout
+    assert "  adaptation       4 of 4" in text and "(base policy with z: " in text, text
 
 
 @pytest.mark.parametrize(

@@ -466,6 +466,7 @@ fn cmd_inspect(cli: &Cli, args: &InspectArgs) -> Result<i32> {
     let cfg = load_run_config(&run, &[])?;
     let metrics = if run.metrics().exists() { read_table(&run.metrics())? } else { Vec::new() };
     let evals = if run.eval().exists() { read_table(&run.eval())? } else { Vec::new() };
+    let phases = bigrasp_orchestrator::status::phase_statuses(&cfg, &run)?;
     let checkpoints = run.list_checkpoints()?;
     // Copied without their state.npz (scripts/pack_runs.sh): they resume with fresh envs.
     let portable_only: Vec<&String> =
@@ -480,6 +481,7 @@ fn cmd_inspect(cli: &Cli, args: &InspectArgs) -> Result<i32> {
             "num_envs": cfg.task.num_envs,
             "iterations_planned": cfg.num_iterations(),
             "iterations_done": metrics.len(),
+            "phases": phases,
             "last_metrics": metrics.last().map(to_json),
             "evaluations": evals.iter().map(to_json).collect::<Vec<_>>(),
             "checkpoints": checkpoints,
@@ -491,6 +493,7 @@ fn cmd_inspect(cli: &Cli, args: &InspectArgs) -> Result<i32> {
     println!("run dir     {}", run.root.display());
     println!("task        {} ({} envs)", cfg.task.name, cfg.task.num_envs);
     println!("iterations  {} of {}", metrics.len(), cfg.num_iterations());
+    print_phases(&phases);
     if let Some(last) = metrics.last() {
         println!("last iteration:");
         for (k, v) in last {
@@ -522,6 +525,41 @@ fn cmd_inspect(cli: &Cli, args: &InspectArgs) -> Result<i32> {
         .collect();
     println!("checkpoints {}", if listed.is_empty() { "none".into() } else { listed.join(", ") });
     Ok(0)
+}
+
+/// `inspect`'s phase lines: progress, speed and the last evaluation of each phase.
+fn print_phases(phases: &[bigrasp_orchestrator::status::PhaseStatus]) {
+    println!("phases (iterations done of planned, env steps, median env-steps/s after the first iteration):");
+    for p in phases {
+        let planned = p.iterations_planned.map_or("?".to_string(), |n| n.to_string());
+        let speed = p.env_steps_per_s.map_or("-".to_string(), |x| format!("{x:.0}"));
+        let state = if p.finished {
+            "finished"
+        } else if p.iterations_done > 0 {
+            "cut or running"
+        } else {
+            "not started"
+        };
+        let mut line = format!(
+            "  {:<11} {:>6} of {:<6} {:>11} env steps {:>9} env-steps/s  {state}",
+            p.phase, p.iterations_done, planned, p.env_steps, speed
+        );
+        if let Some(eval) = &p.last_eval {
+            let get = |key: &str| eval.get(key).and_then(serde_json::Value::as_f64);
+            let pair = |prefix: &str| {
+                let once = get(&format!("{prefix}success_once"))?;
+                let end = get(&format!("{prefix}success_at_end")).map_or("-".to_string(), |x| format!("{x:.3}"));
+                Some(format!("{once:.3} / {end}"))
+            };
+            if let Some(last) = pair("") {
+                line.push_str(&format!("; last eval success_once / at_end {last}"));
+            }
+            if let Some(base) = pair("base_") {
+                line.push_str(&format!(" (base policy with z: {base})"));
+            }
+        }
+        println!("{line}");
+    }
 }
 
 fn cmd_tasks(cli: &Cli, backend: &dyn Backend) -> Result<i32> {

@@ -6,6 +6,7 @@
 
 pub mod export;
 pub mod preference;
+pub mod status;
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -613,6 +614,16 @@ impl FinishedPhases {
         Ok(())
     }
 
+    /// Whether phase `name` finished.
+    fn has(&self, name: &str) -> bool {
+        match name {
+            "pretrain" => self.pretrain.is_some(),
+            "base" => self.base.is_some(),
+            "adaptation" => self.adaptation.is_some(),
+            _ => self.finetune.is_some(),
+        }
+    }
+
     /// Record how phase `name` ended: finished (saved to `phases.json`, skipped by a
     /// resume) or stopped (the run's cut phase). Returns whether it was stopped.
     fn record(
@@ -655,6 +666,9 @@ struct Phase {
     /// base policy is chosen among those trained on the full randomisation).
     best_after_env_steps: u64,
 }
+
+/// Bi-GRASP's unsupervised pretraining phase's tables in the run directory: (metrics, eval).
+const PRETRAIN_TABLES: (&str, &str) = ("pretrain_metrics.arrow", "pretrain_eval.arrow");
 
 /// The phases after the base policy's, whose evaluations are deployment evaluations.
 const DEPLOYMENT_PHASES: [&str; 2] = ["adaptation", "finetune"];
@@ -736,8 +750,8 @@ pub fn run_training(
                     trainer.set_phase("pretrain")?;
                     let phase = Phase {
                         name: "pretrain",
-                        metrics: run.root.join("pretrain_metrics.arrow"),
-                        eval: run.root.join("pretrain_eval.arrow"),
+                        metrics: run.root.join(PRETRAIN_TABLES.0),
+                        eval: run.root.join(PRETRAIN_TABLES.1),
                         checkpoint_prefix: "pretrain_",
                         iterations: pretrain_iterations,
                         eval_every: 0,
