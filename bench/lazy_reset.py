@@ -12,12 +12,12 @@ of three timed runs as one JSON line.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import jax
 import jax.numpy as jnp
 
+from _jsonl import emit
 from jax_kernels.envs import batched_step, make_env
 from jax_kernels.runtime import configure
 
@@ -68,11 +68,7 @@ def main() -> None:
     configure(args.platform)
     for case in args.case or DEFAULT_CASES:
         task, depth, envs = case.split()
-        line = json.dumps(measure(task, int(depth), int(envs)))
-        print(line, flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(line + "\n")
+        emit(measure(task, int(depth), int(envs)), args.out)
 
 
 if __name__ == "__main__":

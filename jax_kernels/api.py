@@ -31,7 +31,10 @@ CHECKPOINT_FILE = "state.npz"
 # where `state.npz` holds hundreds at GPU scale, so a run can move between machines.
 # Resuming from it starts the envs afresh and the replay buffer empty (README, `--resume`).
 PORTABLE_CHECKPOINT_FILE = "portable.npz"
-_NOT_PORTABLE = ("env_state", "buffer")
+# Per-env state fields (`FinetuneState.held_z_hat` goes with its envs' `env_state`):
+# split over the devices along the env axis and, like the buffer, not portable.
+_PER_ENV = ("env_state", "held_z_hat")
+_NOT_PORTABLE = (*_PER_ENV, "buffer")
 
 
 def task_infos() -> list[dict]:
@@ -236,7 +239,8 @@ def _data_parallel(init, key, num_envs: int):
     _, replicated = data_shardings()
     shapes = jax.eval_shape(init, key)
     layout = jax.tree.map(lambda _: replicated, shapes)
-    return layout.replace(env_state=env_batch_shardings(shapes.env_state)), replicated
+    per_env = {name: env_batch_shardings(getattr(shapes, name)) for name in _PER_ENV if hasattr(shapes, name)}
+    return layout.replace(**per_env), replicated
 
 
 class _Trainer:
@@ -532,6 +536,7 @@ class FinetuneTrainer(_DeploymentTrainer):
             self.ppo_cfg,
             use_depth=self.adapt_cfg.use_depth,
             ramp_start_step=self.base_env_steps,
+            refresh_every=int(cfg["finetune"]["refresh_every"]),
         )
         frozen = (adapt.state.policy_params, adapt.base_critic_params, adapt.state.adapter_vars)
         del adapt

@@ -270,6 +270,39 @@ def test_finetuned_actor_never_reads_the_privileged_vector(finetune_trainer):
     assert not np.isfinite(float(blind["v_loss"])), "the critic's value goes through the privileged encoder"
 
 
+def test_finetune_for_the_asynchronous_deployment_holds_z_hat_between_refreshes(rma_run):
+    """`finetune.refresh_every` = k: each env's z_hat is recomputed on its episode steps
+    0, k, 2k, ... and held in between, as the `async_` deployment acts (report 4.1.5)."""
+    from jax_kernels.api import FinetuneTrainer, portable_mask
+
+    out, summary, config_json = rma_run
+    cfg = json.loads(config_json)
+    assert cfg["finetune"]["refresh_every"] == 1 and cfg["task"]["episode_length"] == 20
+    first = _rows(out / "finetune_metrics.arrow")[0]
+    assert first["z_hat_refresh_fraction"] == 1.0, "the CLI run's default: z_hat every step"
+    cfg["finetune"]["refresh_every"] = 1000  # only on each episode's first step
+    adapter = summary["adaptation"]["best_checkpoint"]
+    trainer = FinetuneTrainer(json.dumps(cfg), str(out / "checkpoints" / "best"), str(out / "checkpoints" / adapter))
+    start = _copy(trainer.state)
+    assert (start.env_state.step_count == 0).all()
+    metrics = trainer.train_iteration()
+    after = jax.device_get(trainer.state)
+    # 10 rollout steps of 20-step episodes from their start: z_hat is computed on step 0 only.
+    assert (after.env_state.step_count == 10).all()
+    assert float(metrics["z_hat_refresh_fraction"]) == pytest.approx(0.1)
+    np.testing.assert_allclose(after.held_z_hat, start.held_z_hat, rtol=1e-5, atol=1e-6)
+    # The held z_hat is what the policy saw: the update differs from the every-step run's first.
+    assert float(metrics["pg_loss"]) != first["pg_loss"]
+    # Steps 10-19 hold it; the next iteration starts new episodes, whose first step
+    # refreshes (the done state already holds the new episode, its step_count the old one).
+    fractions = [float(trainer.train_iteration()["z_hat_refresh_fraction"]) for _ in range(2)]
+    assert fractions == pytest.approx([0.0, 0.1])
+    # Per env, like the env states: not in the portable checkpoint (a resume with fresh envs
+    # starts from their own first z_hat).
+    paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(trainer.state)[0]]
+    assert [keep for p, keep in zip(paths, portable_mask(trainer.state)) if "held_z_hat" in p] == [False]
+
+
 def test_finetune_cut_after_its_checkpoint_resumes_to_the_uninterrupted_run(rma_run, tmp_path):
     """A run stopped in the fine-tuning phase after its iteration-2 checkpoint, its tables
     already holding later rows (what a SIGKILL there leaves; tests/test_resume.py kills real

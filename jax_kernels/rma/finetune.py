@@ -10,6 +10,10 @@ estimate, errors included. What changes and what stays:
   Adam leaves it exactly as it was (the privileged reference evaluation still uses it).
 - The critic keeps the privileged input [x, g, e, s] through its own encoder (an
   asymmetric critic: it exists only in training, so it may see what the robot cannot).
+- `refresh_every` > 1 trains for the asynchronous deployment (report 4.1.5): each env's
+  z_hat is recomputed only on its episode steps 0, k, 2k, ... and held in between, as
+  the `async_` deployment evaluation acts. The held values live in the state
+  (`held_z_hat`, per env like `env_state`), so a rollout boundary is no refresh.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ class FinetuneState:
     adapter_vars: Any  # frozen adapter (params and batch_stats)
     base_actor_params: Any  # the policy before fine-tuning: the privileged reference evaluation
     env_state: Any
+    held_z_hat: jax.Array  # (num_envs, latent): each env's z_hat since its last refresh
     key: jax.Array
     iteration: jax.Array
 
@@ -52,12 +57,14 @@ def make_finetune(
     cfg: PpoConfig,
     use_depth: bool,
     ramp_start_step: int = 0,
+    refresh_every: int = 1,
 ):
     """Returns (init(key, actor_params, critic_params, adapter_vars), train_iteration(state)).
 
     `actor`/`critic`: the base PPO phase's `RmaActor`/`RmaCritic`; `adapter`: the
     adaptation phase's `Adapter`. `ramp_start_step`: the global env step of the first
     fine-tuning step on the randomisation ramp (where the earlier phases left it).
+    `refresh_every`: episode steps between z_hat refreshes (1: every step).
     """
     obs_size = env.spec.observation_size
     optimiser = make_optimiser(cfg)
@@ -78,18 +85,30 @@ def make_finetune(
         k_env, key = jax.random.split(key)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, cfg.num_envs))
         opt_state = optimiser.init((actor_params, critic_params))
+        held = predict(adapter_vars, env_state)
         return FinetuneState(
-            actor_params, critic_params, opt_state, adapter_vars, actor_params, env_state, key, jnp.zeros((), jnp.int32)
+            actor_params, critic_params, opt_state, adapter_vars, actor_params, env_state, held, key, jnp.zeros((), jnp.int32)
         )
+
+    def current_z_hat(adapter_vars, env_state, held):
+        """z_hat for this step and whether it was recomputed (each env on its own clock)."""
+        if refresh_every == 1:
+            return predict(adapter_vars, env_state), jnp.ones(env_state.step_count.shape, bool)
+        # The episode step this state is at: a done state already holds the next
+        # episode's first (`step_count` keeps the old count until the next step).
+        episode_step = jnp.where(env_state.done, 0, env_state.step_count)
+        refresh = episode_step % refresh_every == 0
+        return jnp.where(refresh[:, None], predict(adapter_vars, env_state), held), refresh
 
     def train_iteration(state: FinetuneState):
         beta = env.rand.beta(ramp_start_step + state.iteration * cfg.batch_size)
         start = state.env_state.replace(rand_beta=jnp.full_like(state.env_state.rand_beta, beta))
 
         def one_step(carry, _):
-            env_state, key = carry
+            env_state, held, key = carry
             key, k_act = jax.random.split(key)
-            actor_input = jnp.concatenate([env_state.obs, predict(state.adapter_vars, env_state)], axis=-1)
+            z_hat, refreshed = current_z_hat(state.adapter_vars, env_state, held)
+            actor_input = jnp.concatenate([env_state.obs, z_hat], axis=-1)
             mean, log_std = policy(state.actor_params, actor_input)
             action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape)
             critic_input = network_input(env_state, True)
@@ -109,20 +128,24 @@ def make_finetune(
                 stage=nxt.stage,
                 critic_obs=critic_input,
             )
-            return (nxt, key), tr
+            return (nxt, z_hat, key), (tr, refreshed.mean())
 
-        (env_state, key), traj = jax.lax.scan(one_step, (start, state.key), None, length=cfg.rollout_steps)
+        (env_state, held, key), (traj, refreshed) = jax.lax.scan(
+            one_step, (start, state.held_z_hat, state.key), None, length=cfg.rollout_steps
+        )
         key, k_update = jax.random.split(key)
         (actor_params, critic_params), opt_state, stats = update(
             state.actor_params, state.critic_params, state.opt_state, traj, k_update
         )
         _, log_std = policy(actor_params, traj.obs[0, :1])
         metrics = dict(stats, **rollout_metrics(traj, log_std, env.spec), rand_beta=beta)
+        metrics["z_hat_refresh_fraction"] = refreshed.mean()
         new_state = state.replace(
             actor_params=actor_params,
             critic_params=critic_params,
             opt_state=opt_state,
             env_state=env_state,
+            held_z_hat=held,
             key=key,
             iteration=state.iteration + 1,
         )

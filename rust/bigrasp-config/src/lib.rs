@@ -236,11 +236,14 @@ pub struct FinetuneConfig {
     pub learning_rate: f64,
     /// Fine-tuning iterations between deployment evaluations (0: only at the end).
     pub eval_every: u32,
+    /// Episode steps between z_hat refreshes while fine-tuning (1: every step). Set to
+    /// `adaptation.refresh_every` to fine-tune for the asynchronous deployment.
+    pub refresh_every: u32,
 }
 
 impl Default for FinetuneConfig {
     fn default() -> Self {
-        Self { enabled: false, total_env_steps: 10_000_000, learning_rate: 1e-4, eval_every: 10 }
+        Self { enabled: false, total_env_steps: 10_000_000, learning_rate: 1e-4, eval_every: 10, refresh_every: 1 }
     }
 }
 
@@ -788,6 +791,7 @@ impl PipelineConfig {
         let t = &self.finetune;
         check!("finetune.total_env_steps", t.total_env_steps, |v| v >= 1, "at least 1");
         check!("finetune.learning_rate", t.learning_rate, |v: f64| v > 0.0 && v <= 1.0, "greater than 0, at most 1");
+        check!("finetune.refresh_every", t.refresh_every, |v| v >= 1, "at least 1");
         if t.enabled && !a.enabled {
             return Err(range(
                 "finetune.enabled",
@@ -1029,6 +1033,9 @@ mod tests {
         assert!(err.contains("key `finetune.enabled` = true") && err.contains("train.algorithm = \"ppo\""), "{err}");
         let err = parse_str(MINIMAL, &["finetune.learning_rate=0"]).unwrap_err().to_string();
         assert!(err.contains("key `finetune.learning_rate` = 0"), "{err}");
+        assert_eq!(cfg.finetune.refresh_every, 1, "z_hat every step unless told");
+        let err = parse_str(MINIMAL, &["finetune.refresh_every=0"]).unwrap_err().to_string();
+        assert!(err.contains("key `finetune.refresh_every` = 0") && err.contains("at least 1"), "{err}");
         let err = parse_str(MINIMAL, &["finetune.steps=3"]).unwrap_err().to_string();
         assert!(err.contains("steps"), "{err}");
         // A rollback scales the fine-tuning learning rate with the others.
