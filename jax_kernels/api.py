@@ -225,9 +225,10 @@ def _read_portable_leaves(leaves, portable: list[bool], directory: str, from_ful
 
 
 def _data_parallel(init, key, num_envs: int):
-    """The data-parallel layout of a trainer state `init(key)` builds: its `env_state`
-    split over the devices along the env axis, everything else replicated (see
-    `runtime.data_shardings`). Returns (state shardings, replicated sharding)."""
+    """The data-parallel layout of a trainer state `init(key)` builds: its per-env fields
+    (`_PER_ENV`: `env_state` and, when fine-tuning, `held_z_hat`) split over the devices
+    along the env axis, everything else replicated (see `runtime.data_shardings`).
+    Returns (state shardings, replicated sharding)."""
     from jax_kernels.runtime import data_shardings, env_batch_shardings
 
     devices = jax.device_count()

@@ -11,7 +11,7 @@ use bigrasp_config::{ConfigError, PipelineConfig};
 use bigrasp_orchestrator::{
     check_task, evaluate_checkpoint, run_pipeline, Backend, BenchParts, OrchestratorError, RunOptions,
 };
-use bigrasp_store::{read_table, RunDir, Value};
+use bigrasp_store::{RunDir, Value};
 use clap::{Args, Parser, Subcommand};
 
 /// Exit codes: 0 success, 1 runtime failure, 2 bad input (config, arguments,
@@ -48,7 +48,8 @@ PPO / SAC phase runs across processes (README: Several hosts).")]
     Run(RunArgs),
     /// Evaluate a run's checkpoint on `eval.num_envs` fresh envs.
     Eval(EvalArgs),
-    /// Show a run directory: config, progress, last metrics, evaluations, checkpoints.
+    /// Show a run directory: config, one line per phase (iterations done of planned, env
+    /// steps, env-steps/s, finished, last evaluation), last metrics, evaluations, checkpoints.
     Inspect(InspectArgs),
     /// List the tasks with episode length, observation and action sizes.
     Tasks,
@@ -464,16 +465,16 @@ fn fmt_value(v: &Value) -> String {
 fn cmd_inspect(cli: &Cli, args: &InspectArgs) -> Result<i32> {
     let run = open_run(&args.run_dir)?;
     let cfg = load_run_config(&run, &[])?;
-    let metrics = if run.metrics().exists() { read_table(&run.metrics())? } else { Vec::new() };
-    let evals = if run.eval().exists() { read_table(&run.eval())? } else { Vec::new() };
-    let phases = bigrasp_orchestrator::status::phase_statuses(&cfg, &run)?;
+    let (phases, tables): (Vec<_>, Vec<_>) =
+        bigrasp_orchestrator::status::phase_statuses(&cfg, &run)?.into_iter().unzip();
+    // The base policy's tables are the run's own (`metrics.arrow`, `eval.arrow`).
+    let base = phases.iter().position(|p| p.phase == "base").map(|i| tables[i].clone()).unwrap_or_default();
+    let (metrics, evals) = (base.metrics, base.evaluations);
     let checkpoints = run.list_checkpoints()?;
     // Copied without their state.npz (scripts/pack_runs.sh): they resume with fresh envs.
     let portable_only: Vec<&String> =
         checkpoints.iter().filter(|name| bigrasp_store::is_portable_only(&run.checkpoint(name))).collect();
-    let to_json = |row: &Vec<(String, Value)>| {
-        serde_json::Value::Object(row.iter().map(|(k, v)| (k.clone(), v.to_json())).collect())
-    };
+    let to_json = |row: &Vec<(String, Value)>| bigrasp_orchestrator::row_json(row);
     if cli.json {
         let out = serde_json::json!({
             "run_dir": run.root,

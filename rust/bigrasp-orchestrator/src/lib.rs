@@ -347,7 +347,7 @@ fn keep_superseded(table: &Path, rows: Vec<bigrasp_store::Row>, resumed_from: u6
     }
 }
 
-fn get_f64(row: &[(String, Value)], key: &str) -> Option<f64> {
+pub(crate) fn get_f64(row: &[(String, Value)], key: &str) -> Option<f64> {
     row.iter().find(|(k, _)| k == key).and_then(|(_, v)| v.as_f64())
 }
 
@@ -614,13 +614,13 @@ impl FinishedPhases {
         Ok(())
     }
 
-    /// Whether phase `name` finished.
-    fn has(&self, name: &str) -> bool {
+    /// Phase `name`'s summary: `Some` once it finished.
+    fn slot(&mut self, name: &str) -> &mut Option<PhaseSummary> {
         match name {
-            "pretrain" => self.pretrain.is_some(),
-            "base" => self.base.is_some(),
-            "adaptation" => self.adaptation.is_some(),
-            _ => self.finetune.is_some(),
+            "pretrain" => &mut self.pretrain,
+            "base" => &mut self.base,
+            "adaptation" => &mut self.adaptation,
+            _ => &mut self.finetune,
         }
     }
 
@@ -636,20 +636,15 @@ impl FinishedPhases {
         if stopped {
             *cut = Some((name, summary));
         } else {
-            let slot = match name {
-                "pretrain" => &mut self.pretrain,
-                "base" => &mut self.base,
-                "adaptation" => &mut self.adaptation,
-                _ => &mut self.finetune,
-            };
-            *slot = Some(summary);
+            *self.slot(name) = Some(summary);
             self.write(run)?;
         }
         Ok(stopped)
     }
 }
 
-fn row_json(row: &[(String, Value)]) -> serde_json::Value {
+/// A table row as a JSON object.
+pub fn row_json(row: &[(String, Value)]) -> serde_json::Value {
     serde_json::Value::Object(row.iter().map(|(k, v)| (k.clone(), v.to_json())).collect())
 }
 

@@ -7,7 +7,10 @@ use bigrasp_config::PipelineConfig;
 use bigrasp_store::{read_table, RunDir, Value};
 use serde::Serialize;
 
-use crate::{deployment_tables, row_json, FinishedPhases, OrchestratorError, PRETRAIN_TABLES};
+use crate::{deployment_tables, get_f64, row_json, FinishedPhases, OrchestratorError, PRETRAIN_TABLES};
+
+/// One row of a metrics or evaluation table.
+pub type Row = Vec<(String, Value)>;
 
 /// One phase's progress.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -30,6 +33,15 @@ pub struct PhaseStatus {
     pub last_eval: Option<serde_json::Value>,
 }
 
+/// One phase's tables as read, so a caller that shows them reads each file once.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PhaseTables {
+    /// The metrics table's rows, one per iteration.
+    pub metrics: Vec<Row>,
+    /// The evaluation table's rows.
+    pub evaluations: Vec<Row>,
+}
+
 /// The phases `cfg` runs, in order, with their metrics and evaluation table files.
 fn planned_phases(cfg: &PipelineConfig) -> Vec<(&'static str, String, String)> {
     let mut phases = Vec::new();
@@ -46,14 +58,6 @@ fn planned_phases(cfg: &PipelineConfig) -> Vec<(&'static str, String, String)> {
     phases
 }
 
-fn number(row: &[(String, Value)], key: &str) -> Option<f64> {
-    row.iter().find(|(k, _)| k == key).and_then(|(_, v)| match v {
-        Value::F64(x) => Some(*x),
-        Value::I64(x) => Some(*x as f64),
-        _ => None,
-    })
-}
-
 /// The median of `values` (NaNs dropped); `None` when none is left.
 fn median(mut values: Vec<f64>) -> Option<f64> {
     values.retain(|v| !v.is_nan());
@@ -65,12 +69,16 @@ fn median(mut values: Vec<f64>) -> Option<f64> {
     Some(if values.len() % 2 == 1 { values[mid] } else { (values[mid - 1] + values[mid]) / 2.0 })
 }
 
-/// Every phase `cfg` runs, in run order, as far as `run`'s files tell.
-pub fn phase_statuses(cfg: &PipelineConfig, run: &RunDir) -> Result<Vec<PhaseStatus>, OrchestratorError> {
-    let finished = FinishedPhases::read(run)?;
+/// Every phase `cfg` runs, in run order, as far as `run`'s files tell, with the tables
+/// it was read from.
+pub fn phase_statuses(
+    cfg: &PipelineConfig,
+    run: &RunDir,
+) -> Result<Vec<(PhaseStatus, PhaseTables)>, OrchestratorError> {
+    let mut finished = FinishedPhases::read(run)?;
     let mut statuses = Vec::new();
     for (phase, metrics_file, eval_file) in planned_phases(cfg) {
-        let read = |file: &str| -> Result<Vec<Vec<(String, Value)>>, OrchestratorError> {
+        let read = |file: &str| -> Result<Vec<Row>, OrchestratorError> {
             let path = run.root.join(file);
             Ok(if path.is_file() { read_table(&path)? } else { Vec::new() })
         };
@@ -78,8 +86,8 @@ pub fn phase_statuses(cfg: &PipelineConfig, run: &RunDir) -> Result<Vec<PhaseSta
         let evals = read(&eval_file)?;
         // Env steps per iteration, from the first row (the trainer decides it, not the config).
         let steps_per_iteration = rows.first().and_then(|row| {
-            let steps = number(row, "env_steps")?;
-            let iteration = number(row, "iteration")?;
+            let steps = get_f64(row, "env_steps")?;
+            let iteration = get_f64(row, "iteration")?;
             (iteration >= 1.0 && steps > 0.0).then(|| (steps / iteration).round() as u64)
         });
         let total = |env_steps: u64| steps_per_iteration.map(|s| env_steps.div_ceil(s.max(1)).max(1));
@@ -89,15 +97,16 @@ pub fn phase_statuses(cfg: &PipelineConfig, run: &RunDir) -> Result<Vec<PhaseSta
             "adaptation" => total(cfg.adaptation.total_env_steps),
             _ => total(cfg.finetune.total_env_steps),
         };
-        statuses.push(PhaseStatus {
+        let status = PhaseStatus {
             phase,
             iterations_done: rows.len() as u64,
             iterations_planned,
-            env_steps: rows.last().and_then(|row| number(row, "env_steps")).map_or(0, |x| x as u64),
-            env_steps_per_s: median(rows.iter().skip(1).filter_map(|row| number(row, "env_steps_per_s")).collect()),
-            finished: finished.has(phase),
+            env_steps: rows.last().and_then(|row| get_f64(row, "env_steps")).map_or(0, |x| x as u64),
+            env_steps_per_s: median(rows.iter().skip(1).filter_map(|row| get_f64(row, "env_steps_per_s")).collect()),
+            finished: finished.slot(phase).is_some(),
             last_eval: evals.last().map(|row| row_json(row)),
-        });
+        };
+        statuses.push((status, PhaseTables { metrics: rows, evaluations: evals }));
     }
     Ok(statuses)
 }
@@ -164,7 +173,9 @@ mod tests {
         let finished = FinishedPhases { base: Some(crate::PhaseSummary::empty()), ..Default::default() };
         finished.write(&run).unwrap();
 
-        let statuses = phase_statuses(&cfg, &run).unwrap();
+        let (statuses, tables): (Vec<_>, Vec<_>) = phase_statuses(&cfg, &run).unwrap().into_iter().unzip();
+        assert_eq!(tables[0].metrics, base_rows, "the rows read come back with the status");
+        assert_eq!((tables[1].metrics.len(), tables[1].evaluations.len(), tables[2].metrics.len()), (3, 0, 0));
         let phases: Vec<_> = statuses.iter().map(|s| s.phase).collect();
         assert_eq!(phases, ["base", "adaptation", "finetune"]);
         let [base, adapt, finetune] = &statuses[..] else { unreachable!() };
