@@ -465,10 +465,10 @@ fn fmt_value(v: &Value) -> String {
 fn cmd_inspect(cli: &Cli, args: &InspectArgs) -> Result<i32> {
     let run = open_run(&args.run_dir)?;
     let cfg = load_run_config(&run, &[])?;
-    let (phases, tables): (Vec<_>, Vec<_>) =
+    let (phases, mut tables): (Vec<_>, Vec<_>) =
         bigrasp_orchestrator::status::phase_statuses(&cfg, &run)?.into_iter().unzip();
     // The base policy's tables are the run's own (`metrics.arrow`, `eval.arrow`).
-    let base = phases.iter().position(|p| p.phase == "base").map(|i| tables[i].clone()).unwrap_or_default();
+    let base = phases.iter().position(|p| p.phase == "base").map(|i| tables.swap_remove(i)).unwrap_or_default();
     let (metrics, evals) = (base.metrics, base.evaluations);
     let checkpoints = run.list_checkpoints()?;
     // Copied without their state.npz (scripts/pack_runs.sh): they resume with fresh envs.

@@ -4,13 +4,10 @@
 //! still going or was killed: the tables read back up to their last complete row.
 
 use bigrasp_config::PipelineConfig;
-use bigrasp_store::{read_table, RunDir, Value};
+use bigrasp_store::{read_table, Row, RunDir};
 use serde::Serialize;
 
 use crate::{deployment_tables, get_f64, row_json, FinishedPhases, OrchestratorError, PRETRAIN_TABLES};
-
-/// One row of a metrics or evaluation table.
-pub type Row = Vec<(String, Value)>;
 
 /// One phase's progress.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -114,6 +111,7 @@ pub fn phase_statuses(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bigrasp_store::Value;
 
     #[test]
     fn median_drops_nan_and_averages_the_middle_pair() {
@@ -141,7 +139,7 @@ mod tests {
         assert_eq!(names(&cfg), ["base", "adaptation", "finetune"]);
     }
 
-    fn row(iteration: i64, env_steps: i64, env_steps_per_s: f64) -> Vec<(String, Value)> {
+    fn row(iteration: i64, env_steps: i64, env_steps_per_s: f64) -> Row {
         vec![
             ("iteration".to_string(), Value::I64(iteration)),
             ("env_steps".to_string(), Value::I64(env_steps)),
