@@ -1,14 +1,18 @@
 """How far one env batch drifts when it is split over devices: the same envs (same reset
 keys, same random actions) stepped by one unsplit program and by one split over D
 devices, as a data-parallel run lays them out. Prints one JSON line per control step with
-the largest difference in the observation and the reward.
+the largest difference in the observation and the reward, the env and observation index
+where the observation moved most, that env's penetrating contacts (dist < 0) before and
+after the step, and the number of envs whose two copies disagree on which contacts
+penetrate.
 
   python bench/device_split.py [--task T] [--envs N] [--devices D] [--steps K] [--platform cpu] [--out FILE.jsonl]
 
 On CPU, D host devices are made with XLA_FLAGS (set here, before JAX starts). The two
 programs are compiled for different shapes and round differently (a few 1e-7); contacts
-can amplify that within a step, which is why a data-parallel run with YCB objects matches
-the one-device run statistically, not digit for digit (docs/results.md, 28th session).
+amplify that: rounding flips whether a contact penetrates (Pick YCB, step 2), or an object
+tips over an edge (Pick Cube, step 12). Hence a data-parallel run matches the one-device
+run statistically, not digit for digit (docs/results.md, 28th and 29th sessions).
 """
 
 from __future__ import annotations
@@ -49,6 +53,9 @@ def main() -> None:
         pairs = zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
         return max((float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)))) for x, y in pairs if np.size(x)), default=0.0)
 
+    def penetrating(state) -> np.ndarray:
+        return np.asarray(state.data._impl.contact.dist) < 0
+
     env = make_env(args.task)
     keys = jax.random.split(jax.random.PRNGKey(0), args.envs)
     reset = jax.vmap(env.reset)
@@ -60,8 +67,24 @@ def main() -> None:
     step_whole, step_split = jax.jit(step), jax.jit(step, out_shardings=split)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (args.steps, args.envs, env.spec.action_size), minval=-1.0, maxval=1.0)
     for t in range(args.steps):
+        prev_pen = penetrating(whole_state)
         whole_state, split_state = step_whole(whole_state, actions[t]), step_split(split_state, actions[t])
-        row = {"step": t + 1, "obs": max_diff(whole_state.obs, split_state.obs), "reward": max_diff(whole_state.reward, split_state.reward)}
+        # Where the drift sits: the env whose observation moved most, its penetrating contacts
+        # (dist < 0) before and after the step, and in how many envs the two programs
+        # disagree on which contacts penetrate (a discrete branch that rounding flipped).
+        per_env = np.max(np.abs(np.asarray(whole_state.obs, np.float64) - np.asarray(split_state.obs, np.float64)), axis=-1)
+        worst = int(np.argmax(per_env))
+        whole_pen, split_pen = penetrating(whole_state), penetrating(split_state)
+        row = {
+            "step": t + 1,
+            "obs": max_diff(whole_state.obs, split_state.obs),
+            "reward": max_diff(whole_state.reward, split_state.reward),
+            "worst_env": worst,
+            "worst_obs_index": int(np.argmax(np.abs(np.asarray(whole_state.obs[worst], np.float64) - np.asarray(split_state.obs[worst], np.float64)))),
+            "worst_env_contacts_before": int(prev_pen[worst].sum()),
+            "worst_env_contacts_after": int(whole_pen[worst].sum()),
+            "envs_contact_sets_differ": int(np.sum(np.any(whole_pen != split_pen, axis=-1))),
+        }
         emit(row, args.out)
 
 
