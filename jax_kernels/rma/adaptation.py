@@ -25,6 +25,7 @@ from flax import struct
 from jax_kernels.agents.evaluation import evaluate_episodes
 from jax_kernels.envs import batched_step
 from jax_kernels.rma.networks import Adapter
+from jax_kernels.rma.policy import z_hat_refresh_due
 
 
 @dataclass(frozen=True)
@@ -154,7 +155,8 @@ def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig, env_layout: 
         """
 
         def act_with_adapter(env_state, z_hat, t):
-            z_hat = jnp.where(t % refresh_every == 0, predict(adapter_vars, env_state), z_hat)
+            # `t` is the episode step: every env plays one episode from t = 0.
+            z_hat = jnp.where(z_hat_refresh_due(t, refresh_every), predict(adapter_vars, env_state), z_hat)
             z = jax.lax.cond(
                 privileged,
                 lambda: actor.apply(policy_params, env_state.privileged, method=actor.encode),

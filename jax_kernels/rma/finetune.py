@@ -33,7 +33,7 @@ from jax_kernels.agents.ppo import (
     rollout_metrics,
 )
 from jax_kernels.envs import batched_step
-from jax_kernels.rma.policy import network_input
+from jax_kernels.rma.policy import network_input, z_hat_refresh_due
 
 
 @struct.dataclass
@@ -97,7 +97,7 @@ def make_finetune(
         # The episode step this state is at: a done state already holds the next
         # episode's first (`step_count` keeps the old count until the next step).
         episode_step = jnp.where(env_state.done, 0, env_state.step_count)
-        refresh = episode_step % refresh_every == 0
+        refresh = z_hat_refresh_due(episode_step, refresh_every)
         return jnp.where(refresh[:, None], predict(adapter_vars, env_state), held), refresh
 
     def train_iteration(state: FinetuneState):

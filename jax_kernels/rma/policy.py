@@ -30,6 +30,13 @@ def network_input(env_state, with_privileged: bool, final: bool = False):
     return jnp.concatenate([obs, env_state.final_privileged if final else env_state.privileged], axis=-1)
 
 
+def z_hat_refresh_due(episode_step, refresh_every):
+    """The asynchronous deployment's clock (report 4.1.5): z_hat is recomputed on episode
+    steps 0, k, 2k, ... and held in between. One rule for the deployment evaluation and
+    for fine-tuning, so that fine-tuning trains for what the evaluation measures."""
+    return episode_step % refresh_every == 0
+
+
 class _EncodedPolicy:
     """Shared by both RMA actors: split [x, g | e, s], encode z = mu(e, s), act on [x, g, z].
 
