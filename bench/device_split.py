@@ -72,15 +72,15 @@ def main() -> None:
         # Where the drift sits: the env whose observation moved most, its penetrating contacts
         # (dist < 0) before and after the step, and in how many envs the two programs
         # disagree on which contacts penetrate (a discrete branch that rounding flipped).
-        per_env = np.max(np.abs(np.asarray(whole_state.obs, np.float64) - np.asarray(split_state.obs, np.float64)), axis=-1)
-        worst = int(np.argmax(per_env))
+        obs_diff = np.abs(np.asarray(whole_state.obs, np.float64) - np.asarray(split_state.obs, np.float64))
+        worst = int(np.argmax(obs_diff.max(axis=-1)))
         whole_pen, split_pen = penetrating(whole_state), penetrating(split_state)
         row = {
             "step": t + 1,
-            "obs": max_diff(whole_state.obs, split_state.obs),
+            "obs": float(obs_diff.max()),
             "reward": max_diff(whole_state.reward, split_state.reward),
             "worst_env": worst,
-            "worst_obs_index": int(np.argmax(np.abs(np.asarray(whole_state.obs[worst], np.float64) - np.asarray(split_state.obs[worst], np.float64)))),
+            "worst_obs_index": int(np.argmax(obs_diff[worst])),
             "worst_env_contacts_before": int(prev_pen[worst].sum()),
             "worst_env_contacts_after": int(whole_pen[worst].sum()),
             "envs_contact_sets_differ": int(np.sum(np.any(whole_pen != split_pen, axis=-1))),
