@@ -228,6 +228,42 @@ def oracle_pairs(rng, w, n, length):
     return a, b, labels
 
 
+def test_train_epochs_stops_at_the_accuracy_bpref_stops_at():
+    """`train_epochs` is `train_epoch` repeated, cut after the first epoch whose training
+    accuracy exceeds the threshold; with 1.0 it runs every epoch."""
+    rng = np.random.default_rng(3)
+    w = rng.normal(size=8).astype(np.float32)
+    model = make_reward_model(8, RewardModelConfig())
+    state0 = model.init(jax.random.PRNGKey(0))
+    a, b, labels = oracle_pairs(rng, w, 200, 1)
+    pb = add_preferences(init_preferences(256, 1, 8), a, b, labels)
+    keys = jax.random.split(jax.random.PRNGKey(1), 12)
+    epochs = jax.jit(model.train_epochs)
+
+    @jax.jit
+    def scanned(state, keys):
+        return jax.lax.scan(lambda s, k: model.train_epoch(s, pb, k), state, keys)
+
+    full_state, full = epochs(state0, pb, keys, 1.0)
+    ref_state, ref = scanned(state0, keys)
+    assert int(full["epochs"]) == 12 and int(full["bad_epoch"]) == -1
+    np.testing.assert_allclose(float(full["loss"]), float(ref["loss"][-1]), rtol=1e-6)
+    np.testing.assert_allclose(float(full["grad_norm_max"]), float(ref["grad_norm_max"].max()), rtol=1e-6)
+    for x, y in zip(jax.tree.leaves(full_state.params), jax.tree.leaves(ref_state.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+
+    # The first epoch past 0.8 ends the fit: the same state as that many scanned epochs.
+    acc = np.asarray(ref["accuracy"])
+    assert (acc > 0.8).any() and not (acc > 0.8).all(), acc
+    first = int(np.argmax(acc > 0.8)) + 1
+    cut_state, cut = epochs(state0, pb, keys, 0.8)
+    assert int(cut["epochs"]) == first and float(cut["accuracy"]) > 0.8
+    np.testing.assert_allclose(float(cut["accuracy"]), acc[first - 1], rtol=1e-6)
+    part_state, _ = scanned(state0, keys[:first])
+    for x, y in zip(jax.tree.leaves(cut_state.params), jax.tree.leaves(part_state.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+
+
 def test_ensemble_learns_oracle_preferences():
     rng = np.random.default_rng(7)
     w = rng.normal(size=8).astype(np.float32)

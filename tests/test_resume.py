@@ -128,6 +128,24 @@ def test_stops_and_a_sigkill_resume_to_the_uninterrupted_metrics(reference_ppo, 
     assert "nothing to resume" in again.stdout
 
 
+def latest_checkpoints(run_dir) -> list[int]:
+    """Iterations at which run.log says a `latest` checkpoint was written."""
+    lines = [l for l in (run_dir / "run.log").read_text().splitlines() if "checkpoint written" in l]
+    return [int(l.split("iteration=")[1].split()[0]) for l in lines if 'checkpoint="latest"' in l]
+
+
+def test_periodic_checkpoints_wait_for_the_min_interval(reference_ppo, tmp_path):
+    """`train.checkpoint_every` iterations apart (the smoke config's min interval is 0),
+    but none sooner than `train.checkpoint_min_interval_s` after the last: then only the
+    phase's end checkpoints."""
+    assert latest_checkpoints(reference_ppo) == [4, 8, 12]
+    out = tmp_path / "sparse"
+    args = ["--set", "train.total_env_steps=240", "--set", "train.checkpoint_every=1"]
+    cli("run", "pipelines/smoke.toml", "--out", str(out), *args, "--set", "train.checkpoint_min_interval_s=3600")
+    assert latest_checkpoints(out) == [3]
+    assert json.loads((out / "checkpoints" / "latest" / "manifest.json").read_text())["iteration"] == 3
+
+
 def test_resume_refuses_bad_input(reference_ppo, tmp_path):
     proc = cli("run", "--resume", str(tmp_path / "nowhere"), check=False)
     assert proc.returncode == 2 and "no such run directory" in proc.stderr

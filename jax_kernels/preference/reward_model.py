@@ -265,6 +265,7 @@ class RewardModel(NamedTuple):
     loss: Callable
     train_step: Callable
     train_epoch: Callable
+    train_epochs: Callable
     accuracy: Callable
     member_accuracy: Callable
     fit_norm: Callable
@@ -377,6 +378,46 @@ def make_reward_model(obs_size: int, cfg: RewardModelConfig = RewardModelConfig(
         }
         return state, metrics
 
+    def train_epochs(state: RewardModelState, pbuf: PreferenceBuffer, keys, stop_accuracy):
+        """Up to `len(keys)` epochs (`train_epoch`, one key each), stopping after the first
+        whose training accuracy exceeds `stop_accuracy` (BPref's `learn_reward` breaks at
+        0.97; 1.0 never stops early). Scalar metrics: the last epoch's loss and accuracy,
+        `epochs` run, the largest gradient norm before any non-finite step, and the first
+        epoch with a non-finite step (`bad_epoch`, -1 if none) with that step's
+        `first_bad_step` and `bad_*` diagnostics."""
+        max_epochs = keys.shape[0]
+
+        def run(carry):
+            state, i, _, _, grad_norm_max, bad_epoch, bad_step, bad = carry
+            state, stats = train_epoch(state, pbuf, keys[i])
+            first = (bad_epoch < 0) & (stats["first_bad_step"] >= 0)
+            bad_epoch = jnp.where(first, i, bad_epoch)
+            bad_step = jnp.where(first, stats["first_bad_step"], bad_step)
+            stats_bad = StepDiagnostics(*(stats[f"bad_{name}"] for name in StepDiagnostics._fields))
+            bad = jax.tree.map(lambda old, cur: jnp.where(first, cur, old), bad, stats_bad)
+            grad_norm_max = jnp.maximum(grad_norm_max, stats["grad_norm_max"])
+            return state, i + 1, stats["loss"], stats["accuracy"], grad_norm_max, bad_epoch, bad_step, bad
+
+        def more(carry):
+            _, i, _, accuracy, *_ = carry
+            return (i < max_epochs) & ~(accuracy > stop_accuracy)
+
+        nan = jnp.full((), jnp.nan, jnp.float32)
+        minus_one = jnp.full((), -1, jnp.int32)
+        no_step = StepDiagnostics(nan, nan, nan, nan, nan)
+        carry = (state, jnp.zeros((), jnp.int32), nan, nan, jnp.zeros((), jnp.float32), minus_one, minus_one, no_step)
+        state, epochs, loss, accuracy, grad_norm_max, bad_epoch, bad_step, bad = jax.lax.while_loop(more, run, carry)
+        metrics = {
+            "loss": loss,
+            "accuracy": accuracy,
+            "epochs": epochs,
+            "grad_norm_max": grad_norm_max,
+            "bad_epoch": bad_epoch,
+            "first_bad_step": bad_step,
+            **{f"bad_{name}": value for name, value in bad._asdict().items()},
+        }
+        return state, metrics
+
     def member_accuracy(params, seg_a, seg_b, labels, mask=None):
         """[M]: fraction of hard-labelled pairs each member orders like the label."""
         diff = segment_returns(params, seg_b) - segment_returns(params, seg_a)
@@ -420,6 +461,7 @@ def make_reward_model(obs_size: int, cfg: RewardModelConfig = RewardModelConfig(
         loss=loss,
         train_step=train_step,
         train_epoch=train_epoch,
+        train_epochs=train_epochs,
         accuracy=accuracy,
         member_accuracy=member_accuracy,
         fit_norm=fit_norm,

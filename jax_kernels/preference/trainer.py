@@ -100,6 +100,7 @@ class BigraspTrainer:
         self.segment_length = int(pref["segment_length"])
         self.sampling = pref["sampling"]
         self.reward_epochs = int(pref["reward_epochs"])
+        self.reward_stop_accuracy = float(pref["reward_stop_accuracy"])
         self.images = pref.get("teacher") == "vlm"
         # Every round samples and stores this many pairs (padded): one compiled shape.
         self.round_size = int(pref["queries_per_round"])
@@ -224,12 +225,13 @@ class BigraspTrainer:
             return state.replace(preferences=add_preferences(state.preferences, seg_a, seg_b, labels))
 
         def fit(state: BigraspState, key):
-            """`reward_epochs` passes over the labels, refit the normalisation, relabel."""
-
-            def epoch(model_state, k):
-                return model.train_epoch(model_state, state.preferences, k)
-
-            fitted, stats = jax.lax.scan(epoch, state.reward_model, jax.random.split(key, self.reward_epochs))
+            """Up to `reward_epochs` passes over the labels, stopping after the first whose
+            training accuracy exceeds `reward_stop_accuracy` (BPref's rule, 0.97); then refit
+            the normalisation and relabel. A fixed epoch count made every round cost 50 passes
+            over all labels even once the model fitted them: on the GPU a round took as long as
+            25 SAC iterations."""
+            keys = jax.random.split(key, self.reward_epochs)
+            fitted, stats = model.train_epochs(state.reward_model, state.preferences, keys, self.reward_stop_accuracy)
             # A non-finite fit is discarded (the previous model kept, the buffer relabelled
             # by it as before): relabelling with NaN would turn every SAC update NaN.
             finite = tree_finite(fitted.params) & tree_finite(fitted.opt_state)
@@ -242,20 +244,17 @@ class BigraspTrainer:
                 s.buffer, lambda o, a, n: learned_reward(o, a, n, params), chunk_size=CHUNK
             )
             s = s.replace(buffer=buffer, reward_params=params)
-            # The first epoch with a non-finite step, and that step's diagnostics.
-            bad = stats["first_bad_step"] >= 0
-            epoch_index = jnp.where(bad.any(), jnp.argmax(bad), -1)
-            at = jnp.maximum(epoch_index, 0)
             metrics = dict(
-                reward_loss=stats["loss"][-1],
-                reward_accuracy=stats["accuracy"][-1],
+                reward_loss=stats["loss"],
+                reward_accuracy=stats["accuracy"],
+                reward_epochs_run=stats["epochs"].astype(jnp.float32),
                 labelled_pairs=state.preferences.count.astype(jnp.float32),
                 reward_update_finite=finite.astype(jnp.float32),
-                reward_bad_epoch=epoch_index.astype(jnp.float32),
-                reward_bad_step=jnp.where(bad.any(), stats["first_bad_step"][at], -1).astype(jnp.float32),
-                reward_grad_norm_max=stats["grad_norm_max"].max(),
+                reward_bad_epoch=stats["bad_epoch"].astype(jnp.float32),
+                reward_bad_step=stats["first_bad_step"].astype(jnp.float32),
+                reward_grad_norm_max=stats["grad_norm_max"],
                 stored_segments_absmax=jnp.maximum(absmax(state.preferences.seg_a), absmax(state.preferences.seg_b)),
-                **{f"reward_{k}": stats[k][at] for k in stats if k.startswith("bad_")},
+                **{f"reward_{k}": stats[k] for k in stats if k.startswith("bad_") and k != "bad_epoch"},
             )
             return state.replace(sac=s, reward_model=model_state), metrics
 

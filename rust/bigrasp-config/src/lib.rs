@@ -115,8 +115,11 @@ pub struct PreferenceConfig {
     pub reward_hidden_sizes: Vec<u32>,
     pub reward_batch_size: u32,
     pub reward_learning_rate: f64,
-    /// Passes over the labelled pairs per reward update.
+    /// Most passes over the labelled pairs per reward update.
     pub reward_epochs: u32,
+    /// A reward update stops after the first pass whose training accuracy exceeds this
+    /// (BPref's 0.97); 1.0: always `reward_epochs` passes.
+    pub reward_stop_accuracy: f64,
     /// Labelled pairs kept on the device (oldest overwritten).
     pub capacity: u32,
     /// Keep training while the teacher answers, folding labels in when they arrive.
@@ -142,6 +145,7 @@ impl Default for PreferenceConfig {
             reward_batch_size: 40,
             reward_learning_rate: 3e-4,
             reward_epochs: 50,
+            reward_stop_accuracy: 0.97,
             capacity: 10_000,
             asynchronous: false,
             image_size: 512,
@@ -392,6 +396,11 @@ pub struct TrainConfig {
     pub total_env_steps: u64,
     /// Checkpoint every this many iterations (and always after the last).
     pub checkpoint_every: u32,
+    /// Skip a periodic checkpoint until this many seconds have passed since the phase's
+    /// last one (0: every `checkpoint_every`). A checkpoint holds the replay buffer: on
+    /// the GPU writing it took as long as 20 SAC iterations. Phase ends and stops
+    /// always checkpoint.
+    pub checkpoint_min_interval_s: f64,
     /// A NaN or Inf in an iteration's losses: `rollback` to the last checkpoint and go
     /// on with the learning rates scaled by `rollback_lr_factor`, or `stop` with an error.
     pub on_nonfinite: NonFinitePolicy,
@@ -410,6 +419,7 @@ impl Default for TrainConfig {
             algorithm: Algorithm::Ppo,
             total_env_steps: 20_000_000,
             checkpoint_every: 10,
+            checkpoint_min_interval_s: 30.0,
             on_nonfinite: NonFinitePolicy::Rollback,
             max_rollbacks: 3,
             rollback_lr_factor: 0.5,
@@ -643,6 +653,12 @@ impl PipelineConfig {
         check!("train.total_env_steps", self.train.total_env_steps, |v| v >= 1, "at least 1");
         check!("train.checkpoint_every", self.train.checkpoint_every, |v| v >= 1, "at least 1");
         check!(
+            "train.checkpoint_min_interval_s",
+            self.train.checkpoint_min_interval_s,
+            |v: f64| (0.0..=86_400.0).contains(&v),
+            "0 to 86400"
+        );
+        check!(
             "train.rollback_lr_factor",
             self.train.rollback_lr_factor,
             |v: f64| v > 0.0 && v < 1.0,
@@ -710,6 +726,12 @@ impl PipelineConfig {
             "greater than 0, at most 1"
         );
         check!("preference.reward_epochs", f.reward_epochs, |v| (1..=10_000).contains(&v), "1 to 10000");
+        check!(
+            "preference.reward_stop_accuracy",
+            f.reward_stop_accuracy,
+            |v: f64| (0.5..=1.0).contains(&v),
+            "0.5 to 1 (1: no early stop)"
+        );
         check!("preference.capacity", f.capacity, |v| (1..=10_000_000).contains(&v), "1 to 10000000");
         if let Err(e) = self.scripted_teacher.validate() {
             let (value, allowed) = match &e {

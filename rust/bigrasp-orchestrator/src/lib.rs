@@ -966,6 +966,8 @@ fn run_phase(
     progress.set_position(first);
     let mut interrupted = false;
     let ckpt_every = u64::from(cfg.train.checkpoint_every);
+    let ckpt_min_interval = Duration::from_secs_f64(cfg.train.checkpoint_min_interval_s);
+    let mut last_checkpoint = Instant::now();
     let best_name = format!("{}best", phase.checkpoint_prefix);
     let latest_name = format!("{}latest", phase.checkpoint_prefix);
 
@@ -1073,7 +1075,8 @@ fn run_phase(
                 save_checkpoint(trainer, run, &best_name, &manifest)?;
             }
         }
-        if it % ckpt_every == 0 || last || stop {
+        let periodic = it % ckpt_every == 0 && last_checkpoint.elapsed() >= ckpt_min_interval;
+        if periodic || last || stop {
             // An answer still out is folded in first, so the checkpoint holds every label asked for.
             let prefs = match preferences.as_deref_mut() {
                 Some(p) => Some(p.settle(trainer)?),
@@ -1089,6 +1092,7 @@ fn run_phase(
                 prefs,
             );
             save_checkpoint(trainer, run, &latest_name, &manifest)?;
+            last_checkpoint = Instant::now();
         }
         if stop {
             interrupted = true;
@@ -1190,6 +1194,7 @@ fn save_checkpoint(
     name: &str,
     manifest: &CheckpointManifest,
 ) -> Result<(), OrchestratorError> {
+    let iteration = manifest.iteration;
     let manifest = serde_json::to_value(manifest).expect("manifest serialises");
     let mut kernel_error = None;
     // The `latest` checkpoints keep their previous version: a resume falls back to it.
@@ -1205,6 +1210,7 @@ fn save_checkpoint(
         return Err(e.into());
     }
     result?;
+    tracing::info!(checkpoint = name, iteration, "checkpoint written");
     Ok(())
 }
 

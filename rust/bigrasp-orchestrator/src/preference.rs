@@ -92,7 +92,7 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 
 /// The metrics columns the loop adds to every base-phase row (always all of them,
 /// so the Arrow schema stays fixed; NaN where nothing is known yet).
-pub const COLUMNS: [&str; 8] = [
+pub const COLUMNS: [&str; 9] = [
     "queries_total",
     "labels_total",
     "teacher_accuracy",
@@ -100,6 +100,7 @@ pub const COLUMNS: [&str; 8] = [
     "labels_pending",
     "reward_loss",
     "reward_accuracy",
+    "reward_epochs_run",
     "labelled_pairs",
 ];
 
@@ -506,6 +507,7 @@ impl PreferenceLoop {
             ("labels_pending".into(), Value::Bool(self.pending.is_some())),
             ("reward_loss".into(), Value::F64(reward("reward_loss"))),
             ("reward_accuracy".into(), Value::F64(reward("reward_accuracy"))),
+            ("reward_epochs_run".into(), Value::F64(reward("reward_epochs_run"))),
             ("labelled_pairs".into(), Value::F64(reward("labelled_pairs"))),
         ];
         if let Some(vlm) = &self.vlm {
