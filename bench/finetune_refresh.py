@@ -20,10 +20,10 @@ import json
 import math
 import pathlib
 import time
-import tomllib
 
 import numpy as np
 
+from bigrasp import resolve_config
 from _jsonl import emit
 from jax_kernels.runtime import configure
 
@@ -40,7 +40,8 @@ def main() -> None:
     configure(args.platform)
     from jax_kernels.api import FinetuneTrainer
 
-    cfg = tomllib.loads((args.run_dir / "config.toml").read_text())
+    # Resolved as `run` resolves it: an older run directory's config lacks newer keys.
+    cfg = resolve_config(args.run_dir / "config.toml")
     summary = json.loads((args.run_dir / "summary.json").read_text())
     base = args.run_dir / "checkpoints" / (summary.get("best_checkpoint") or "latest")
     adapter = args.run_dir / "checkpoints" / (summary["adaptation"].get("best_checkpoint") or "adapter_latest")

@@ -29,12 +29,12 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import tomllib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bigrasp import resolve_config
 from jax_kernels.api import make_trainer
 from jax_kernels.envs.pick_cube import in_grasp_box
 from jax_kernels.envs.two_panda import contact_touching
@@ -174,7 +174,8 @@ def main() -> None:
         help="counterfactual: close the gripper whenever the right TCP is inside the grasp box",
     )
     args = parser.parse_args()
-    cfg = tomllib.loads((args.run_dir / "config.toml").read_text())
+    # Resolved as `run` resolves it: an older run directory's config lacks newer keys.
+    cfg = resolve_config(args.run_dir / "config.toml")
     checkpoint = args.run_dir / "checkpoints" / args.checkpoint
     if not (checkpoint / "manifest.json").is_file():
         raise SystemExit(f"{checkpoint}: no checkpoint there")

@@ -136,6 +136,23 @@ def test_resolved_config_is_complete(smoke_run):
         assert key in text, key
 
 
+def test_resolve_config_fills_in_what_an_older_config_lacks(smoke_run, tmp_path):
+    """`bigrasp.resolve_config` (for scripts reading a run's config.toml) resolves as
+    `run` does: a key the file lacks gets its default, overrides are validated."""
+    from bigrasp import resolve_config
+
+    out, _ = smoke_run
+    resolved = resolve_config(out / "config.toml")
+    assert resolved["train"]["checkpoint_min_interval_s"] == 0.0  # smoke.toml sets it
+    older = tmp_path / "config.toml"
+    text = (out / "config.toml").read_text()
+    older.write_text("\n".join(l for l in text.splitlines() if not l.startswith("checkpoint_min_interval_s")))
+    assert resolve_config(older)["train"]["checkpoint_min_interval_s"] == 30.0
+    assert resolve_config(older, ["train.checkpoint_every=7"])["train"]["checkpoint_every"] == 7
+    with pytest.raises(ValueError, match="train.checkpoint_min_interval_s"):
+        resolve_config(older, ["train.checkpoint_min_interval_s=-1"])
+
+
 def test_inspect_reads_the_run(smoke_run):
     out, _ = smoke_run
     info = json.loads(cli("--json", "inspect", str(out)).stdout)

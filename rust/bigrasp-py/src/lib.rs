@@ -322,8 +322,21 @@ fn main(argv: Vec<String>) -> i32 {
     bigrasp_cli::main_with(argv, &PyBackend)
 }
 
+/// A pipeline config file resolved as `run` resolves it (overrides applied, every
+/// default filled in, validated), as the JSON the kernels read. For scripts reading a
+/// run directory's `config.toml`, which an older version may have written without the
+/// keys added since. A bad file raises ValueError with the config error's message.
+#[pyfunction]
+#[pyo3(signature = (path, overrides = Vec::new()))]
+fn resolve_config(path: std::path::PathBuf, overrides: Vec<String>) -> PyResult<String> {
+    bigrasp_config::load(&path, &overrides)
+        .map(|cfg| cfg.to_json())
+        .map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(main, m)?)?;
+    m.add_function(wrap_pyfunction!(resolve_config, m)?)?;
     Ok(())
 }
