@@ -81,7 +81,9 @@ def memory_estimate(config_json: str) -> dict:
     return dict(per_env_bytes=per_env, device_bytes=device_memory_bytes(), device_count=jax.device_count())
 
 
-def _make_task(cfg: dict):
+def _make_task(cfg: dict, training: bool = False):
+    """The config's task; `training`: the training envs' variant (with the training-only
+    `task.pushed_start_fraction` curriculum), else the one evaluation and later phases use."""
     task = cfg["task"]
     kwargs = {}
     if task.get("episode_length"):
@@ -94,6 +96,8 @@ def _make_task(cfg: dict):
         kwargs["approach_reward"] = False
     if task.get("grasp_shaping"):  # the config allows true for Pick Cube only
         kwargs["grasp_shaping"] = True
+    if training and task.get("pushed_start_fraction"):  # the config allows it for Pick Cube only
+        kwargs["pushed_start_fraction"] = float(task["pushed_start_fraction"])
     if cfg.get("randomization"):
         kwargs["randomization"] = cfg["randomization"]
     return make_env(task["name"], **kwargs)
@@ -348,9 +352,13 @@ class PpoTrainer(_Trainer):
         self.cfg = cfg
         self._abstract = abstract
         self.env = _make_task(cfg)
+        # A second env object only where training resets differ from evaluation's.
+        train_env = _make_task(cfg, training=True) if cfg["task"].get("pushed_start_fraction") else self.env
         self.ppo_cfg = _ppo_config(cfg)
         self.eval_envs = int(cfg["eval"]["num_envs"])
-        self.actor, _, init, train_iteration, evaluate = make_ppo(self.env, self.ppo_cfg, env_layout=data_parallel_envs)
+        self.actor, _, init, train_iteration, evaluate = make_ppo(
+            train_env, self.ppo_cfg, env_layout=data_parallel_envs, eval_env=self.env
+        )
         seed = int(cfg["run"]["seed"])
         self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
         self._build_data_parallel(init, train_iteration, self.ppo_cfg.num_envs)

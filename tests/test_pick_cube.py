@@ -314,3 +314,37 @@ def test_physics_is_traced_at_highest_matmul_precision(pick_cube_env):
     assert all(p is not None and p.group(1) in ("HIGHEST", "HIGH") for p in precisions), {
         p.group(1) if p else "unset" for p in precisions
     }
+
+
+def test_pushed_starts_train_on_a_cube_across_the_midline_and_leave_evaluation_alone():
+    """`task.pushed_start_fraction`: that share of the PPO trainer's training resets puts the
+    cube across the midline; the others, and the envs evaluation runs, draw exactly as the
+    default spawn does."""
+    import json
+
+    from bigrasp import resolve_config
+    from conftest import ROOT
+
+    from jax_kernels.api import PpoTrainer
+    from jax_kernels.envs.pick_cube import CUBE_X, CUBE_Y, PUSHED_START_Y
+
+    n = 16
+    cfg = resolve_config(ROOT / "pipelines" / "smoke.toml", [f"task.num_envs={n}", "task.pushed_start_fraction=0.5"])
+    trainer = PpoTrainer(json.dumps(cfg))
+    assert trainer.env.pushed_start_fraction == 0.0  # what `evaluate` and later phases run
+    c = trainer.env.cube_qpos
+    trained = np.asarray(trainer.state.env_state.data.qpos[:, c : c + 2])
+    # The same keys as the trainer's `init`, through the evaluation env's reset.
+    _, _, k_env, _ = jax.random.split(trainer._train_key, 4)
+    default = jax.vmap(trainer.env.reset)(jax.random.split(k_env, n))
+    spawn = np.asarray(default.data.qpos[:, c : c + 2])
+    assert np.all((spawn[:, 1] >= CUBE_Y[0]) & (spawn[:, 1] <= CUBE_Y[1]))
+    pushed = trained[:, 1] >= PUSHED_START_Y[0]
+    assert 0 < pushed.sum() < n, pushed
+    assert np.all(trained[pushed, 1] <= PUSHED_START_Y[1])
+    assert np.all((trained[pushed, 0] >= CUBE_X[0]) & (trained[pushed, 0] <= CUBE_X[1]))
+    np.testing.assert_array_equal(trained[~pushed], spawn[~pushed])
+    # Only the cube's xy moves: goals and arm poses are the default draw's.
+    np.testing.assert_array_equal(np.asarray(trainer.state.env_state.task.goal), np.asarray(default.task.goal))
+    with pytest.raises(ValueError, match="pushed_start_fraction"):
+        type(trainer.env)(pushed_start_fraction=1.5)

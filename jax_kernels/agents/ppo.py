@@ -248,8 +248,13 @@ def initial_log_std(spec, cfg: PpoConfig) -> float | tuple[float, ...]:
     )
 
 
-def make_ppo(env, cfg: PpoConfig, env_layout: Callable | None = None):
-    """`env_layout`: how the caller lays out per-env arrays (`evaluation.evaluate_episodes`)."""
+def make_ppo(env, cfg: PpoConfig, env_layout: Callable | None = None, eval_env=None):
+    """`env_layout`: how the caller lays out per-env arrays (`evaluation.evaluate_episodes`).
+    `eval_env`: the env `evaluate` runs (default `env`), where training resets differ
+    (a curriculum such as Pick Cube's `pushed_start_fraction`) but evaluation must not."""
+    eval_env = env if eval_env is None else eval_env
+    if eval_env.spec != env.spec:
+        raise ValueError(f"eval_env's spec {eval_env.spec} differs from the training env's {env.spec}")
     obs_size = env.spec.observation_size
     init_log_std = initial_log_std(env.spec, cfg)
     if cfg.encoder:
@@ -343,6 +348,6 @@ def make_ppo(env, cfg: PpoConfig, env_layout: Callable | None = None):
             mean, _ = actor.apply(actor_params, policy_input(env_state))
             return mean, carry
 
-        return evaluate_episodes(env, act, key, num_envs, rand_beta, env_layout=env_layout)
+        return evaluate_episodes(eval_env, act, key, num_envs, rand_beta, env_layout=env_layout)
 
     return actor, critic, init, train_iteration, evaluate

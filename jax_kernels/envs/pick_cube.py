@@ -48,6 +48,10 @@ GOAL_X = (-0.05, 0.05)
 GOAL_Y = (0.1, 0.2)
 GOAL_Z = (0.02, 0.32)
 START_NOISE = 0.02
+# Pushed starts (`pushed_start_fraction`, training only): the cube already across the
+# midline, past where the push term saturates (y = 0.05) and around where the left arm's
+# pushes leave it (median y = 0.13 on the GPU runs of the thirtieth session).
+PUSHED_START_Y = (0.05, 0.15)
 # Grasp shaping (`grasp_shaping`, a documented deviation from FACTS section 1): where the
 # right TCP is within this box of the cube centre (xy radius, |dz|), the pads straddle it.
 GRASP_BOX_XY = 0.015
@@ -164,9 +168,15 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         depth_size: int = 0,
         history_length: int = 0,
         grasp_shaping: bool = False,
+        pushed_start_fraction: float = 0.0,
     ):
         self.episode_length = episode_length
         self.grasp_shaping = grasp_shaping
+        if not 0.0 <= pushed_start_fraction <= 1.0:
+            raise ValueError(f"pushed_start_fraction must be in [0, 1], got {pushed_start_fraction}")
+        # A training curriculum: this share of resets skips stage 1 (the left arm's push), so
+        # the right arm practises grasps on a cube at rest. Evaluation envs keep 0.
+        self.pushed_start_fraction = float(pushed_start_fraction)
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF)))
         self._setup_sensors(depth_size, history_length)
@@ -238,6 +248,15 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         lo = jnp.array([CUBE_X[0], CUBE_Y[0]])
         hi = jnp.array([CUBE_X[1], CUBE_Y[1]])
         xy = jax.random.uniform(k_xy, (2,), minval=lo, maxval=hi)
+        if self.pushed_start_fraction > 0.0:  # static: the default draws exactly as before
+            k_pushed, k_pushed_xy = jax.random.split(jax.random.fold_in(k_xy, 1))
+            pushed_xy = jax.random.uniform(
+                k_pushed_xy,
+                (2,),
+                minval=jnp.array([CUBE_X[0], PUSHED_START_Y[0]]),
+                maxval=jnp.array([CUBE_X[1], PUSHED_START_Y[1]]),
+            )
+            xy = jnp.where(jax.random.bernoulli(k_pushed, self.pushed_start_fraction), pushed_xy, xy)
         yaw = jax.random.uniform(k_yaw, (), minval=0.0, maxval=2 * jnp.pi)
         c = self.cube_qpos
         qpos = qpos.at[c : c + 3].set(jnp.array([xy[0], xy[1], CUBE_HALF]))

@@ -311,6 +311,11 @@ pub struct TaskConfig {
     /// grasp box; `jax_kernels/envs/pick_cube.py`). false: FACTS section 1's reward exactly.
     #[serde(default)]
     pub grasp_shaping: bool,
+    /// Pick Cube with PPO, training envs only: the fraction of resets that start with the
+    /// cube already pushed across the midline (stage 2), so the right arm practises grasps
+    /// on a cube at rest. Evaluation always spawns as FACTS section 1 says. 0: no curriculum.
+    #[serde(default)]
+    pub pushed_start_fraction: f64,
 }
 
 /// Tasks whose reward has the grasp shaping that `task.grasp_shaping` switches on.
@@ -627,6 +632,21 @@ impl PipelineConfig {
             &GRASP_SHAPING_TASKS,
             "the grasp shaping exists in",
         )?;
+        check!(
+            "task.pushed_start_fraction",
+            self.task.pushed_start_fraction,
+            |v: f64| (0.0..=1.0).contains(&v),
+            "0 to 1"
+        );
+        if self.task.pushed_start_fraction > 0.0
+            && (self.task.name != "two_robot_pick_cube" || self.train.algorithm != Algorithm::Ppo)
+        {
+            return Err(range(
+                "task.pushed_start_fraction",
+                self.task.pushed_start_fraction.to_string(),
+                "0 (a start curriculum of two_robot_pick_cube with train.algorithm = \"ppo\" only)",
+            ));
+        }
         let p = &self.ppo;
         check!("ppo.rollout_steps", p.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
         check!("ppo.gamma", p.gamma, |v| (0.0..=1.0).contains(&v), "0 to 1");
@@ -919,6 +939,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
             history_length: 0,
             approach_reward: default_approach_reward(),
             grasp_shaping: false,
+            pushed_start_fraction: 0.0,
         },
         ppo: PpoConfig::default(),
         train: TrainConfig::default(),
@@ -1089,6 +1110,18 @@ mod tests {
         assert!(err.contains("key `task.grasp_shaping` = true") && err.contains("two_robot_pick_cube"), "{err}");
         let cfg = parse_str(MINIMAL, &["task.grasp_shaping=true"]).unwrap();
         assert!(cfg.task.grasp_shaping);
+        // The pushed-start curriculum: a share, Pick Cube's PPO training only.
+        let err = parse_str(MINIMAL, &["task.pushed_start_fraction=1.5"]).unwrap_err().to_string();
+        assert!(err.contains("key `task.pushed_start_fraction` = 1.5") && err.contains("0 to 1"), "{err}");
+        let err = parse_str(MINIMAL, &["task.name=\"two_robot_pick_ycb\"", "task.pushed_start_fraction=0.5"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("key `task.pushed_start_fraction` = 0.5") && err.contains("two_robot_pick_cube"), "{err}");
+        let err =
+            parse_str(MINIMAL, &["train.algorithm=\"sac\"", "task.pushed_start_fraction=0.5"]).unwrap_err().to_string();
+        assert!(err.contains("train.algorithm = \"ppo\""), "{err}");
+        let cfg = parse_str(MINIMAL, &["task.pushed_start_fraction=0.5"]).unwrap();
+        assert_eq!(cfg.task.pushed_start_fraction, 0.5);
     }
 
     #[test]
