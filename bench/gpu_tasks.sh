@@ -13,7 +13,9 @@
 # once with one iteration, BENCH_COMPILE_JOBS (default 6) at a time and without
 # GPU memory preallocation, only to fill JAX's persistent compilation cache; the
 # measured pass after it, one benchmark at a time, loads the compiled programs.
-# BENCH_COMPILE_JOBS=0 skips that pass. BENCH_CASES picks the exact rows (see below);
+# BENCH_COMPILE_JOBS=0 skips that pass (BENCH_CACHE_FILLED=1: an earlier run of this script
+# with BENCH_DEADLINE=0, which compiles only, filled the cache; scripts/gpu_session.sh runs
+# it beside the learning runs). BENCH_CASES picks the exact rows (see below);
 # BENCH_ITERS (default 5) the timed iterations per row. BENCH_PLATFORM (default gpu) and
 # BENCH_NO_SETUP=1 (use the bigrasp-pipeline on PATH) let the script run elsewhere.
 # BENCH_LOOP=1 times the training loop too (no --physics-only): a row's words after the
@@ -64,7 +66,7 @@ if [ "$jobs" -gt 0 ]; then
     '[ "$(date +%s)" -lt "$COMPILE_UNTIL" ] || exit 0; bench_one "$1" "$2" 1 "${@:3}" >/dev/null 2>>"'"$out"'/bench_compile.err"' _
   echo "compile pass done after ${SECONDS} s" >&2
 fi
-compiled=$([ "$jobs" -gt 0 ] && echo true || echo false)
+compiled=$([ "$jobs" -gt 0 ] || [ "${BENCH_CACHE_FILLED:-0}" = 1 ] && echo true || echo false)
 for line in "${cases[@]}"; do
   if [ "$SECONDS" -ge "$deadline" ]; then echo "deadline reached, stopping" >&2; exit 0; fi
   # shellcheck disable=SC2086

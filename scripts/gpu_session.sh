@@ -4,8 +4,11 @@
 #   bash scripts/gpu_session.sh LEARN_SECONDS BENCH_SECONDS CONFIG[::--set ...] ...
 # Trains the given pipelines concurrently (each killed after LEARN_SECONDS; run
 # directories land in $OUT/runs as they are written, so a cut run still comes back),
-# then benchmarks physics of every task at 4096 envs until BENCH_SECONDS more have
-# passed (nothing else on the GPU by then, so the numbers are clean). LEARN_SECONDS 0:
+# then benchmarks physics of every task at 4096 envs (BENCH_ENVS: other sizes, e.g. "8192";
+# BENCH_DEPTH=1: with depth too) until BENCH_SECONDS more have passed (nothing else on the
+# GPU by then, so the numbers are clean). The benchmark's compile pass, which is CPU-bound
+# and fills JAX's compilation cache (bench/gpu_tasks.sh), runs beside the learning runs, so
+# the GPU idles only for the measured pass. LEARN_SECONDS 0:
 # no time limit; BENCH_SECONDS 0: no benchmark. Exit status: the first failed run's.
 # The run directories come back as $OUT/runs.tgz with portable checkpoints only
 # (scripts/pack_runs.sh): the device returns only a few files per call, of 16 MiB each.
@@ -19,14 +22,27 @@
 # (28 MiB): one portable checkpoint (17 MiB for Push Box) and its labels fit, a second does
 # not, so pack a copy without `checkpoints/pretrain_latest` (a resume past pretraining does
 # not read it; the session-30 Push Box run packed to 11 MiB so).
-# SESSION_MEM_FRACTION: each run's share of GPU memory (default 0.9 / number of runs), less
-# when another script shares the GPU.
+# SESSION_MEM_FRACTION: each run's share of GPU memory (default 0.9 / number of runs, or
+# 0.75 / number of runs beside a benchmark's compile pass), less when another script shares
+# the GPU.
 set -uo pipefail
 learn=${1:?LEARN_SECONDS}; bench=${2:?BENCH_SECONDS}; shift 2
+# Installed here once, before any child process sources it too.
 source .device/setup.sh || exit 1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader || true
 n=$#
-frac=${SESSION_MEM_FRACTION:-$(python3 -c "print(round(0.9 / max($n, 1), 2))")}
+bench_envs=${BENCH_ENVS:-4096}
+share=0.9
+compile_pid=
+if [ "$bench" -gt 0 ]; then
+  share=0.75
+  # Compile only (BENCH_DEADLINE=0 measures nothing); new compiles start until the cap.
+  # shellcheck disable=SC2086
+  BENCH_DEADLINE=0 BENCH_COMPILE_DEADLINE=${BENCH_COMPILE_DEADLINE:-600} \
+    bash bench/gpu_tasks.sh $bench_envs >"${OUT:-/tmp/out}/bench_compile.log" 2>&1 &
+  compile_pid=$!
+fi
+frac=${SESSION_MEM_FRACTION:-$(python3 -c "print(round($share / max($n, 1), 2))")}
 out=${RUNS_DIR:-${OUT:-/tmp/out}/runs}
 mkdir -p "$out"
 pids=()
@@ -55,5 +71,9 @@ pack_runs() {
   [ -n "${RUNS_DIR:-}" ] || rm -rf "$out"
 }
 [ "$n" -gt 0 ] && pack_runs
-[ "$bench" -gt 0 ] && BENCH_DEADLINE=$bench bash bench/gpu_tasks.sh 4096
+if [ "$bench" -gt 0 ]; then
+  wait "$compile_pid"
+  # shellcheck disable=SC2086
+  BENCH_COMPILE_JOBS=0 BENCH_CACHE_FILLED=1 BENCH_DEADLINE=$bench bash bench/gpu_tasks.sh $bench_envs
+fi
 exit $rc
