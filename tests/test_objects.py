@@ -8,6 +8,8 @@ import mujoco
 import numpy as np
 import pytest
 
+from conftest import HISTORY_LENGTH, PICK_YCB_EPISODE
+
 from jax_kernels.envs.objects import ramp
 from mjx_scenes.ycb import BY_NAME, CATALOG, CATEGORIES, catalog_arrays, catalog_fingerprint
 
@@ -133,3 +135,28 @@ def test_proprioception_history_holds_the_last_steps_oldest_first(pick_ycb_env, 
     done = step(state.replace(step_count=jnp.full(4, pick_ycb_env.episode_length - 1, jnp.int32)), jnp.zeros((4, 16)))
     assert np.all(np.asarray(done.done))
     assert not np.any(np.asarray(done.history))
+
+
+def test_pick_ycb_pushed_starts_move_only_the_object_across(ycb_batched):
+    """`task.pushed_start_fraction` on Pick YCB (the handover of issue 4): the object spawns
+    across the midline; everything else in the reset is the default draw."""
+    from jax_kernels.envs import make_env
+    from jax_kernels.envs.pick_cube import CUBE_X, PUSHED_START_Y
+
+    reset, _ = ycb_batched
+    keys = jax.random.split(jax.random.PRNGKey(12), 4)
+    env = make_env(
+        "two_robot_pick_ycb",
+        episode_length=PICK_YCB_EPISODE,
+        history_length=HISTORY_LENGTH,
+        pushed_start_fraction=1.0,
+    )
+    pushed = np.asarray(jax.vmap(env.reset)(keys).data.qpos)
+    default = np.asarray(reset(keys).data.qpos)
+    c = env.cube_qpos
+    assert np.all((pushed[:, c + 1] >= PUSHED_START_Y[0]) & (pushed[:, c + 1] <= PUSHED_START_Y[1]))
+    assert np.all((pushed[:, c] >= CUBE_X[0]) & (pushed[:, c] <= CUBE_X[1]))
+    assert np.all(default[:, c + 1] < 0.0)
+    rest = np.ones(pushed.shape[1], bool)
+    rest[c : c + 2] = False
+    np.testing.assert_array_equal(pushed[:, rest], default[:, rest])

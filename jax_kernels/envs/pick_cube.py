@@ -172,11 +172,7 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
     ):
         self.episode_length = episode_length
         self.grasp_shaping = grasp_shaping
-        if not 0.0 <= pushed_start_fraction <= 1.0:
-            raise ValueError(f"pushed_start_fraction must be in [0, 1], got {pushed_start_fraction}")
-        # A training curriculum: this share of resets skips stage 1 (the left arm's push), so
-        # the right arm practises grasps on a cube at rest. Evaluation envs keep 0.
-        self.pushed_start_fraction = float(pushed_start_fraction)
+        self._set_pushed_start_fraction(pushed_start_fraction)
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF)))
         self._setup_sensors(depth_size, history_length)
@@ -189,6 +185,13 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         self.spec = self._task_spec(
             "Left arm pushes a cube across the table, right arm carries it to a goal (handover).", OBS_SIZE
         )
+
+    def _set_pushed_start_fraction(self, fraction: float) -> None:
+        # A training curriculum: this share of resets skips stage 1 (the left arm's push), so
+        # the right arm practises grasps on an object at rest. Evaluation envs keep 0.
+        if not 0.0 <= fraction <= 1.0:
+            raise ValueError(f"pushed_start_fraction must be in [0, 1], got {fraction}")
+        self.pushed_start_fraction = float(fraction)
 
     def _task_spec(
         self, description: str, observation_size: int, privileged_size: int = 0, privileged_has_ids: bool = False
@@ -242,14 +245,12 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
             ctrl = ctrl.at[arm.ctrl].set(qpos[arm.qpos])
         return qpos, ctrl
 
-    def _initial_data(self, key: jax.Array, rand_beta):
-        k_arm, k_xy, k_yaw, k_goal = jax.random.split(key, 4)
-        qpos, ctrl = self._arms_at_home(k_arm)
-        lo = jnp.array([CUBE_X[0], CUBE_Y[0]])
-        hi = jnp.array([CUBE_X[1], CUBE_Y[1]])
-        xy = jax.random.uniform(k_xy, (2,), minval=lo, maxval=hi)
+    def _spawn_xy(self, key: jax.Array) -> jax.Array:
+        """The object's spawn xy: FACTS section 1's left-side box, or with probability
+        `pushed_start_fraction` the pushed-start box across the midline."""
+        xy = jax.random.uniform(key, (2,), minval=jnp.array([CUBE_X[0], CUBE_Y[0]]), maxval=jnp.array([CUBE_X[1], CUBE_Y[1]]))
         if self.pushed_start_fraction > 0.0:  # static: the default draws exactly as before
-            k_pushed, k_pushed_xy = jax.random.split(jax.random.fold_in(k_xy, 1))
+            k_pushed, k_pushed_xy = jax.random.split(jax.random.fold_in(key, 1))
             pushed_xy = jax.random.uniform(
                 k_pushed_xy,
                 (2,),
@@ -257,6 +258,12 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
                 maxval=jnp.array([CUBE_X[1], PUSHED_START_Y[1]]),
             )
             xy = jnp.where(jax.random.bernoulli(k_pushed, self.pushed_start_fraction), pushed_xy, xy)
+        return xy
+
+    def _initial_data(self, key: jax.Array, rand_beta):
+        k_arm, k_xy, k_yaw, k_goal = jax.random.split(key, 4)
+        qpos, ctrl = self._arms_at_home(k_arm)
+        xy = self._spawn_xy(k_xy)
         yaw = jax.random.uniform(k_yaw, (), minval=0.0, maxval=2 * jnp.pi)
         c = self.cube_qpos
         qpos = qpos.at[c : c + 3].set(jnp.array([xy[0], xy[1], CUBE_HALF]))

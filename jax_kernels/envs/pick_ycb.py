@@ -27,8 +27,6 @@ from mujoco import mjx
 from jax_kernels.envs.objects import ObjectDraw, ObjectTable
 from jax_kernels.envs.randomization import Randomization
 from jax_kernels.envs.pick_cube import (
-    CUBE_X,
-    CUBE_Y,
     GOAL_X,
     GOAL_Y,
     PickCubeEnv,
@@ -67,8 +65,17 @@ class PickYcbEnv(PickCubeEnv):
     name = "two_robot_pick_ycb"
     proprio_size = 56  # x of report 4.3.4; the goal block g stays out of the history
 
-    def __init__(self, episode_length: int = 50, object_ids=PICK_OBJECT_IDS, randomization: dict | None = None, depth_size: int = 0, history_length: int = 0):
+    def __init__(
+        self,
+        episode_length: int = 50,
+        object_ids=PICK_OBJECT_IDS,
+        randomization: dict | None = None,
+        depth_size: int = 0,
+        history_length: int = 0,
+        pushed_start_fraction: float = 0.0,
+    ):
         self.episode_length = episode_length
+        self._set_pushed_start_fraction(pushed_start_fraction)
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(ycb_object_spec()))
         self._setup_sensors(depth_size, history_length)
@@ -104,7 +111,7 @@ class PickYcbEnv(PickCubeEnv):
         k_arm, k_obj, k_xy, k_yaw, k_goal, k_lift = jax.random.split(key, 6)
         obj = self.objects.draw(k_obj, rand_beta)
         qpos, ctrl = self._arms_at_home(k_arm)
-        xy = jax.random.uniform(k_xy, (2,), minval=jnp.array([CUBE_X[0], CUBE_Y[0]]), maxval=jnp.array([CUBE_X[1], CUBE_Y[1]]))
+        xy = self._spawn_xy(k_xy)
         yaw = jax.random.uniform(k_yaw, (), minval=0.0, maxval=2 * jnp.pi)
         c = self.cube_qpos
         qpos = qpos.at[c : c + 3].set(jnp.array([xy[0], xy[1], obj.half_height + 1e-3]))

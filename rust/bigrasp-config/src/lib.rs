@@ -311,15 +311,20 @@ pub struct TaskConfig {
     /// grasp box; `jax_kernels/envs/pick_cube.py`). false: FACTS section 1's reward exactly.
     #[serde(default)]
     pub grasp_shaping: bool,
-    /// Pick Cube with PPO, training envs only: the fraction of resets that start with the
-    /// cube already pushed across the midline (stage 2), so the right arm practises grasps
-    /// on a cube at rest. Evaluation always spawns as FACTS section 1 says. 0: no curriculum.
+    /// Pick Cube and Pick YCB with PPO, training envs only: the fraction of resets that
+    /// start with the object already pushed across the midline (stage 2), so the right arm
+    /// practises grasps on an object at rest. Evaluation always spawns as FACTS section 1
+    /// says. 0: no curriculum.
     #[serde(default)]
     pub pushed_start_fraction: f64,
 }
 
 /// Tasks whose reward has the grasp shaping that `task.grasp_shaping` switches on.
 pub const GRASP_SHAPING_TASKS: [&str; 1] = ["two_robot_pick_cube"];
+
+/// The handover tasks whose training envs can start with the object pushed across
+/// (`task.pushed_start_fraction`).
+pub const PUSHED_START_TASKS: [&str; 2] = ["two_robot_pick_cube", "two_robot_pick_ycb"];
 
 /// Tasks whose reward has the approach stage that `task.approach_reward` switches.
 pub const APPROACH_REWARD_TASKS: [&str; 2] = ["two_robot_lift_ycb", "two_robot_lift_ycb_drawer"];
@@ -639,12 +644,15 @@ impl PipelineConfig {
             "0 to 1"
         );
         if self.task.pushed_start_fraction > 0.0
-            && (self.task.name != "two_robot_pick_cube" || self.train.algorithm != Algorithm::Ppo)
+            && (!PUSHED_START_TASKS.contains(&self.task.name.as_str()) || self.train.algorithm != Algorithm::Ppo)
         {
             return Err(range(
                 "task.pushed_start_fraction",
                 self.task.pushed_start_fraction.to_string(),
-                "0 (a start curriculum of two_robot_pick_cube with train.algorithm = \"ppo\" only)",
+                &format!(
+                    "0 (a start curriculum of {} with train.algorithm = \"ppo\" only)",
+                    PUSHED_START_TASKS.join(" and ")
+                ),
             ));
         }
         let p = &self.ppo;
@@ -1113,10 +1121,11 @@ mod tests {
         // The pushed-start curriculum: a share, Pick Cube's PPO training only.
         let err = parse_str(MINIMAL, &["task.pushed_start_fraction=1.5"]).unwrap_err().to_string();
         assert!(err.contains("key `task.pushed_start_fraction` = 1.5") && err.contains("0 to 1"), "{err}");
-        let err = parse_str(MINIMAL, &["task.name=\"two_robot_pick_ycb\"", "task.pushed_start_fraction=0.5"])
+        let err = parse_str(MINIMAL, &["task.name=\"two_robot_lift_ycb\"", "task.pushed_start_fraction=0.5"])
             .unwrap_err()
             .to_string();
-        assert!(err.contains("key `task.pushed_start_fraction` = 0.5") && err.contains("two_robot_pick_cube"), "{err}");
+        assert!(err.contains("key `task.pushed_start_fraction` = 0.5") && err.contains("two_robot_pick_ycb"), "{err}");
+        assert!(parse_str(MINIMAL, &["task.name=\"two_robot_pick_ycb\"", "task.pushed_start_fraction=0.5"]).is_ok());
         let err =
             parse_str(MINIMAL, &["train.algorithm=\"sac\"", "task.pushed_start_fraction=0.5"]).unwrap_err().to_string();
         assert!(err.contains("train.algorithm = \"ppo\""), "{err}");
