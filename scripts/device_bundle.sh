@@ -14,7 +14,9 @@ MUJOCO_VERSION=$("$PY" -c 'import importlib.metadata as m; print(m.version("mujo
 MJX_VERSION=$("$PY" -c 'import importlib.metadata as m; print(m.version("mujoco-mjx"))')
 
 echo "building the bigrasp wheel (release, abi3)..."
-"$PY" -m maturin build --release --quiet --out "$OUT/wheels" 2>&1 | grep -v '^$' || true
+# Stripped: the symbols are two thirds of the extension (24 MB unstripped), and every MiB
+# of .device is one less for carrying a run directory (the carry limit is 64 MiB).
+"$PY" -m maturin build --release --strip --quiet --out "$OUT/wheels" 2>&1 | grep -v '^$' || true
 ls "$OUT"/wheels/bigrasp-*.whl >/dev/null
 
 echo "downloading Python 3.12 wheels: mujoco $MUJOCO_VERSION, mujoco-mjx $MJX_VERSION, glfw, pyopengl..."
@@ -22,6 +24,28 @@ echo "downloading Python 3.12 wheels: mujoco $MUJOCO_VERSION, mujoco-mjx $MJX_VE
   --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
   --platform manylinux2014_x86_64 --platform manylinux1_x86_64 --platform any \
   -d "$OUT/wheels" "mujoco==$MUJOCO_VERSION" "mujoco-core==$MUJOCO_VERSION" "mujoco-mjx==$MJX_VERSION" glfw pyopengl trimesh
+
+# mujoco-mjx ships its own test models and meshes (16 of its 20 MB unpacked); nothing
+# imports them outside its tests, so the carried wheel leaves them out.
+"$PY" - "$OUT"/wheels/mujoco_mjx-*.whl <<'SLIM'
+import base64, hashlib, sys, zipfile
+path = sys.argv[1]
+with zipfile.ZipFile(path) as src:
+    entries = [(i, src.read(i)) for i in src.infolist() if "/mjx/test_data/" not in i.filename]
+record_name = next(i.filename for i, _ in entries if i.filename.endswith(".dist-info/RECORD"))
+lines = []
+for info, data in entries:
+    if info.filename == record_name:
+        continue
+    digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()
+    lines.append(f"{info.filename},sha256={digest},{len(data)}")
+lines.append(f"{record_name},,")
+with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as dst:
+    for info, data in entries:
+        if info.filename == record_name:
+            data = ("\n".join(lines) + "\n").encode()
+        dst.writestr(info, data)
+SLIM
 
 bash scripts/source_hash.sh >"$OUT/source_hash"
 cat > "$OUT/setup.sh" <<'SETUP'

@@ -18,8 +18,8 @@
 # On a fresh machine, carry the run instead: here `bash scripts/pack_runs.sh runs/carry.tgz
 # PARENT NAME` (NAME as this script names it: CONFIG's basename, a dash, the spec's index),
 # carry `runs/carry.tgz` and `.device`, and start the call with `tar xzf runs/carry.tgz -C runs`. The
-# carry limit (64 MiB) counts the tracked files (about 21 MiB, mostly docs/raw) and `.device`
-# (28 MiB): one portable checkpoint (17 MiB for Push Box) and its labels fit, a second does
+# carry limit (64 MiB) counts the tracked files (about 23 MiB, mostly docs/raw) and `.device`
+# (21 MiB): one portable checkpoint (17 MiB for Push Box) and its labels fit, a second does
 # not, so pack a copy without `checkpoints/pretrain_latest` (a resume past pretraining does
 # not read it; the session-30 Push Box run packed to 11 MiB so).
 # SESSION_MEM_FRACTION: each run's share of GPU memory (default 0.9 / number of runs, or
