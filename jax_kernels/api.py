@@ -96,7 +96,7 @@ def _make_task(cfg: dict, training: bool = False):
         kwargs["approach_reward"] = False
     if task.get("grasp_shaping"):  # the config allows true for Pick Cube only
         kwargs["grasp_shaping"] = True
-    if training and task.get("pushed_start_fraction"):  # the config allows it for Pick Cube only
+    if training and task.get("pushed_start_fraction"):  # the config allows it for the PPO handovers only
         kwargs["pushed_start_fraction"] = float(task["pushed_start_fraction"])
     if cfg.get("randomization"):
         kwargs["randomization"] = cfg["randomization"]

@@ -34,6 +34,7 @@ n=$#
 bench_envs=${BENCH_ENVS:-4096}
 share=0.9
 compile_pid=
+mkdir -p "${OUT:-/tmp/out}"
 if [ "$bench" -gt 0 ]; then
   share=0.75
   # Compile only (BENCH_DEADLINE=0 measures nothing); new compiles start until the cap.
