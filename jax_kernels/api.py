@@ -352,8 +352,10 @@ class PpoTrainer(_Trainer):
         self.cfg = cfg
         self._abstract = abstract
         self.env = _make_task(cfg)
-        # A second env object only where training resets differ from evaluation's.
-        train_env = _make_task(cfg, training=True) if cfg["task"].get("pushed_start_fraction") else self.env
+        # A second env object only where training resets differ from evaluation's; an
+        # abstract trainer (later phases) needs shapes only, which both envs share.
+        pushed = cfg["task"].get("pushed_start_fraction") and not abstract
+        train_env = _make_task(cfg, training=True) if pushed else self.env
         self.ppo_cfg = _ppo_config(cfg)
         self.eval_envs = int(cfg["eval"]["num_envs"])
         self.actor, _, init, train_iteration, evaluate = make_ppo(
