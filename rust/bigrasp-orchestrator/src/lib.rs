@@ -935,6 +935,19 @@ fn run_phase(
     let iterations = phase.iterations;
     let first = resume.as_ref().map_or(0, |m| m.iteration);
     tracing::info!(phase = phase.name, iterations, first_iteration = first + 1, steps_per_iter, "training");
+    if phase.eval_every > 0 {
+        let episode_length = cfg.task.episode_length.or_else(|| {
+            let tasks = backend.tasks().ok()?;
+            tasks.into_iter().find(|t| t.name == cfg.task.name).map(|t| t.episode_length)
+        });
+        // A deployment evaluation rolls out three policies: z_hat, z_hat refreshed every k
+        // steps, and the base policy with z.
+        let rollouts = if DEPLOYMENT_PHASES.contains(&phase.name) { 3 } else { 1 };
+        let episodes = u64::from(cfg.eval.num_envs) * rollouts;
+        if let Some(message) = costly_evaluations(phase, steps_per_iter, episodes, episode_length) {
+            tracing::warn!("{message}");
+        }
+    }
 
     // Rows after the checkpoint were made by iterations that are about to run again.
     let upto = |row: &bigrasp_store::Row| get_i64(row, "iteration").is_some_and(|i| i as u64 <= first);
@@ -1143,6 +1156,46 @@ fn short_adaptation_ramp(cfg: &PipelineConfig) -> Option<String> {
     })
 }
 
+/// Share of a phase's env steps that its evaluations add on top of training, above which
+/// the run warns: a Bi-GRASP run with one env step per env and iteration evaluated every 20
+/// iterations (the thirty-second session's Drawer run) spent about 40% of its wall time evaluating.
+const EVAL_SHARE_WARN: f64 = 0.25;
+
+/// The warning for evaluations that roll out more than `EVAL_SHARE_WARN` of the env
+/// steps that training takes between two of them, with the `eval_every` that would not.
+/// Phases shorter than a million env steps (smoke runs) are not worth the line.
+fn costly_evaluations(
+    phase: &Phase,
+    steps_per_iter: u64,
+    episodes: u64,
+    episode_length: Option<u32>,
+) -> Option<String> {
+    let eval_steps = episodes * u64::from(episode_length?);
+    let train_steps = phase.eval_every.checked_mul(steps_per_iter).filter(|&n| n > 0)?;
+    if phase.iterations.saturating_mul(steps_per_iter) < 1_000_000 {
+        return None;
+    }
+    let share = eval_steps as f64 / train_steps as f64;
+    (share > EVAL_SHARE_WARN).then(|| {
+        let key = match phase.name {
+            "base" => "eval.every",
+            "adaptation" => "adaptation.eval_every",
+            _ => "finetune.eval_every",
+        };
+        let enough = (eval_steps as f64 / (EVAL_SHARE_WARN * steps_per_iter as f64)).ceil() as u64;
+        format!(
+            "{} phase: each evaluation rolls out {eval_steps} env steps ({episodes} episodes of {} steps) every \
+             {} iterations of {steps_per_iter} env steps, {:.0}% on top of training; {key} = {enough} or more \
+             keeps it at {:.0}%",
+            phase.name,
+            episode_length.unwrap_or_default(),
+            phase.eval_every,
+            100.0 * share,
+            100.0 * EVAL_SHARE_WARN
+        )
+    })
+}
+
 /// Whether an evaluation row beats the phase's best: a higher success_once (the report's
 /// criterion), or an equal one with a higher success_at_end. Once success_once saturates
 /// at 1.0 the tie-break keeps the policy that also ends its episodes in success, instead
@@ -1302,6 +1355,32 @@ mod tests {
         cfg.adaptation.total_env_steps = 60_000;
         cfg.randomization.enabled = false;
         assert!(short_adaptation_ramp(&cfg).is_none());
+    }
+
+    #[test]
+    fn evaluations_costing_more_than_a_quarter_of_training_are_named() {
+        let phase = |name, eval_every| Phase {
+            name,
+            metrics: PathBuf::new(),
+            eval: PathBuf::new(),
+            checkpoint_prefix: "",
+            iterations: 500,
+            eval_every,
+            best_after_env_steps: 0,
+        };
+        // The Drawer run: 4,096 env steps an iteration, 512 envs x 100 steps every 20.
+        let message = costly_evaluations(&phase("base", 20), 4096, 512, Some(100)).expect("a warning");
+        assert!(message.contains("51200 env steps") && message.contains("62%"), "{message}");
+        assert!(message.contains("eval.every = 50 or more"), "{message}");
+        assert!(costly_evaluations(&phase("base", 50), 4096, 512, Some(100)).is_none());
+        // Push Box's 16-step episodes at the same cadence cost 10%.
+        assert!(costly_evaluations(&phase("base", 20), 4096, 512, Some(16)).is_none());
+        // A deployment evaluation's three rollouts of 512 episodes: 153,600 env steps.
+        let adapt = costly_evaluations(&phase("adaptation", 10), 4096, 3 * 512, Some(100)).expect("a warning");
+        assert!(adapt.contains("adaptation.eval_every = 150 or more"), "{adapt}");
+        assert!(costly_evaluations(&phase("base", 20), 4096, 512, None).is_none(), "unknown episode length");
+        let smoke = Phase { iterations: 200, ..phase("base", 20) };
+        assert!(costly_evaluations(&smoke, 4096, 512, Some(100)).is_none(), "under a million env steps");
     }
 
     #[test]
