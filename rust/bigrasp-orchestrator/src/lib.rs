@@ -1158,7 +1158,7 @@ fn short_adaptation_ramp(cfg: &PipelineConfig) -> Option<String> {
 
 /// Share of a phase's env steps that its evaluations add on top of training, above which
 /// the run warns: a Bi-GRASP run with one env step per env and iteration evaluated every 20
-/// iterations (the thirty-second session's Drawer run) spent about 40% of its wall time evaluating.
+/// iterations (the thirty-second session's Drawer run) spent about half its wall time evaluating.
 const EVAL_SHARE_WARN: f64 = 0.25;
 
 /// The warning for evaluations that roll out more than `EVAL_SHARE_WARN` of the env
