@@ -9,7 +9,8 @@
 # GPU by then, so the numbers are clean). The benchmark's compile pass, which is CPU-bound
 # and fills JAX's compilation cache (bench/gpu_tasks.sh), runs beside the learning runs, so
 # the GPU idles only for the measured pass. LEARN_SECONDS 0:
-# no time limit; BENCH_SECONDS 0: no benchmark. Exit status: the first failed run's.
+# no time limit; BENCH_SECONDS 0: no benchmark. Exit status: the first failed run's (a run
+# stopped by LEARN_SECONDS at a checkpoint has not failed).
 # The run directories come back as $OUT/runs.tgz with portable checkpoints only
 # (scripts/pack_runs.sh): the device returns only a few files per call, of 16 MiB each.
 # RUNS_DIR (default $OUT/runs) keeps them elsewhere: a run directory there that holds a
@@ -20,8 +21,8 @@
 # carry `runs/carry.tgz` and `.device`, and start the call with `tar xzf runs/carry.tgz -C runs`. The
 # carry limit (64 MiB) counts the tracked files (about 23 MiB, mostly docs/raw) and `.device`
 # (21 MiB): one portable checkpoint (17 MiB for Push Box) and its labels fit, a second does
-# not, so pack a copy without `checkpoints/pretrain_latest` (a resume past pretraining does
-# not read it; the session-30 Push Box run packed to 11 MiB so).
+# not; pack_runs.sh leaves `checkpoints/pretrain_latest` out of a run past pretraining (a
+# resume does not read it; the session-30 Push Box run packed to 11 MiB so).
 # SESSION_MEM_FRACTION: each run's share of GPU memory (default 0.9 / number of runs, or
 # 0.75 / number of runs beside a benchmark's compile pass), less when another script shares
 # the GPU.
@@ -52,7 +53,9 @@ for spec in "$@"; do
   cfg=${spec%%::*}
   extra=()
   [[ "$spec" == *::* ]] && read -r -a extra <<<"${spec#*::}"
-  limit=(); [ "$learn" -gt 0 ] && limit=(timeout --signal=INT "$learn")
+  # --preserve-status: a run stopped by the limit exits 130 (checkpointed), a failed one
+  # its own status; --kill-after: one that hangs after the interrupt is killed (137).
+  limit=(); [ "$learn" -gt 0 ] && limit=(timeout --preserve-status --signal=INT --kill-after=120 "$learn")
   dir="$out/$(basename "$cfg" .toml)-$i"
   if [ -f "$dir/checkpoints/latest/manifest.json" ]; then
     cmd=(run --resume "$dir")
@@ -65,7 +68,16 @@ for spec in "$@"; do
   i=$((i + 1))
 done
 rc=0
-for p in "${pids[@]}"; do wait "$p"; s=$?; [ "$rc" -ne 0 ] || rc=$s; done
+i=0
+for p in "${pids[@]}"; do
+  wait "$p"; s=$?
+  if [ "$s" -eq 130 ] && [ "$learn" -gt 0 ]; then
+    echo "run $i: stopped at its LEARN_SECONDS limit ($learn s) at a checkpoint; run --resume goes on" >&2
+    s=0
+  fi
+  [ "$rc" -ne 0 ] || rc=$s
+  i=$((i + 1))
+done
 [ "$n" -gt 0 ] && tail -n 5 "$out"/stdout-*.log
 pack_runs() {
   bash scripts/pack_runs.sh "${OUT:-/tmp/out}/runs.tgz" "$(dirname "$out")" "$(basename "$out")" || return

@@ -4,11 +4,21 @@
 # Leaves out each checkpoint's state.npz (every env state: hundreds of MB at 4,096 envs)
 # and the previous checkpoint versions, keeping portable.npz (networks, optimisers, keys,
 # counters), so `run --resume` can go on with the run on another machine (fresh envs).
+# Also left out: `checkpoints/pretrain_latest` of a run that has a `latest` checkpoint.
 # An archive over 15 MiB (a returned file may have 16) is split into OUT.tgz.00, .01, ...;
 # `cat OUT.tgz.* > OUT.tgz` joins them.
 set -euo pipefail
 tgz=${1:?OUT.tgz}; parent=${2:?PARENT_DIR}; shift 2
-tar czf "$tgz" --exclude=state.npz --exclude='.*.prev' --exclude='.*.partial' -C "$parent" "$@"
+# A run whose base phase has checkpointed never reads its pretraining checkpoint again
+# (a resume goes on from `latest`), so it stays behind: 19 MB for a Bi-GRASP YCB run.
+skip=()
+for name in "$@"; do
+  while IFS= read -r manifest; do
+    run=${manifest%/checkpoints/latest/manifest.json}
+    skip+=("--exclude=${run#"$parent"/}/checkpoints/pretrain_latest")
+  done < <(find "$parent/$name" -maxdepth 4 -path '*/checkpoints/latest/manifest.json')
+done
+tar czf "$tgz" --exclude=state.npz --exclude='.*.prev' --exclude='.*.partial' "${skip[@]}" -C "$parent" "$@"
 if [ "$(stat -c %s "$tgz")" -gt $((15 * 1024 * 1024)) ]; then
   split -b 15m -d "$tgz" "$tgz."
   rm "$tgz"

@@ -43,3 +43,47 @@ def test_the_source_hash_follows_what_the_wheel_is_built_from(tmp_path):
     assert source_hash(tmp_path) not in (first, second)
     # The repository's own tree hashes too (device_bundle.sh records it next to the wheel).
     assert len(source_hash(ROOT)) == 64
+
+
+def test_pack_runs_keeps_what_a_resume_reads_and_drops_the_rest(tmp_path):
+    """scripts/pack_runs.sh, as gpu_session.sh calls it (a folder of run directories):
+    portable checkpoints and tables travel; env states, previous versions and the
+    pretraining checkpoint of a run past pretraining (never read again) stay behind."""
+    files = [
+        "runs/past/metrics.arrow",
+        "runs/past/checkpoints/latest/manifest.json",
+        "runs/past/checkpoints/latest/portable.npz",
+        "runs/past/checkpoints/latest/state.npz",
+        "runs/past/checkpoints/.latest.prev/manifest.json",
+        "runs/past/checkpoints/pretrain_latest/portable.npz",
+        "runs/past/checkpoints/pretrain_latest/manifest.json",
+        # Cut during pretraining: its pretraining checkpoint is what a resume reads.
+        "runs/pretraining/checkpoints/pretrain_latest/manifest.json",
+        "runs/pretraining/checkpoints/pretrain_latest/portable.npz",
+    ]
+    for name in files:
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_bytes(b"x")
+    archive = tmp_path / "out.tgz"
+    out = subprocess.run(
+        ["bash", str(ROOT / "scripts/pack_runs.sh"), str(archive), str(tmp_path), "runs"], capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    listing = subprocess.run(["tar", "tzf", str(archive)], capture_output=True, text=True, check=True).stdout
+    packed = {line for line in listing.splitlines() if not line.endswith("/")}
+    assert packed == {
+        "runs/past/metrics.arrow",
+        "runs/past/checkpoints/latest/manifest.json",
+        "runs/past/checkpoints/latest/portable.npz",
+        "runs/pretraining/checkpoints/pretrain_latest/manifest.json",
+        "runs/pretraining/checkpoints/pretrain_latest/portable.npz",
+    }, packed
+    # A single run directory named directly (the carry's form) is handled alike.
+    out = subprocess.run(
+        ["bash", str(ROOT / "scripts/pack_runs.sh"), str(archive), str(tmp_path / "runs"), "past"],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 0, out.stderr
+    listing = subprocess.run(["tar", "tzf", str(archive)], capture_output=True, text=True, check=True).stdout
+    assert not any("pretrain_latest" in line for line in listing.splitlines()), listing
