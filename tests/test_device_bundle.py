@@ -45,6 +45,16 @@ def test_the_source_hash_follows_what_the_wheel_is_built_from(tmp_path):
     assert len(source_hash(ROOT)) == 64
 
 
+def packed_files(archive: Path, parent: Path, *names: str) -> set[str]:
+    """The files `scripts/pack_runs.sh ARCHIVE PARENT NAME...` puts into its archive."""
+    out = subprocess.run(
+        ["bash", str(ROOT / "scripts/pack_runs.sh"), str(archive), str(parent), *names], capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    listing = subprocess.run(["tar", "tzf", str(archive)], capture_output=True, text=True, check=True).stdout
+    return {line for line in listing.splitlines() if not line.endswith("/")}
+
+
 def test_pack_runs_keeps_what_a_resume_reads_and_drops_the_rest(tmp_path):
     """scripts/pack_runs.sh, as gpu_session.sh calls it (a folder of run directories):
     portable checkpoints and tables travel; env states, previous versions and the
@@ -65,12 +75,7 @@ def test_pack_runs_keeps_what_a_resume_reads_and_drops_the_rest(tmp_path):
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / name).write_bytes(b"x")
     archive = tmp_path / "out.tgz"
-    out = subprocess.run(
-        ["bash", str(ROOT / "scripts/pack_runs.sh"), str(archive), str(tmp_path), "runs"], capture_output=True, text=True
-    )
-    assert out.returncode == 0, out.stderr
-    listing = subprocess.run(["tar", "tzf", str(archive)], capture_output=True, text=True, check=True).stdout
-    packed = {line for line in listing.splitlines() if not line.endswith("/")}
+    packed = packed_files(archive, tmp_path, "runs")
     assert packed == {
         "runs/past/metrics.arrow",
         "runs/past/checkpoints/latest/manifest.json",
@@ -79,11 +84,9 @@ def test_pack_runs_keeps_what_a_resume_reads_and_drops_the_rest(tmp_path):
         "runs/pretraining/checkpoints/pretrain_latest/portable.npz",
     }, packed
     # A single run directory named directly (the carry's form) is handled alike.
-    out = subprocess.run(
-        ["bash", str(ROOT / "scripts/pack_runs.sh"), str(archive), str(tmp_path / "runs"), "past"],
-        capture_output=True,
-        text=True,
-    )
-    assert out.returncode == 0, out.stderr
-    listing = subprocess.run(["tar", "tzf", str(archive)], capture_output=True, text=True, check=True).stdout
-    assert not any("pretrain_latest" in line for line in listing.splitlines()), listing
+    packed = packed_files(archive, tmp_path / "runs", "past")
+    assert packed == {
+        "past/metrics.arrow",
+        "past/checkpoints/latest/manifest.json",
+        "past/checkpoints/latest/portable.npz",
+    }, packed
