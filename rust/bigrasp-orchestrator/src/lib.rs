@@ -1170,7 +1170,8 @@ fn costly_evaluations(
     episodes: u64,
     episode_length: Option<u32>,
 ) -> Option<String> {
-    let eval_steps = episodes * u64::from(episode_length?);
+    let episode_length = episode_length?;
+    let eval_steps = episodes * u64::from(episode_length);
     let train_steps = phase.eval_every.checked_mul(steps_per_iter).filter(|&n| n > 0)?;
     if phase.iterations.saturating_mul(steps_per_iter) < 1_000_000 {
         return None;
@@ -1188,7 +1189,7 @@ fn costly_evaluations(
              {} iterations of {steps_per_iter} env steps, {:.0}% on top of training; {key} = {enough} or more \
              keeps it at {:.0}%",
             phase.name,
-            episode_length.unwrap_or_default(),
+            episode_length,
             phase.eval_every,
             100.0 * share,
             100.0 * EVAL_SHARE_WARN
