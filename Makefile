@@ -7,7 +7,7 @@ STAMP := $(VENV)/.deps-installed
 # Compiled XLA programs are cached here and shared by all test processes.
 export BIGRASP_JAX_CACHE ?= $(CURDIR)/.cache/jax
 
-.PHONY: run test build test-rust-build test-rust test-python lint install-cuda device-bundle clean
+.PHONY: run test build build-test test-rust-build test-rust test-python lint install-cuda device-bundle clean
 
 $(STAMP): requirements-dev.txt
 	$(PYTHON) -m venv $(VENV)
@@ -18,26 +18,32 @@ $(STAMP): requirements-dev.txt
 build: $(STAMP)
 	$(VENV)/bin/maturin develop --release -q
 
+# `make test` builds with Cargo.toml's quick-build profile (no optimisation, no debug info):
+# less than half the release build's time, and the tests run the same code.
+TEST_PROFILE := quick-build
+build-test: $(STAMP)
+	$(VENV)/bin/maturin develop --profile $(TEST_PROFILE) -q
+
 run: build
 	$(VENV)/bin/bigrasp-pipeline run pipelines/default.toml
 
 # Compiles the Rust tests; needs no venv, so `make test` runs it beside the pip install.
 test-rust-build:
-	cargo test --release --workspace --no-run -q
+	cargo test --profile $(TEST_PROFILE) --workspace --no-run -q
 
 test-rust: test-rust-build
-	cargo test --release --workspace
+	cargo test --profile $(TEST_PROFILE) --workspace
 
 # The suite is bound by single-threaded XLA compiles: one worker per core, whole files
 # per worker (session fixtures stay shared within a file's tests).
 PYTEST_WORKERS ?= $(shell nproc 2>/dev/null || echo 2)
-test-python: build
+test-python: build-test
 	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile --durations=15
 
 # The pip install (network-bound) and the Rust test build (CPU-bound) overlap.
 test:
 	$(MAKE) -j2 --output-sync=target $(STAMP) test-rust-build
-	$(MAKE) build test-rust test-python
+	$(MAKE) build-test test-rust test-python
 
 # Formatting (rustfmt.toml) and clippy, warnings as errors; not part of `make test`.
 lint:
