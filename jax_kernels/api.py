@@ -83,7 +83,8 @@ def memory_estimate(config_json: str) -> dict:
 
 def _make_task(cfg: dict, training: bool = False):
     """The config's task; `training`: the training envs' variant (with the training-only
-    `task.pushed_start_fraction` curriculum), else the one evaluation and later phases use."""
+    `task.pushed_start_fraction` and `task.pregrasp_start_fraction` curricula), else the one
+    evaluation and later phases use."""
     task = cfg["task"]
     kwargs = {}
     if task.get("episode_length"):
@@ -98,6 +99,8 @@ def _make_task(cfg: dict, training: bool = False):
         kwargs["grasp_shaping"] = True
     if training and task.get("pushed_start_fraction"):  # the config allows it for the PPO handovers only
         kwargs["pushed_start_fraction"] = float(task["pushed_start_fraction"])
+    if training and task.get("pregrasp_start_fraction"):  # the config allows it for Pick Cube's PPO only
+        kwargs["pregrasp_start_fraction"] = float(task["pregrasp_start_fraction"])
     if cfg.get("randomization"):
         kwargs["randomization"] = cfg["randomization"]
     return make_env(task["name"], **kwargs)
@@ -354,8 +357,8 @@ class PpoTrainer(_Trainer):
         self.env = _make_task(cfg)
         # A second env object only where training resets differ from evaluation's; an
         # abstract trainer (later phases) needs shapes only, which both envs share.
-        pushed = cfg["task"].get("pushed_start_fraction") and not abstract
-        train_env = _make_task(cfg, training=True) if pushed else self.env
+        curriculum = cfg["task"].get("pushed_start_fraction") or cfg["task"].get("pregrasp_start_fraction")
+        train_env = _make_task(cfg, training=True) if curriculum and not abstract else self.env
         self.ppo_cfg = _ppo_config(cfg)
         self.eval_envs = int(cfg["eval"]["num_envs"])
         self.actor, _, init, train_iteration, evaluate = make_ppo(

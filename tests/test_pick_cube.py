@@ -316,35 +316,79 @@ def test_physics_is_traced_at_highest_matmul_precision(pick_cube_env):
     }
 
 
-def test_pushed_starts_train_on_a_cube_across_the_midline_and_leave_evaluation_alone():
-    """`task.pushed_start_fraction`: that share of the PPO trainer's training resets puts the
-    cube across the midline; the others, and the envs evaluation runs, draw exactly as the
-    default spawn does."""
+def test_start_curricula_train_on_a_cube_across_the_midline_and_leave_evaluation_alone():
+    """`task.pushed_start_fraction` and `task.pregrasp_start_fraction`: those shares of the PPO
+    trainer's training resets put the cube across the midline, the pre-grasp ones with the
+    right arm at a row of the pre-grasp table; the others, and the envs evaluation runs, draw
+    exactly as the default spawn does."""
     import json
 
     from bigrasp import resolve_config
     from conftest import ROOT
 
     from jax_kernels.api import PpoTrainer
-    from jax_kernels.envs.pick_cube import CUBE_X, CUBE_Y, PUSHED_START_Y
+    from jax_kernels.envs.pick_cube import CUBE_X, CUBE_Y, PUSHED_START_Y, pregrasp_poses
 
     n = 16
-    cfg = resolve_config(ROOT / "pipelines" / "smoke.toml", [f"task.num_envs={n}", "task.pushed_start_fraction=0.5"])
+    overrides = [f"task.num_envs={n}", "task.pushed_start_fraction=0.5", "task.pregrasp_start_fraction=0.25"]
+    cfg = resolve_config(ROOT / "pipelines" / "smoke.toml", overrides)
     trainer = PpoTrainer(json.dumps(cfg))
-    assert trainer.env.pushed_start_fraction == 0.0  # what `evaluate` and later phases run
+    # What `evaluate` and later phases run.
+    assert trainer.env.pushed_start_fraction == 0.0 and trainer.env.pregrasp_start_fraction == 0.0
     c = trainer.env.cube_qpos
-    trained = np.asarray(trainer.state.env_state.data.qpos[:, c : c + 2])
+    right = trainer.env.right.qpos[:7]
+    trained_qpos = np.asarray(trainer.state.env_state.data.qpos)
+    trained = trained_qpos[:, c : c + 2]
     # The same keys as the trainer's `init`, through the evaluation env's reset.
     _, _, k_env, _ = jax.random.split(trainer._train_key, 4)
     default = jax.vmap(trainer.env.reset)(jax.random.split(k_env, n))
-    spawn = np.asarray(default.data.qpos[:, c : c + 2])
+    default_qpos = np.asarray(default.data.qpos)
+    spawn = default_qpos[:, c : c + 2]
     assert np.all((spawn[:, 1] >= CUBE_Y[0]) & (spawn[:, 1] <= CUBE_Y[1]))
     pushed = trained[:, 1] >= PUSHED_START_Y[0]
-    assert 0 < pushed.sum() < n, pushed
+    pregrasp = np.any(trained_qpos[:, right] != default_qpos[:, right], axis=1)
+    assert 0 < pregrasp.sum() < pushed.sum() < n, (pregrasp, pushed)
     assert np.all(trained[pushed, 1] <= PUSHED_START_Y[1])
     assert np.all((trained[pushed, 0] >= CUBE_X[0]) & (trained[pushed, 0] <= CUBE_X[1]))
     np.testing.assert_array_equal(trained[~pushed], spawn[~pushed])
-    # Only the cube's xy moves: goals and arm poses are the default draw's.
+    table_q, table_xy, _ = pregrasp_poses(trainer.env.model, trainer.env.right)
+    for q, xy in zip(trained_qpos[pregrasp][:, right], trained[pregrasp]):
+        row = np.flatnonzero(np.all(table_q == q, axis=1))
+        assert row.size == 1 and np.array_equal(table_xy[row[0]], xy), (q, xy)
+    # Only the cube and the pre-grasp rows' right arm move: goals and the left arm are the
+    # default draw's.
     np.testing.assert_array_equal(np.asarray(trainer.state.env_state.task.goal), np.asarray(default.task.goal))
+    left = trainer.env.left.qpos
+    np.testing.assert_array_equal(trained_qpos[:, left], default_qpos[:, left])
     with pytest.raises(ValueError, match="pushed_start_fraction"):
         type(trainer.env)(pushed_start_fraction=1.5)
+
+
+def test_pregrasp_starts_put_the_open_right_hand_around_the_cube_so_closing_grasps(pick_cube_env, batched):
+    """`task.pregrasp_start_fraction`: the reset puts the cube in the pushed-start box with the
+    right TCP at its centre and the fingers open around it (no contact yet); closing the
+    gripper alone then grasps it (real MJX contacts, the suite's compiled step)."""
+    from jax_kernels.envs.pick_cube import CUBE_X, GRASP_BOX_XY, GRASP_BOX_Z, PUSHED_START_Y, PickCubeEnv
+
+    _, step = batched
+    env = PickCubeEnv(episode_length=6, pregrasp_start_fraction=1.0)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(7), 4))
+    c, right = env.cube_qpos, env.right
+    cube = np.asarray(state.data.qpos[:, c : c + 3])
+    tcp = np.asarray(state.data.site_xpos[:, right.tcp_site])
+    assert np.all((cube[:, 1] >= PUSHED_START_Y[0]) & (cube[:, 1] <= PUSHED_START_Y[1])), cube
+    assert np.all((cube[:, 0] >= CUBE_X[0]) & (cube[:, 0] <= CUBE_X[1])), cube
+    assert np.all(np.linalg.norm(cube[:, :2] - tcp[:, :2], axis=1) < GRASP_BOX_XY), cube - tcp
+    assert np.all(np.abs(cube[:, 2] - tcp[:, 2]) < GRASP_BOX_Z), cube - tcp
+    # Fingers open, as at home: the pads straddle the cube without touching it.
+    opening = np.asarray(jax.vmap(lambda d: env.finger_opening(d, right))(state.data))
+    np.testing.assert_allclose(opening, 0.08, atol=1e-6)
+    grasping = jax.vmap(env.right_grasping)
+    close = jnp.zeros((4, 16)).at[:, 15].set(-1.0)  # every joint held, the right gripper closing
+    first = step(state.replace(step_count=jnp.zeros(4, jnp.int32)), jnp.zeros((4, 16)))
+    assert not np.asarray(grasping(first.data)).any(), "no contact while the fingers stay open"
+    for _ in range(8):
+        state = step(state.replace(step_count=jnp.zeros(4, jnp.int32)), close)
+    assert np.asarray(grasping(state.data)).all()
+    with pytest.raises(ValueError, match="pregrasp_start_fraction"):
+        PickCubeEnv(pregrasp_start_fraction=-0.5)

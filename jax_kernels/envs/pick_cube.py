@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import mujoco
+import numpy as np
 from flax import struct
 from mujoco import mjx
 
@@ -52,6 +54,11 @@ START_NOISE = 0.02
 # midline, past where the push term saturates (y = 0.05) and around where the left arm's
 # pushes leave it (median y = 0.13 on the GPU runs of the thirtieth session).
 PUSHED_START_Y = (0.05, 0.15)
+# Pre-grasp starts (`pregrasp_start_fraction`, training only, one stage past the pushed
+# starts): the cube in the pushed-start box and the right hand already around it, pointing
+# down, fingers open, the cube's faces square to the pads. The right arm's joints come from
+# a table of PREGRASP_POSES inverse-kinematics solutions computed once on the CPU.
+PREGRASP_POSES = 64
 # Grasp shaping (`grasp_shaping`, a documented deviation from FACTS section 1): where the
 # right TCP is within this box of the cube centre (xy radius, |dz|), the pads straddle it.
 GRASP_BOX_XY = 0.015
@@ -169,10 +176,14 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         history_length: int = 0,
         grasp_shaping: bool = False,
         pushed_start_fraction: float = 0.0,
+        pregrasp_start_fraction: float = 0.0,
     ):
         self.episode_length = episode_length
         self.grasp_shaping = grasp_shaping
         self._set_pushed_start_fraction(pushed_start_fraction)
+        if not 0.0 <= pregrasp_start_fraction <= 1.0:
+            raise ValueError(f"pregrasp_start_fraction must be in [0, 1], got {pregrasp_start_fraction}")
+        self.pregrasp_start_fraction = float(pregrasp_start_fraction)
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF)))
         self._setup_sensors(depth_size, history_length)
@@ -181,10 +192,15 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         self.cube_geom = self.model.geom_id("cube_geom")
         self.cube_qpos = self.model.free_joint_qpos("cube")
         self.cube_qvel = self.model.free_joint_qvel("cube")
+        if self.pregrasp_start_fraction > 0.0:
+            self.pregrasp_table = pregrasp_poses(self.model, self.right)
         self._data_template = self.model.make_data()
         self.spec = self._task_spec(
             "Left arm pushes a cube across the table, right arm carries it to a goal (handover).", OBS_SIZE
         )
+
+    # Pick YCB (a subclass with its own spawn) has no pre-grasp starts.
+    pregrasp_start_fraction: float = 0.0
 
     def _set_pushed_start_fraction(self, fraction: float) -> None:
         # A training curriculum: this share of resets skips stage 1 (the left arm's push), so
@@ -274,11 +290,27 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
             minval=jnp.array([GOAL_X[0], GOAL_Y[0], GOAL_Z[0]]),
             maxval=jnp.array([GOAL_X[1], GOAL_Y[1], GOAL_Z[1]]),
         )
+        if self.pregrasp_start_fraction > 0.0:  # static: the default draws exactly as before
+            qpos, ctrl = self._pregrasp_start(jax.random.fold_in(key, 2), qpos, ctrl)
         data = self._data_template.replace(qpos=qpos, ctrl=ctrl)
         # Kinematics only: the next physics step recomputes everything else.
         data = mjx.kinematics(self.model.mjx_model, data)
         task = PickCubeTask(goal=goal, left_arm_init=qpos[self.left.qpos[:7]])
         return data, task
+
+    def _pregrasp_start(self, key: jax.Array, qpos: jax.Array, ctrl: jax.Array):
+        """With probability `pregrasp_start_fraction`, one row of the pre-grasp table: the
+        right arm's joints and the cube's xy and yaw (fingers stay open, as at home)."""
+        k_use, k_row = jax.random.split(key)
+        right_q, cube_xy, cube_yaw = (jnp.asarray(a) for a in self.pregrasp_table)
+        row = jax.random.randint(k_row, (), 0, right_q.shape[0])
+        use = jax.random.bernoulli(k_use, self.pregrasp_start_fraction)
+        arm, c = self.right.qpos[:7], self.cube_qpos
+        qpos = qpos.at[arm].set(jnp.where(use, right_q[row], qpos[arm]))
+        qpos = qpos.at[c : c + 2].set(jnp.where(use, cube_xy[row], qpos[c : c + 2]))
+        qpos = qpos.at[c + 3 : c + 7].set(jnp.where(use, quat_from_yaw(cube_yaw[row]), qpos[c + 3 : c + 7]))
+        ctrl = ctrl.at[self.right.ctrl].set(qpos[self.right.qpos])
+        return qpos, ctrl
 
     def reset(self, key: jax.Array, rand_beta=0.0) -> EnvState:
         key, sub, k_joint, k_obj = jax.random.split(key, 4)
@@ -381,3 +413,43 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         xfrc = state.data.xfrc_applied.at[body, :3].set(force)
         data = physics_step(self.mjx_model_for(state.task), state.data.replace(xfrc_applied=xfrc), ctrl)
         return finish_step(self, state, data, action, force)
+
+
+def pregrasp_poses(model: TwoPandaModel, arm, count: int = PREGRASP_POSES, seed: int = 0):
+    """`count` pre-grasp starts, solved once in CPU MuJoCo by damped least squares from the
+    home pose: cube xy drawn in the pushed-start box, the right TCP at the cube's centre with
+    the hand pointing down, and the cube's yaw set square to the hand. Returns numpy arrays
+    (right-arm joints (count, 7), cube xy (count, 2), cube yaw (count,)); raises if a target
+    is not reached within 2 mm (the box lies inside the right arm's workspace)."""
+    m = model.mj_model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(seed)
+    cols = np.asarray(arm.qvel[:7])
+    lo = np.asarray(model.joint_low[:7], np.float64)
+    hi = np.asarray(model.joint_high[:7], np.float64)
+    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    joints, xys, yaws = [], [], []
+    for _ in range(count):
+        xy = rng.uniform([CUBE_X[0], PUSHED_START_Y[0]], [CUBE_X[1], PUSHED_START_Y[1]])
+        target = np.array([xy[0], xy[1], CUBE_HALF])
+        d.qpos[:] = m.qpos0
+        d.qpos[arm.qpos] = HOME_QPOS
+        for _ in range(300):
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_jacSite(m, d, jacp, jacr, arm.tcp_site)
+            J = np.vstack([jacp[:, cols], jacr[:, cols]])
+            z_axis = d.site_xmat[arm.tcp_site].reshape(3, 3)[:, 2]
+            err = np.concatenate([target - d.site_xpos[arm.tcp_site], np.cross(z_axis, [0.0, 0.0, -1.0])])
+            dq = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
+            q = arm.qpos[:7]
+            d.qpos[q] = np.clip(d.qpos[q] + np.clip(dq, -0.1, 0.1), lo, hi)
+        mujoco.mj_kinematics(m, d)
+        miss = np.linalg.norm(target - d.site_xpos[arm.tcp_site])
+        if miss > 2e-3:
+            raise RuntimeError(f"pre-grasp IK missed the cube at {target} by {miss:.4f} m")
+        x_axis = d.site_xmat[arm.tcp_site].reshape(3, 3)[:, 0]
+        joints.append(d.qpos[arm.qpos[:7]].copy())
+        xys.append(xy)
+        yaws.append(np.arctan2(x_axis[1], x_axis[0]))
+    return np.asarray(joints, np.float32), np.asarray(xys, np.float32), np.asarray(yaws, np.float32)

@@ -317,6 +317,13 @@ pub struct TaskConfig {
     /// says. 0: no curriculum.
     #[serde(default)]
     pub pushed_start_fraction: f64,
+    /// Pick Cube with PPO, training envs only: the fraction of resets that start one stage
+    /// later still, with the right hand open around the cube (stage 3 needs only the
+    /// closing), taking precedence over the pushed starts. Evaluation spawns as FACTS
+    /// section 1 says.
+    /// 0: no curriculum.
+    #[serde(default)]
+    pub pregrasp_start_fraction: f64,
 }
 
 /// Tasks whose reward has the grasp shaping that `task.grasp_shaping` switches on.
@@ -325,6 +332,10 @@ pub const GRASP_SHAPING_TASKS: [&str; 1] = ["two_robot_pick_cube"];
 /// The handover tasks whose training envs can start with the object pushed across
 /// (`task.pushed_start_fraction`).
 pub const PUSHED_START_TASKS: [&str; 2] = ["two_robot_pick_cube", "two_robot_pick_ycb"];
+
+/// The task whose training envs can start with the right hand around the cube
+/// (`task.pregrasp_start_fraction`).
+pub const PREGRASP_START_TASKS: [&str; 1] = ["two_robot_pick_cube"];
 
 /// Tasks whose reward has the approach stage that `task.approach_reward` switches.
 pub const APPROACH_REWARD_TASKS: [&str; 2] = ["two_robot_lift_ycb", "two_robot_lift_ycb_drawer"];
@@ -637,24 +648,20 @@ impl PipelineConfig {
             &GRASP_SHAPING_TASKS,
             "the grasp shaping exists in",
         )?;
-        check!(
-            "task.pushed_start_fraction",
-            self.task.pushed_start_fraction,
-            |v: f64| (0.0..=1.0).contains(&v),
-            "0 to 1"
-        );
-        if self.task.pushed_start_fraction > 0.0
-            && (!PUSHED_START_TASKS.contains(&self.task.name.as_str()) || self.train.algorithm != Algorithm::Ppo)
-        {
-            return Err(range(
-                "task.pushed_start_fraction",
-                self.task.pushed_start_fraction.to_string(),
-                &format!(
-                    "0 (a start curriculum of {} with train.algorithm = \"ppo\" only)",
-                    PUSHED_START_TASKS.join(" and ")
-                ),
-            ));
-        }
+        // A training-start curriculum: a share in [0, 1], above 0 only for some tasks' PPO.
+        let start_curriculum = |key: &str, value: f64, tasks: &[&str]| {
+            if !(0.0..=1.0).contains(&value) {
+                return Err(range(key, value.to_string(), "0 to 1"));
+            }
+            if value > 0.0 && (!tasks.contains(&self.task.name.as_str()) || self.train.algorithm != Algorithm::Ppo) {
+                let allowed =
+                    format!("0 (a start curriculum of {} with train.algorithm = \"ppo\" only)", tasks.join(" and "));
+                return Err(range(key, value.to_string(), &allowed));
+            }
+            Ok(())
+        };
+        start_curriculum("task.pushed_start_fraction", self.task.pushed_start_fraction, &PUSHED_START_TASKS)?;
+        start_curriculum("task.pregrasp_start_fraction", self.task.pregrasp_start_fraction, &PREGRASP_START_TASKS)?;
         let p = &self.ppo;
         check!("ppo.rollout_steps", p.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
         check!("ppo.gamma", p.gamma, |v| (0.0..=1.0).contains(&v), "0 to 1");
@@ -948,6 +955,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
             approach_reward: default_approach_reward(),
             grasp_shaping: false,
             pushed_start_fraction: 0.0,
+            pregrasp_start_fraction: 0.0,
         },
         ppo: PpoConfig::default(),
         train: TrainConfig::default(),
@@ -1131,6 +1139,22 @@ mod tests {
         assert!(err.contains("train.algorithm = \"ppo\""), "{err}");
         let cfg = parse_str(MINIMAL, &["task.pushed_start_fraction=0.5"]).unwrap();
         assert_eq!(cfg.task.pushed_start_fraction, 0.5);
+        // The pre-grasp starts: a share, Pick Cube's PPO training only.
+        let err = parse_str(MINIMAL, &["task.pregrasp_start_fraction=-0.1"]).unwrap_err().to_string();
+        assert!(err.contains("key `task.pregrasp_start_fraction` = -0.1") && err.contains("0 to 1"), "{err}");
+        let err = parse_str(MINIMAL, &["task.name=\"two_robot_pick_ycb\"", "task.pregrasp_start_fraction=0.5"])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("key `task.pregrasp_start_fraction` = 0.5") && err.contains("two_robot_pick_cube"),
+            "{err}"
+        );
+        let err = parse_str(MINIMAL, &["train.algorithm=\"sac\"", "task.pregrasp_start_fraction=0.5"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("train.algorithm = \"ppo\""), "{err}");
+        let cfg = parse_str(MINIMAL, &["task.pregrasp_start_fraction=0.25"]).unwrap();
+        assert_eq!(cfg.task.pregrasp_start_fraction, 0.25);
     }
 
     #[test]
