@@ -81,10 +81,14 @@ def memory_estimate(config_json: str) -> dict:
     return dict(per_env_bytes=per_env, device_bytes=device_memory_bytes(), device_count=jax.device_count())
 
 
+# Task keys of the training-only start curricula: training envs reset with them, evaluation
+# envs and later phases without.
+START_CURRICULA = ("pushed_start_fraction", "pregrasp_start_fraction")
+
+
 def _make_task(cfg: dict, training: bool = False):
-    """The config's task; `training`: the training envs' variant (with the training-only
-    `task.pushed_start_fraction` and `task.pregrasp_start_fraction` curricula), else the one
-    evaluation and later phases use."""
+    """The config's task; `training`: the training envs' variant (with the START_CURRICULA
+    the config sets), else the one evaluation and later phases use."""
     task = cfg["task"]
     kwargs = {}
     if task.get("episode_length"):
@@ -97,10 +101,8 @@ def _make_task(cfg: dict, training: bool = False):
         kwargs["approach_reward"] = False
     if task.get("grasp_shaping"):  # the config allows true for Pick Cube only
         kwargs["grasp_shaping"] = True
-    if training and task.get("pushed_start_fraction"):  # the config allows it for the PPO handovers only
-        kwargs["pushed_start_fraction"] = float(task["pushed_start_fraction"])
-    if training and task.get("pregrasp_start_fraction"):  # the config allows it for Pick Cube's PPO only
-        kwargs["pregrasp_start_fraction"] = float(task["pregrasp_start_fraction"])
+    if training:  # the config allows the curricula for some tasks' PPO only
+        kwargs.update({key: float(task[key]) for key in START_CURRICULA if task.get(key)})
     if cfg.get("randomization"):
         kwargs["randomization"] = cfg["randomization"]
     return make_env(task["name"], **kwargs)
@@ -357,7 +359,7 @@ class PpoTrainer(_Trainer):
         self.env = _make_task(cfg)
         # A second env object only where training resets differ from evaluation's; an
         # abstract trainer (later phases) needs shapes only, which both envs share.
-        curriculum = cfg["task"].get("pushed_start_fraction") or cfg["task"].get("pregrasp_start_fraction")
+        curriculum = any(cfg["task"].get(key) for key in START_CURRICULA)
         train_env = _make_task(cfg, training=True) if curriculum and not abstract else self.env
         self.ppo_cfg = _ppo_config(cfg)
         self.eval_envs = int(cfg["eval"]["num_envs"])

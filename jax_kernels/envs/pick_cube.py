@@ -36,6 +36,7 @@ from jax_kernels.envs.two_panda import (
     contact_touching,
     physics_step,
     quat_from_yaw,
+    tcp_down_ik_step,
 )
 from mjx_scenes.two_panda import CONTROL_DT, PHYSICS_DT, build_scene_xml, pick_cube_spec
 
@@ -181,9 +182,7 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         self.episode_length = episode_length
         self.grasp_shaping = grasp_shaping
         self._set_pushed_start_fraction(pushed_start_fraction)
-        if not 0.0 <= pregrasp_start_fraction <= 1.0:
-            raise ValueError(f"pregrasp_start_fraction must be in [0, 1], got {pregrasp_start_fraction}")
-        self.pregrasp_start_fraction = float(pregrasp_start_fraction)
+        self.pregrasp_start_fraction = start_share("pregrasp_start_fraction", pregrasp_start_fraction)
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF)))
         self._setup_sensors(depth_size, history_length)
@@ -205,9 +204,7 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
     def _set_pushed_start_fraction(self, fraction: float) -> None:
         # A training curriculum: this share of resets skips stage 1 (the left arm's push), so
         # the right arm practises grasps on an object at rest. Evaluation envs keep 0.
-        if not 0.0 <= fraction <= 1.0:
-            raise ValueError(f"pushed_start_fraction must be in [0, 1], got {fraction}")
-        self.pushed_start_fraction = float(fraction)
+        self.pushed_start_fraction = start_share("pushed_start_fraction", fraction)
 
     def _task_spec(
         self, description: str, observation_size: int, privileged_size: int = 0, privileged_has_ids: bool = False
@@ -415,6 +412,13 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         return finish_step(self, state, data, action, force)
 
 
+def start_share(name: str, fraction: float) -> float:
+    """A start curriculum's share of resets, checked to lie in [0, 1]."""
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"{name} must be in [0, 1], got {fraction}")
+    return float(fraction)
+
+
 def pregrasp_poses(model: TwoPandaModel, arm, count: int = PREGRASP_POSES, seed: int = 0):
     """`count` pre-grasp starts, solved once in CPU MuJoCo by damped least squares from the
     home pose: cube xy drawn in the pushed-start box, the right TCP at the cube's centre with
@@ -427,7 +431,6 @@ def pregrasp_poses(model: TwoPandaModel, arm, count: int = PREGRASP_POSES, seed:
     cols = np.asarray(arm.qvel[:7])
     lo = np.asarray(model.joint_low[:7], np.float64)
     hi = np.asarray(model.joint_high[:7], np.float64)
-    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
     joints, xys, yaws = [], [], []
     for _ in range(count):
         xy = rng.uniform([CUBE_X[0], PUSHED_START_Y[0]], [CUBE_X[1], PUSHED_START_Y[1]])
@@ -435,13 +438,7 @@ def pregrasp_poses(model: TwoPandaModel, arm, count: int = PREGRASP_POSES, seed:
         d.qpos[:] = m.qpos0
         d.qpos[arm.qpos] = HOME_QPOS
         for _ in range(300):
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            mujoco.mj_jacSite(m, d, jacp, jacr, arm.tcp_site)
-            J = np.vstack([jacp[:, cols], jacr[:, cols]])
-            z_axis = d.site_xmat[arm.tcp_site].reshape(3, 3)[:, 2]
-            err = np.concatenate([target - d.site_xpos[arm.tcp_site], np.cross(z_axis, [0.0, 0.0, -1.0])])
-            dq = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
+            dq = tcp_down_ik_step(m, d, arm.tcp_site, cols, target)
             q = arm.qpos[:7]
             d.qpos[q] = np.clip(d.qpos[q] + np.clip(dq, -0.1, 0.1), lo, hi)
         mujoco.mj_kinematics(m, d)

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from jax_kernels.envs.two_panda import contact_impulse, quat_from_yaw
+from jax_kernels.envs.two_panda import contact_impulse, quat_from_yaw, tcp_down_ik_step
 from mjx_scenes.two_panda import PHYSICS_DT
 
 GRASP_CUBE = np.array([0.0, 0.05, 0.02])
@@ -26,16 +26,7 @@ GRASP_PLAN = (
 def right_arm_ik_action(m: mujoco.MjModel, d: mujoco.MjData, qpos, target, grip) -> np.ndarray:
     """One pd_joint_delta_pos action moving the right TCP toward `target`, hand pointing down."""
     d.qpos[:] = qpos
-    mujoco.mj_kinematics(m, d)
-    mujoco.mj_comPos(m, d)
-    site = m.site("r_tcp").id
-    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-    mujoco.mj_jacSite(m, d, jacp, jacr, site)
-    cols = np.arange(9, 16)
-    J = np.vstack([jacp[:, cols], jacr[:, cols]])
-    z_axis = d.site_xmat[site].reshape(3, 3)[:, 2]
-    err = np.concatenate([target - d.site_xpos[site], 0.5 * np.cross(z_axis, [0.0, 0.0, -1.0])])
-    dq = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
+    dq = tcp_down_ik_step(m, d, m.site("r_tcp").id, np.arange(9, 16), target, rot_gain=0.5)
     action = np.zeros(16)
     action[8:15] = np.clip(dq / 0.1, -1.0, 1.0)
     action[15] = grip

@@ -83,6 +83,20 @@ def action_to_ctrl(model: TwoPandaModel, qpos: jax.Array, action: jax.Array) -> 
     return ctrl
 
 
+def tcp_down_ik_step(m: mujoco.MjModel, d: mujoco.MjData, site: int, cols, target, rot_gain: float = 1.0) -> np.ndarray:
+    """One damped-least-squares step in CPU MuJoCo at `d.qpos`: the change of the joints at
+    dof indices `cols` that moves TCP `site` toward `target` and turns the hand to point down
+    (`rot_gain` weighs the pointing error against the position error, in metres)."""
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_comPos(m, d)
+    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jacp, jacr, site)
+    J = np.vstack([jacp[:, cols], jacr[:, cols]])
+    z_axis = d.site_xmat[site].reshape(3, 3)[:, 2]
+    err = np.concatenate([target - d.site_xpos[site], rot_gain * np.cross(z_axis, [0.0, 0.0, -1.0])])
+    return J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
+
+
 def physics_step(mjx_model: mjx.Model, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
     """Advance one control step (CONTROL_SUBSTEPS physics steps) with fixed ctrl.
 
