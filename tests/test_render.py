@@ -46,6 +46,30 @@ def test_caster_sees_a_cylinder_object_that_mjx_ray_skips(pick_ycb_env, ycb_batc
     assert int(plain_geom) != int(obj.active_geom)  # mjx.ray goes through it to the table
 
 
+def test_caster_hits_the_infinite_table_plane_anywhere_as_mjx_ray_does(pick_cube_env, batched):
+    # The caster gives infinite planes a finite half-size (10 km) for `mjx.ray`, so that a
+    # ray batch from a constant pose does not make XLA fold the in-rectangle test over the
+    # whole batch (16 s a fold at 8,192 envs); hits and misses must stay those of the plane.
+    env = pick_cube_env
+    reset, _ = batched
+    data = jax.tree.map(lambda x: x[0], reset(jax.random.split(jax.random.PRNGKey(0), 4))).data
+    m = env.model.mjx_model
+    table = env.model.mj_model.geom("table").id
+    caster = RayCaster(env.model.mj_model)
+    assert caster.infinite_planes.tolist() == [table]
+    down, up = jnp.array([0.0, 0.0, -1.0]), jnp.array([0.0, 0.0, 1.0])
+    for origin, vec, expected_dist, expected_geom in [
+        ((50.0, -40.0, 0.7), down, 0.7, table),  # far past the table top and any scene geom
+        ((3.0, 0.0, 0.5), jnp.array([0.6, 0.0, -0.8]), 0.625, table),  # slanted
+        ((50.0, -40.0, 0.7), up, -1.0, -1),  # away from the plane: no hit
+    ]:
+        dist, geom = jax.jit(caster.cast)(m, data, jnp.array(origin), vec)
+        plain_dist, plain_geom = mjx.ray(m, data, jnp.array(origin), vec)
+        assert (int(geom), int(plain_geom)) == (expected_geom, expected_geom)
+        assert float(dist) == pytest.approx(expected_dist, abs=1e-5)
+        assert float(plain_dist) == pytest.approx(expected_dist, abs=1e-5)
+
+
 @pytest.fixture(scope="module")
 def camera_and_render(pick_cube_env):
     cam = pick_cube_env.scene_camera(width=64, height=48)

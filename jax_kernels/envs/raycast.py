@@ -15,6 +15,14 @@ import numpy as np
 from mujoco import mjx
 
 _CYLINDER = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
+_PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
+# Half-size (m) that infinite planes (size 0, the table) get for casting: far past any
+# camera's range, so hits and misses are the plane's. With size 0, `mjx.ray`'s
+# in-rectangle test is true at compile time, and for a batch of rays from a constant pose
+# (a reset's start posture) XLA then constant-folds the test's reduction over the whole
+# batch: over 16 s a fold at 8,192 envs x 1,024 rays in the GPU machine's compiles, and it
+# doubled a CPU compile of the batched reset with depth at 2,048 envs (docs/benchmarks.md).
+_INFINITE_PLANE_HALF_SIZE = 1.0e4
 
 
 def ray_cylinder(size: jax.Array, pnt: jax.Array, vec: jax.Array) -> jax.Array:
@@ -48,9 +56,15 @@ class RayCaster:
         visible = mj_model.geom_rgba[:, 3] > 0
         self.cylinders = np.nonzero((mj_model.geom_type == _CYLINDER) & visible)[0]
         self.geom_body = np.asarray(mj_model.geom_bodyid)
+        half = np.asarray(mj_model.geom_size)[:, :2]
+        self.infinite_planes = np.nonzero((mj_model.geom_type == _PLANE) & np.any(half <= 0, axis=1))[0]
+        # Only the infinite directions change (a plane may be infinite in one of x, y).
+        self.plane_half_sizes = np.where(half <= 0, _INFINITE_PLANE_HALF_SIZE, half)[self.infinite_planes].astype(np.float32)
 
     def cast(self, m: mjx.Model, d: mjx.Data, pnt: jax.Array, vec: jax.Array, bodyexclude=-1):
         """(distance, geom id) of the nearest hit along unit vec, or (-1, -1)."""
+        if self.infinite_planes.size:  # see _INFINITE_PLANE_HALF_SIZE
+            m = m.replace(geom_size=m.geom_size.at[self.infinite_planes, :2].set(self.plane_half_sizes))
         dist, geom = mjx.ray(m, d, pnt, vec, bodyexclude=bodyexclude)
         ids = self.cylinders
         if isinstance(bodyexclude, int):
