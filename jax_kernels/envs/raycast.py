@@ -21,7 +21,7 @@ _PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
 # in-rectangle test is true at compile time, and for a batch of rays from a constant pose
 # (a reset's start posture) XLA then constant-folds the test's reduction over the whole
 # batch: over 16 s a fold at 8,192 envs x 1,024 rays in the GPU machine's compiles, and it
-# doubled a CPU compile of the batched reset with depth at 2,048 envs (docs/benchmarks.md).
+# tripled a CPU compile of the batched reset with depth at 2,048 envs (docs/benchmarks.md).
 _INFINITE_PLANE_HALF_SIZE = 1.0e4
 
 
