@@ -139,3 +139,86 @@ def test_gripper_actions_start_with_their_own_log_std(pick_cube_env):
     no_grippers = TaskSpec("stick_task", "", 16, 10, 4, 0.05, 0.01)
     with pytest.raises(ValueError, match="has no gripper actions"):
         initial_log_std(no_grippers, PpoConfig(gripper_init_log_std=0.0))
+
+
+def _update_once(cfg, start_lr=None):
+    """One PPO update of a tiny actor-critic on a rollout sampled from the actor itself (so the
+    first minibatch's KL is 0): returns the stats and the optimiser state after it."""
+    from jax_kernels.agents.ppo import Transition, make_optimiser, make_ppo_update, with_learning_rate
+
+    T, N, obs_dim, act_dim = 4, cfg.num_envs, 5, 2
+    actor, critic = GaussianActor(cfg.hidden_sizes, act_dim, -0.5), Critic(cfg.hidden_sizes)
+    k = jax.random.split(jax.random.PRNGKey(3), 5)
+    obs = jax.random.normal(k[0], (T, N, obs_dim))
+    a_params, c_params = actor.init(k[1], obs[0]), critic.init(k[2], obs[0])
+    mean, log_std = actor.apply(a_params, obs)
+    action = mean + jnp.exp(log_std) * jax.random.normal(k[3], mean.shape)
+    zeros = jnp.zeros((T, N))
+    traj = Transition(
+        obs=obs, action=action, log_prob=gaussian_log_prob(mean, log_std, action), value=critic.apply(c_params, obs),
+        reward=jax.random.normal(k[4], (T, N)), done=zeros, terminated=zeros, final_obs=obs[-1],
+        success_once=zeros, success=zeros, episode_return=zeros, stage=zeros,
+    )
+    optimiser = make_optimiser(cfg)
+    opt_state = optimiser.init((a_params, c_params))
+    if start_lr is not None:
+        opt_state = with_learning_rate(opt_state, jnp.float32(start_lr))
+    update = jax.jit(make_ppo_update(actor.apply, critic.apply, optimiser, cfg))
+    _, opt_state, stats = update(a_params, c_params, opt_state, traj, jax.random.PRNGKey(4))
+    return stats, opt_state
+
+
+def _adaptive(**kw):
+    base = dict(num_envs=16, rollout_steps=4, num_minibatches=4, update_epochs=2, hidden_sizes=(16, 16),
+                lr_schedule="adaptive_kl", desired_kl=0.01)
+    return PpoConfig(**{**base, **kw})
+
+
+def test_adaptive_learning_rate_falls_when_steps_overshoot_the_kl():
+    from jax_kernels.agents.ppo import ADAPTIVE_LR_FLOOR, learning_rate_of
+
+    cfg = _adaptive(learning_rate=0.5, target_kl=1e9)  # huge Adam steps, no early stop
+    stats, opt_state = _update_once(cfg)
+    lr = float(learning_rate_of(opt_state))
+    assert ADAPTIVE_LR_FLOOR * 0.5 <= lr < 0.5 / 1.5, lr
+    assert float(stats["approx_kl"]) > 2 * cfg.desired_kl and float(stats["minibatches_applied"]) == 8
+    assert float(stats["learning_rate"]) == lr
+
+
+def test_adaptive_learning_rate_rises_by_its_step_when_the_kl_is_small_up_to_learning_rate():
+    from jax_kernels.agents.ppo import learning_rate_of
+
+    # From 2e-4 the steps barely move the policy: every minibatch after the update's first
+    # (which compares the rollout policy with itself) multiplies the rate by 1.5.
+    stats, opt_state = _update_once(_adaptive(learning_rate=1e-2), start_lr=2e-4)
+    assert float(stats["approx_kl"]) < 0.005
+    np.testing.assert_allclose(float(learning_rate_of(opt_state)), 2e-4 * 1.5**7, rtol=1e-5)
+    # A rate under the floor (1% of learning_rate) is brought up to it, then adapts from there.
+    _, opt_state = _update_once(_adaptive(learning_rate=1e-2), start_lr=1e-6)
+    np.testing.assert_allclose(float(learning_rate_of(opt_state)), 1e-4 * 1.5**7, rtol=1e-5)
+    # A rate above `learning_rate` (restored from before a rollback lowered it) is brought under it.
+    _, opt_state = _update_once(_adaptive(learning_rate=1e-6), start_lr=2e-6)
+    assert float(learning_rate_of(opt_state)) == np.float32(1e-6)
+
+
+def test_adaptive_learning_rate_stops_moving_with_the_kl_early_stop():
+    from jax_kernels.agents.ppo import learning_rate_of
+
+    # The second minibatch sees the first's big step (KL > target_kl): it still steps, at the
+    # rate divided once, and stops the update; the skipped minibatches leave the rate alone.
+    stats, opt_state = _update_once(_adaptive(learning_rate=0.5, target_kl=0.05))
+    assert float(stats["minibatches_applied"]) == 2
+    np.testing.assert_allclose(float(learning_rate_of(opt_state)), 0.5 / 1.5, rtol=1e-6)
+
+
+def test_fixed_learning_rate_keeps_the_plain_adam_state_and_reports_its_rate():
+    import pytest
+
+    from jax_kernels.agents.ppo import make_optimiser
+
+    cfg = _adaptive(learning_rate=3e-4, lr_schedule="fixed")
+    stats, opt_state = _update_once(cfg)
+    assert not hasattr(opt_state[1], "hyperparams"), "the fixed schedule's checkpoints keep their layout"
+    assert float(stats["learning_rate"]) == np.float32(3e-4)
+    with pytest.raises(ValueError, match="ppo.lr_schedule 'cosine' is not one of fixed, adaptive_kl"):
+        make_optimiser(_adaptive(lr_schedule="cosine"))

@@ -1,4 +1,5 @@
-"""PPO (clipped objective, GAE, value clipping, KL early stop) as one jitted iteration.
+"""PPO (clipped objective, GAE, value clipping, KL early stop, optionally a KL-adaptive
+learning rate) as one jitted iteration.
 
 `make_ppo(env, cfg)` returns pure functions:
   init(key) -> PpoState
@@ -46,6 +47,14 @@ class PpoConfig:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     target_kl: float = 0.1
+    # "fixed": Adam at `learning_rate` throughout. "adaptive_kl" (legged_gym / rsl_rl): before
+    # each minibatch step the rate is divided by 1.5 where the minibatch's approximate KL from
+    # the rollout policy exceeds 2 x desired_kl and multiplied by 1.5 below desired_kl / 2,
+    # within [ADAPTIVE_LR_FLOOR x learning_rate, learning_rate]. Why: as the policy's std
+    # shrinks, a fixed rate moves the policy further per step (docs/results.md, thirty-fifth
+    # session: KL 0.07 and a clip fraction of 0.5 on Lift YCB by 30M steps).
+    lr_schedule: str = "fixed"
+    desired_kl: float = 0.01
     normalize_advantages: bool = True
     hidden_sizes: tuple = (256, 256, 256)
     init_log_std: float = -0.5
@@ -158,17 +167,54 @@ def ppo_loss(actor_params, critic_params, policy, value_fn, batch, cfg: PpoConfi
     return total, dict(pg_loss=pg_loss, v_loss=v_loss, entropy=entropy, approx_kl=approx_kl, clip_frac=clip_frac)
 
 
+LR_SCHEDULES = ("fixed", "adaptive_kl")
+# The adaptive rate's lower bound, as a fraction of `learning_rate` (its upper bound).
+ADAPTIVE_LR_FLOOR = 0.01
+# Factor of one adaptive step (legged_gym / rsl_rl).
+ADAPTIVE_LR_STEP = 1.5
+
+
 def make_optimiser(cfg: PpoConfig):
-    return optax.chain(
-        optax.clip_by_global_norm(cfg.max_grad_norm),
-        optax.adam(cfg.learning_rate, eps=cfg.adam_eps),
+    if cfg.lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"ppo.lr_schedule {cfg.lr_schedule!r} is not one of {', '.join(LR_SCHEDULES)}")
+    if cfg.lr_schedule == "adaptive_kl":
+        # The rate lives in the optimiser state, so the update changes it inside `jit` and a
+        # checkpoint keeps it.
+        adam = optax.inject_hyperparams(optax.adam)(learning_rate=cfg.learning_rate, eps=cfg.adam_eps)
+    else:
+        adam = optax.adam(cfg.learning_rate, eps=cfg.adam_eps)
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
+
+
+def learning_rate_of(opt_state) -> jax.Array:
+    """The adaptive schedule's current rate in `make_optimiser`'s state."""
+    return opt_state[1].hyperparams["learning_rate"]
+
+
+def with_learning_rate(opt_state, lr):
+    """`opt_state` with the adaptive schedule's rate replaced by `lr`."""
+    adam = opt_state[1]
+    return (opt_state[0], adam._replace(hyperparams={**adam.hyperparams, "learning_rate": lr}))
+
+
+def adapt_learning_rate(lr, approx_kl, cfg: PpoConfig):
+    """One step of the adaptive schedule: the rate for the next minibatch given the KL of the
+    current parameters from the rollout policy, clipped to the schedule's bounds."""
+    lr = jnp.where(
+        approx_kl > 2.0 * cfg.desired_kl,
+        lr / ADAPTIVE_LR_STEP,
+        jnp.where(approx_kl < 0.5 * cfg.desired_kl, lr * ADAPTIVE_LR_STEP, lr),
     )
+    return jnp.clip(lr, ADAPTIVE_LR_FLOOR * cfg.learning_rate, cfg.learning_rate)
 
 
 def make_ppo_update(policy, value_fn, optimiser, cfg: PpoConfig):
     """`update(actor_params, critic_params, opt_state, traj, key) -> ((actor_params,
     critic_params), opt_state, stats)`: GAE, then `update_epochs` passes of shuffled
-    minibatches with the KL early stop. `traj.critic_obs` None: the critic sees `traj.obs`."""
+    minibatches with the KL early stop (and, with `lr_schedule` "adaptive_kl", the rate adapted
+    before each minibatch step). `traj.critic_obs` None: the critic sees `traj.obs`."""
+
+    adaptive = cfg.lr_schedule == "adaptive_kl"
 
     def update(actor_params, critic_params, opt_state, traj: Transition, key):
         critic_obs = traj.obs if traj.critic_obs is None else traj.critic_obs
@@ -182,11 +228,20 @@ def make_ppo_update(policy, value_fn, optimiser, cfg: PpoConfig):
         )
 
         def minibatch_step(carry, batch):
-            params, opt_state, stop = carry
+            params, opt_state, stop, first = carry
             grad_fn = jax.value_and_grad(
                 lambda p: ppo_loss(p[0], p[1], policy, value_fn, batch, cfg), has_aux=True
             )
             (loss, aux), grads = grad_fn(params)
+            if adaptive:
+                # The update's first minibatch compares the rollout policy with itself (KL 0):
+                # it says nothing about the step size. The clip also brings a rate restored
+                # from before a rollback under the lowered `learning_rate`. After the early
+                # stop the parameters no longer move, so their KL no longer steers the rate.
+                lr = learning_rate_of(opt_state)
+                bounded = jnp.clip(lr, ADAPTIVE_LR_FLOOR * cfg.learning_rate, cfg.learning_rate)
+                lr = jnp.where(stop, lr, jnp.where(first, bounded, adapt_learning_rate(lr, aux["approx_kl"], cfg)))
+                opt_state = with_learning_rate(opt_state, lr)
             updates, new_opt_state = optimiser.update(grads, opt_state, params)
             new_params = optax.apply_updates(params, updates)
             # KL early stop: once a minibatch exceeds target_kl, skip the rest of the update.
@@ -196,7 +251,7 @@ def make_ppo_update(policy, value_fn, optimiser, cfg: PpoConfig):
             applied = ~stop
             stop = stop | (aux["approx_kl"] > cfg.target_kl)
             aux = dict(aux, loss=loss, applied=applied.astype(jnp.float32))
-            return (params, opt_state, stop), aux
+            return (params, opt_state, stop, jnp.zeros((), bool)), aux
 
         def epoch(carry, k):
             perm = jax.random.permutation(k, cfg.batch_size)
@@ -206,13 +261,14 @@ def make_ppo_update(policy, value_fn, optimiser, cfg: PpoConfig):
             return jax.lax.scan(minibatch_step, carry, batches)
 
         params = (actor_params, critic_params)
-        (params, opt_state, _), aux = jax.lax.scan(
-            epoch, (params, opt_state, jnp.zeros((), bool)), jax.random.split(key, cfg.update_epochs)
+        (params, opt_state, _, _), aux = jax.lax.scan(
+            epoch, (params, opt_state, jnp.zeros((), bool), jnp.ones((), bool)), jax.random.split(key, cfg.update_epochs)
         )
         applied = aux.pop("applied")
         n_applied = jnp.maximum(applied.sum(), 1.0)
         stats = {k: (v * applied).sum() / n_applied for k, v in aux.items()}
         stats["minibatches_applied"] = applied.sum()
+        stats["learning_rate"] = learning_rate_of(opt_state) if adaptive else jnp.float32(cfg.learning_rate)
         var_returns = returns.var()
         stats["explained_variance"] = jnp.where(
             var_returns > 0, 1.0 - (returns - traj.value).var() / var_returns, 0.0

@@ -372,6 +372,10 @@ pub struct PpoConfig {
     pub max_grad_norm: f64,
     /// Stop the epoch loop once a minibatch's approximate KL exceeds this.
     pub target_kl: f64,
+    /// Adam's rate: fixed, or adapted to keep each minibatch's KL near `desired_kl`.
+    pub lr_schedule: LrSchedule,
+    /// The KL the adaptive schedule aims for (`lr_schedule = "adaptive_kl"` only).
+    pub desired_kl: f64,
     pub normalize_advantages: bool,
     /// Hidden layer widths of actor and critic (tanh); output layer added on top.
     pub hidden_sizes: Vec<u32>,
@@ -399,6 +403,8 @@ impl Default for PpoConfig {
             vf_coef: 0.5,
             max_grad_norm: 0.5,
             target_kl: 0.1,
+            lr_schedule: LrSchedule::Fixed,
+            desired_kl: 0.01,
             normalize_advantages: true,
             hidden_sizes: vec![256, 256, 256],
             init_log_std: -0.5,
@@ -456,6 +462,19 @@ pub enum NonFinitePolicy {
     #[default]
     Rollback,
     Stop,
+}
+
+/// PPO's learning-rate schedule.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// `ppo.learning_rate` throughout.
+    #[default]
+    Fixed,
+    /// legged_gym / rsl_rl: before each minibatch step, divide the rate by 1.5 where the
+    /// minibatch's KL exceeds 2 x `desired_kl`, multiply it by 1.5 below half of it, within
+    /// 1% of `learning_rate` and `learning_rate`.
+    AdaptiveKl,
 }
 
 /// The base-policy learner.
@@ -676,6 +695,14 @@ impl PipelineConfig {
         check!("ppo.vf_coef", p.vf_coef, |v: f64| v > 0.0 && v <= 10.0, "greater than 0, at most 10");
         check!("ppo.max_grad_norm", p.max_grad_norm, |v: f64| v > 0.0, "greater than 0");
         check!("ppo.target_kl", p.target_kl, |v: f64| v > 0.0, "greater than 0 (use a large value to disable)");
+        check!("ppo.desired_kl", p.desired_kl, |v: f64| v > 0.0 && v < 1.0, "greater than 0, less than 1");
+        if p.lr_schedule == LrSchedule::AdaptiveKl && p.desired_kl * 2.0 >= p.target_kl {
+            return Err(range(
+                "ppo.desired_kl",
+                format!("{}", p.desired_kl),
+                "less than half of ppo.target_kl with lr_schedule = \"adaptive_kl\" (else the early stop cuts updates before the rate adapts)",
+            ));
+        }
         check!("ppo.hidden_sizes", p.hidden_sizes.len(), |n| (1..=8).contains(&n), "1 to 8 layers");
         if let Some(w) = p.hidden_sizes.iter().find(|w| !(1..=4096).contains(*w)) {
             return Err(range("ppo.hidden_sizes", w.to_string(), "layer widths of 1 to 4096"));
@@ -1056,6 +1083,25 @@ mod tests {
         assert_eq!(parse_str(&cfg.to_toml(), &[]).unwrap(), cfg);
         let err = parse_str(MINIMAL, &["ppo.gripper_init_log_std=3"]).unwrap_err().to_string();
         assert!(err.contains("`ppo.gripper_init_log_std` = 3") && err.contains("-5 to 2"), "{err}");
+    }
+
+    #[test]
+    fn lr_schedule_is_an_enum_and_desired_kl_is_checked_against_the_early_stop() {
+        assert_eq!(parse_str(MINIMAL, &[]).unwrap().ppo.lr_schedule, LrSchedule::Fixed);
+        let cfg = parse_str(MINIMAL, &["ppo.lr_schedule=\"adaptive_kl\"", "ppo.desired_kl=0.02"]).unwrap();
+        assert_eq!((cfg.ppo.lr_schedule, cfg.ppo.desired_kl), (LrSchedule::AdaptiveKl, 0.02));
+        assert!(cfg.to_toml().contains("lr_schedule = \"adaptive_kl\""), "{}", cfg.to_toml());
+        assert_eq!(parse_str(&cfg.to_toml(), &[]).unwrap(), cfg);
+        let err = parse_str(MINIMAL, &["ppo.lr_schedule=\"cosine\""]).unwrap_err().to_string();
+        assert!(err.contains("ppo.lr_schedule") && err.contains("`fixed`") && err.contains("`adaptive_kl`"), "{err}");
+        let err = parse_str(MINIMAL, &["ppo.desired_kl=0"]).unwrap_err().to_string();
+        assert!(err.contains("`ppo.desired_kl` = 0") && err.contains("greater than 0"), "{err}");
+        // With the fixed rate desired_kl is unused, so only the adaptive schedule checks it
+        // against the early stop.
+        parse_str(MINIMAL, &["ppo.desired_kl=0.08"]).unwrap();
+        let err =
+            parse_str(MINIMAL, &["ppo.lr_schedule=\"adaptive_kl\"", "ppo.desired_kl=0.08"]).unwrap_err().to_string();
+        assert!(err.contains("`ppo.desired_kl` = 0.08") && err.contains("half of ppo.target_kl"), "{err}");
     }
 
     #[test]
