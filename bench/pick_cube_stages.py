@@ -1,7 +1,7 @@
 """Where does a Pick Cube PPO policy get stuck? Stage occupancy of a checkpoint's rollouts.
 
   python bench/pick_cube_stages.py RUN_DIR [--checkpoint best|latest] [--envs 512] [--sample]
-                                    [--close-in-grasp-box]
+                                    [--close-in-grasp-box] [--pregrasp-starts]
 
 Loads the checkpoint into the trainer of the run's config and rolls out one episode per
 env (the mean action, or with --sample the policy's Gaussian), at the run's randomisation
@@ -22,6 +22,9 @@ mean far above 1 means the policy's noise almost never closes the hand.
 whenever the right TCP is inside the grasp-shaping box around the cube (`in_grasp_box`),
 the arm still follows the policy. It tells whether the policy's posture is one closing away
 from a grasp (stage 3 reached) or would need a different approach.
+--pregrasp-starts starts every episode where the pre-grasp curriculum (`task.pregrasp_start_fraction`)
+starts its share of training episodes: the open right hand around the pushed cube, so that
+closing alone reaches the grasp stage. It tells whether the policy closes there.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bigrasp import resolve_config
-from jax_kernels.api import make_trainer
+from jax_kernels.api import _make_task, make_trainer
 from jax_kernels.envs.pick_cube import in_grasp_box
 from jax_kernels.envs.two_panda import contact_touching
 from jax_kernels.rma.policy import network_input
@@ -43,8 +46,8 @@ from jax_kernels.rma.policy import network_input
 STAGES = 6
 
 
-def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box: bool = False) -> dict:
-    env = trainer.env
+def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box: bool = False, env=None) -> dict:
+    env = trainer.env if env is None else env
     if env.spec.name != "two_robot_pick_cube":
         raise SystemExit(f"this diagnostic is for two_robot_pick_cube, the run's task is {env.spec.name}")
     encoder = bool(trainer.cfg["encoder"]["enabled"])
@@ -169,6 +172,11 @@ def main() -> None:
     parser.add_argument("--sample", action="store_true", help="sample actions instead of the mean")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
+        "--pregrasp-starts",
+        action="store_true",
+        help="start every episode from the pre-grasp curriculum's state (open right hand around the pushed cube)",
+    )
+    parser.add_argument(
         "--close-in-grasp-box",
         action="store_true",
         help="counterfactual: close the gripper whenever the right TCP is inside the grasp box",
@@ -179,14 +187,19 @@ def main() -> None:
     checkpoint = args.run_dir / "checkpoints" / args.checkpoint
     if not (checkpoint / "manifest.json").is_file():
         raise SystemExit(f"{checkpoint}: no checkpoint there")
-    trainer = make_trainer(json.dumps(cfg))
-    trainer.load_checkpoint(str(checkpoint))
+    # Abstract: only the parameters are read, so a GPU-sized run loads on a small machine.
+    trainer = make_trainer(json.dumps(cfg), abstract=True)
+    trainer.load_parameters(str(checkpoint))
+    env = None
+    if args.pregrasp_starts:
+        env = _make_task({**cfg, "task": {**cfg["task"], "pregrasp_start_fraction": 1.0}}, training=True)
     line = dict(
         run_dir=str(args.run_dir),
         checkpoint=args.checkpoint,
+        pregrasp_starts=args.pregrasp_starts,
         global_env_steps=trainer.global_env_steps,
         device=jax.devices()[0].device_kind,
-        **rollout_stats(trainer, args.envs, args.sample, jax.random.PRNGKey(args.seed), args.close_in_grasp_box),
+        **rollout_stats(trainer, args.envs, args.sample, jax.random.PRNGKey(args.seed), args.close_in_grasp_box, env),
     )
     print(json.dumps(line))
 
