@@ -11,6 +11,13 @@ stage. Prints one JSON line:
   - in stage 2 (cube pushed across, no grasp), the means of the right TCP's distance to
     the cube and height above it, the right pad-centre gap, the right gripper action (+1 opens)
     and the share of steps with one or both right pads touching the cube.
+`stage34_grip_action` is the mean gripper action while the cube is grasped (stages 3-4);
+`grasp_losses_per_episode` counts steps from a grasped stage back to stage 1-2, and
+`grasp_losses_with_open_command` the share of those whose gripper action the step before
+was an opening one (> 0): a policy that lets go, against one whose grasp slips.
+`stage34_min_pad_force_n_10_50_90` gives the weaker right pad's normal force on the cube in
+those steps, `stage34_pad_force_below_half_newton` the share under ManiSkill's 0.5 N: the
+grasp flag asks only for both pads within 5 mm of the cube.
 `episode_max_cube_speed_10_50_90` gives the fastest the cube moved in each episode (m/s), with
 the step and the stage where it did, and `final_cube_y_10_50_90` where the cube ended up.
 A policy that hovers with open fingers next to the cube shows stage 2 near 1, a small
@@ -40,7 +47,7 @@ import numpy as np
 from bigrasp import resolve_config
 from jax_kernels.api import _make_task, make_trainer
 from jax_kernels.envs.pick_cube import in_grasp_box
-from jax_kernels.envs.two_panda import contact_touching
+from jax_kernels.envs.two_panda import contact_impulse, contact_touching
 from jax_kernels.rma.policy import network_input
 
 STAGES = 6
@@ -68,6 +75,9 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
             action = action.at[-1].set(jnp.where(in_box, -1.0, action[-1]))
         pad_pos = data.geom_xpos[pads]
         touching = [contact_touching(data, int(p), env.cube_geom) for p in pads]
+        # Normal force (N) of each right pad on the cube in the last physics step; the
+        # grasp flag only asks for both pads within 5 mm.
+        pad_force = [contact_impulse(data, int(p), env.cube_geom, 1.0) for p in pads]
         quat = data.qpos[env.cube_qpos + 3 : env.cube_qpos + 7]
         cube_yaw = jnp.arctan2(2 * (quat[0] * quat[3] + quat[1] * quat[2]), 1 - 2 * (quat[2] ** 2 + quat[3] ** 2))
         closing = pad_pos[1] - pad_pos[0]
@@ -92,6 +102,7 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
             grip_std=jnp.exp(log_std[-1]),
             in_grasp_box=in_box,
             pads_touching=touching[0].astype(jnp.int32) + touching[1].astype(jnp.int32),
+            min_pad_force=jnp.minimum(pad_force[0], pad_force[1]),
         )
         return env.step(state, action), facts
 
@@ -119,9 +130,25 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
         v = np.asarray(x)[in2]
         return [float(q) for q in np.quantile(v, [0.1, 0.5, 0.9])] if v.size else []
 
+    # Grasp losses: a step in stage 3-4 (grasped) followed by one in stage 1-2. Whether the
+    # gripper was commanded open (action > 0) on the step before tells an opening from a slip.
+    grasped = (stage == 3) | (stage == 4)
+    lost = grasped[:-1] & (stage[1:] <= 2)
+    grip = np.asarray(f["grip_action"])
     return dict(
         num_envs=num_envs,
         sampled_actions=sample,
+        stage34_grip_action=float(grip[grasped].mean()) if grasped.any() else float("nan"),
+        grasp_losses_per_episode=float(lost.sum() / num_envs),
+        # The weaker pad's normal force while the flag says grasped: ManiSkill's is_grasping
+        # asks for at least 0.5 N on each finger.
+        stage34_min_pad_force_n_10_50_90=[float(q) for q in np.quantile(np.asarray(f["min_pad_force"])[grasped], [0.1, 0.5, 0.9])]
+        if grasped.any()
+        else [],
+        stage34_pad_force_below_half_newton=float((np.asarray(f["min_pad_force"])[grasped] < 0.5).mean())
+        if grasped.any()
+        else float("nan"),
+        grasp_losses_with_open_command=float((grip[:-1][lost] > 0).mean()) if lost.any() else float("nan"),
         close_in_grasp_box=close_in_grasp_box,
         stage2_in_grasp_box=mean2(f["in_grasp_box"]),
         stage_fraction=[float((stage == s).mean()) for s in range(1, STAGES + 1)],
