@@ -20,8 +20,8 @@ import pathlib
 import jax
 import jax.numpy as jnp
 
+from _checkpoint import load_base_trainer
 from bigrasp import resolve_config
-from jax_kernels.api import make_trainer
 from jax_kernels.rma.policy import network_input
 
 
@@ -65,15 +65,10 @@ def main() -> None:
         scales = [float(s) for s in args.scales.split(",")]
     except ValueError:
         raise SystemExit(f"--scales {args.scales!r}: expected comma-separated numbers, e.g. 0,0.5,1") from None
-    cfg = resolve_config(args.run_dir / "config.toml")
-    if cfg["train"]["algorithm"] != "ppo":
-        raise SystemExit(f"{args.run_dir}: a {cfg['train']['algorithm']} run; this diagnostic reads PPO policies")
-    checkpoint = args.run_dir / "checkpoints" / args.checkpoint
-    if not (checkpoint / "manifest.json").is_file():
-        raise SystemExit(f"{checkpoint}: no checkpoint there")
-    # Abstract: only the parameters are read, so a GPU-sized run loads on a small machine.
-    trainer = make_trainer(json.dumps(cfg), abstract=True)
-    trainer.load_parameters(str(checkpoint))
+    algorithm = resolve_config(args.run_dir / "config.toml")["train"]["algorithm"]
+    if algorithm != "ppo":
+        raise SystemExit(f"{args.run_dir}: a {algorithm} run; this diagnostic reads PPO policies")
+    _, trainer = load_base_trainer(args.run_dir, args.checkpoint)
     run = make_noisy_rollout(trainer, args.envs)
     for i, scale in enumerate(scales):
         once, at_end, stage = jax.device_get(run(jax.random.PRNGKey(args.seed + i), jnp.float32(scale)))

@@ -44,8 +44,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bigrasp import resolve_config
-from jax_kernels.api import _make_task, make_trainer
+from _checkpoint import load_base_trainer
+from jax_kernels.api import _make_task
 from jax_kernels.envs.pick_cube import in_grasp_box
 from jax_kernels.envs.two_panda import contact_impulse, contact_touching
 from jax_kernels.rma.policy import network_input
@@ -135,6 +135,7 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
     grasped = (stage == 3) | (stage == 4)
     lost = grasped[:-1] & (stage[1:] <= 2)
     grip = np.asarray(f["grip_action"])
+    grasped_force = np.asarray(f["min_pad_force"])[grasped]
     return dict(
         num_envs=num_envs,
         sampled_actions=sample,
@@ -142,12 +143,10 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
         grasp_losses_per_episode=float(lost.sum() / num_envs),
         # The weaker pad's normal force while the flag says grasped: ManiSkill's is_grasping
         # asks for at least 0.5 N on each finger.
-        stage34_min_pad_force_n_10_50_90=[float(q) for q in np.quantile(np.asarray(f["min_pad_force"])[grasped], [0.1, 0.5, 0.9])]
-        if grasped.any()
+        stage34_min_pad_force_n_10_50_90=[float(q) for q in np.quantile(grasped_force, [0.1, 0.5, 0.9])]
+        if grasped_force.size
         else [],
-        stage34_pad_force_below_half_newton=float((np.asarray(f["min_pad_force"])[grasped] < 0.5).mean())
-        if grasped.any()
-        else float("nan"),
+        stage34_pad_force_below_half_newton=float((grasped_force < 0.5).mean()) if grasped_force.size else float("nan"),
         grasp_losses_with_open_command=float((grip[:-1][lost] > 0).mean()) if lost.any() else float("nan"),
         close_in_grasp_box=close_in_grasp_box,
         stage2_in_grasp_box=mean2(f["in_grasp_box"]),
@@ -209,14 +208,7 @@ def main() -> None:
         help="counterfactual: close the gripper whenever the right TCP is inside the grasp box",
     )
     args = parser.parse_args()
-    # Resolved as `run` resolves it: an older run directory's config lacks newer keys.
-    cfg = resolve_config(args.run_dir / "config.toml")
-    checkpoint = args.run_dir / "checkpoints" / args.checkpoint
-    if not (checkpoint / "manifest.json").is_file():
-        raise SystemExit(f"{checkpoint}: no checkpoint there")
-    # Abstract: only the parameters are read, so a GPU-sized run loads on a small machine.
-    trainer = make_trainer(json.dumps(cfg), abstract=True)
-    trainer.load_parameters(str(checkpoint))
+    cfg, trainer = load_base_trainer(args.run_dir, args.checkpoint)
     env = None
     if args.pregrasp_starts:
         env = _make_task({**cfg, "task": {**cfg["task"], "pregrasp_start_fraction": 1.0}}, training=True)

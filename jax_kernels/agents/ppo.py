@@ -235,12 +235,13 @@ def make_ppo_update(policy, value_fn, optimiser, cfg: PpoConfig):
             (loss, aux), grads = grad_fn(params)
             if adaptive:
                 # The update's first minibatch compares the rollout policy with itself (KL 0):
-                # it says nothing about the step size. The clip also brings a rate restored
-                # from before a rollback under the lowered `learning_rate`. After the early
-                # stop the parameters no longer move, so their KL no longer steers the rate.
+                # it says nothing about the step size. After the early stop the parameters no
+                # longer move, so their KL no longer steers the rate. The clip brings a rate
+                # restored from before a rollback under the lowered `learning_rate` (a rate
+                # already within bounds, as after the first minibatch, it leaves alone).
                 lr = learning_rate_of(opt_state)
                 bounded = jnp.clip(lr, ADAPTIVE_LR_FLOOR * cfg.learning_rate, cfg.learning_rate)
-                lr = jnp.where(stop, lr, jnp.where(first, bounded, adapt_learning_rate(lr, aux["approx_kl"], cfg)))
+                lr = jnp.where(first | stop, bounded, adapt_learning_rate(lr, aux["approx_kl"], cfg))
                 opt_state = with_learning_rate(opt_state, lr)
             updates, new_opt_state = optimiser.update(grads, opt_state, params)
             new_params = optax.apply_updates(params, updates)
