@@ -1,7 +1,8 @@
 """Where does a Pick Cube PPO policy get stuck? Stage occupancy of a checkpoint's rollouts.
 
   python bench/pick_cube_stages.py RUN_DIR [--checkpoint best|latest] [--envs 512] [--sample]
-                                    [--close-in-grasp-box] [--pregrasp-starts]
+                                    [--close-in-grasp-box] [--squeeze-when-grasped]
+                                    [--pregrasp-starts | --held-starts]
 
 Loads the checkpoint into the trainer of the run's config and rolls out one episode per
 env (the mean action, or with --sample the policy's Gaussian), at the run's randomisation
@@ -29,9 +30,18 @@ mean far above 1 means the policy's noise almost never closes the hand.
 whenever the right TCP is inside the grasp-shaping box around the cube (`in_grasp_box`),
 the arm still follows the policy. It tells whether the policy's posture is one closing away
 from a grasp (stage 3 reached) or would need a different approach.
+--squeeze-when-grasped is a counterfactual too: the gripper action is overridden to -1 (fully
+closed) on every step where the grasp flag is set, so it tells whether the carry fails for want
+of squeeze. The `grasp_losses_*` figures describe the step after each loss: the share with the
+cube on the table or touching the left arm's pads or hand (nothing else collides with it), its
+height and speed; `stage34_*_speed_10_50_90` the right arm's joint speed (rad/s) and the cube's
+speed while grasped.
 --pregrasp-starts starts every episode where the pre-grasp curriculum (`task.pregrasp_start_fraction`)
 starts its share of training episodes: the open right hand around the pushed cube, so that
 closing alone reaches the grasp stage. It tells whether the policy closes there.
+--held-starts starts every episode where the held curriculum (`task.held_start_fraction`)
+does: the cube lifted in the closed right hand. It tells what the policy does with a cube
+already in the air.
 """
 
 from __future__ import annotations
@@ -53,7 +63,9 @@ from jax_kernels.rma.policy import network_input
 STAGES = 6
 
 
-def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box: bool = False, env=None) -> dict:
+def rollout_stats(
+    trainer, num_envs: int, sample: bool, key, close_in_grasp_box: bool = False, env=None, squeeze_when_grasped: bool = False
+) -> dict:
     env = trainer.env if env is None else env
     if env.spec.name != "two_robot_pick_cube":
         raise SystemExit(f"this diagnostic is for two_robot_pick_cube, the run's task is {env.spec.name}")
@@ -61,6 +73,9 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
     params = trainer.policy_params
     beta = jnp.asarray(env.rand.beta(trainer.global_env_steps), jnp.float32)
     pads = env.right.pad_geoms
+    table = env.model.geom_id("table")
+    left_geoms = jnp.asarray([*env.left.pad_geoms, env.left.hand_geom])
+    right_arm_qvel = env.right.qvel[:7]
 
     def one_step(state, k):
         mean, log_std = trainer.actor.apply(params, network_input(state, encoder))
@@ -73,6 +88,8 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
         in_box = in_grasp_box(cube - tcp)
         if close_in_grasp_box:
             action = action.at[-1].set(jnp.where(in_box, -1.0, action[-1]))
+        if squeeze_when_grasped:
+            action = action.at[-1].set(jnp.where(env.right_grasping(data), -1.0, action[-1]))
         pad_pos = data.geom_xpos[pads]
         touching = [contact_touching(data, int(p), env.cube_geom) for p in pads]
         # Normal force (N) of each right pad on the cube in the last physics step; the
@@ -103,6 +120,9 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
             in_grasp_box=in_box,
             pads_touching=touching[0].astype(jnp.int32) + touching[1].astype(jnp.int32),
             min_pad_force=jnp.minimum(pad_force[0], pad_force[1]),
+            cube_on_table=contact_touching(data, env.cube_geom, table),
+            cube_touching_left=contact_touching(data, env.cube_geom, left_geoms),
+            right_arm_speed=jnp.linalg.norm(data.qvel[right_arm_qvel]),
         )
         return env.step(state, action), facts
 
@@ -125,9 +145,9 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
     stage_at_fastest = stage[fastest, np.arange(num_envs)]
     mean2 = lambda x: float(np.asarray(x)[in2].mean()) if in2.any() else float("nan")  # noqa: E731
 
-    def quantiles2(x):
-        # 10th, 50th and 90th percentile over stage-2 steps: a mean hides two postures.
-        v = np.asarray(x)[in2]
+    def q3(v):
+        """10th, 50th and 90th percentile ([] for no values): a mean hides two postures."""
+        v = np.asarray(v)
         return [float(q) for q in np.quantile(v, [0.1, 0.5, 0.9])] if v.size else []
 
     # Grasp losses: a step in stage 3-4 (grasped) followed by one in stage 1-2. Whether the
@@ -136,6 +156,11 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
     lost = grasped[:-1] & (stage[1:] <= 2)
     grip = np.asarray(f["grip_action"])
     grasped_force = np.asarray(f["min_pad_force"])[grasped]
+    # The step after each loss: what the cube touches there (only the pads, hands and table
+    # collide with it), how high and fast it is.
+    after = np.zeros_like(grasped)
+    after[1:] = lost
+    at_loss = lambda k: np.asarray(f[k])[after]  # noqa: E731
     return dict(
         num_envs=num_envs,
         sampled_actions=sample,
@@ -143,12 +168,17 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
         grasp_losses_per_episode=float(lost.sum() / num_envs),
         # The weaker pad's normal force while the flag says grasped: ManiSkill's is_grasping
         # asks for at least 0.5 N on each finger.
-        stage34_min_pad_force_n_10_50_90=[float(q) for q in np.quantile(grasped_force, [0.1, 0.5, 0.9])]
-        if grasped_force.size
-        else [],
+        stage34_min_pad_force_n_10_50_90=q3(grasped_force),
         stage34_pad_force_below_half_newton=float((grasped_force < 0.5).mean()) if grasped_force.size else float("nan"),
         grasp_losses_with_open_command=float((grip[:-1][lost] > 0).mean()) if lost.any() else float("nan"),
+        grasp_losses_cube_on_table=float(at_loss("cube_on_table").mean()) if lost.any() else float("nan"),
+        grasp_losses_cube_touching_left_arm=float(at_loss("cube_touching_left").mean()) if lost.any() else float("nan"),
+        grasp_losses_cube_z_10_50_90=q3(at_loss("cube_z")),
+        grasp_losses_cube_speed_10_50_90=q3(at_loss("cube_speed")),
+        stage34_right_arm_joint_speed_10_50_90=q3(np.asarray(f["right_arm_speed"])[grasped]),
+        stage34_cube_speed_10_50_90=q3(speed[grasped]),
         close_in_grasp_box=close_in_grasp_box,
+        squeeze_when_grasped=squeeze_when_grasped,
         stage2_in_grasp_box=mean2(f["in_grasp_box"]),
         stage_fraction=[float((stage == s).mean()) for s in range(1, STAGES + 1)],
         reached_stage=[float((stage >= s).any(axis=0).mean()) for s in range(1, STAGES + 1)],
@@ -160,16 +190,16 @@ def rollout_stats(trainer, num_envs: int, sample: bool, key, close_in_grasp_box:
         stage2_both_pads_touching=mean2(np.asarray(f["pads_touching"]) == 2),
         # The fastest the cube moved in each episode: a cube squeezed out of closing pads or
         # struck by a finger leaves at metres per second, a pushed one at centimetres.
-        episode_max_cube_speed_10_50_90=[float(q) for q in np.quantile(speed.max(axis=0), [0.1, 0.5, 0.9])],
+        episode_max_cube_speed_10_50_90=q3(speed.max(axis=0)),
         # When (step) and in which stage that happened: a left-arm strike in stage 1 early on,
         # or the right arm's approach in stage 2.
-        episode_max_cube_speed_step_10_50_90=[float(q) for q in np.quantile(fastest, [0.1, 0.5, 0.9])],
+        episode_max_cube_speed_step_10_50_90=q3(fastest),
         episode_max_cube_speed_stage_share=[
             float(x) for x in np.bincount(stage_at_fastest, minlength=STAGES + 1)[1:] / num_envs
         ],
-        final_cube_y_10_50_90=[float(q) for q in np.quantile(np.asarray(f["cube_y"])[-1], [0.1, 0.5, 0.9])],
+        final_cube_y_10_50_90=q3(np.asarray(f["cube_y"])[-1]),
         stage2_quantiles_10_50_90={
-            k: quantiles2(f[k])
+            k: q3(np.asarray(f[k])[in2])
             for k in (
                 "tcp_distance",
                 "tcp_xy_distance",
@@ -197,28 +227,49 @@ def main() -> None:
     parser.add_argument("--envs", type=int, default=512)
     parser.add_argument("--sample", action="store_true", help="sample actions instead of the mean")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
+    starts = parser.add_mutually_exclusive_group()
+    starts.add_argument(
         "--pregrasp-starts",
         action="store_true",
         help="start every episode from the pre-grasp curriculum's state (open right hand around the pushed cube)",
+    )
+    starts.add_argument(
+        "--held-starts",
+        action="store_true",
+        help="start every episode from the held curriculum's state (the cube lifted in the closed right hand)",
     )
     parser.add_argument(
         "--close-in-grasp-box",
         action="store_true",
         help="counterfactual: close the gripper whenever the right TCP is inside the grasp box",
     )
+    parser.add_argument(
+        "--squeeze-when-grasped",
+        action="store_true",
+        help="counterfactual: close the gripper fully (-1) whenever the grasp flag is set",
+    )
     args = parser.parse_args()
     cfg, trainer = load_base_trainer(args.run_dir, args.checkpoint)
     env = None
-    if args.pregrasp_starts:
-        env = _make_task({**cfg, "task": {**cfg["task"], "pregrasp_start_fraction": 1.0}}, training=True)
+    if args.pregrasp_starts or args.held_starts:
+        start = "held_start_fraction" if args.held_starts else "pregrasp_start_fraction"
+        env = _make_task({**cfg, "task": {**cfg["task"], start: 1.0}}, training=True)
     line = dict(
         run_dir=str(args.run_dir),
         checkpoint=args.checkpoint,
         pregrasp_starts=args.pregrasp_starts,
+        held_starts=args.held_starts,
         global_env_steps=trainer.global_env_steps,
         device=jax.devices()[0].device_kind,
-        **rollout_stats(trainer, args.envs, args.sample, jax.random.PRNGKey(args.seed), args.close_in_grasp_box, env),
+        **rollout_stats(
+            trainer,
+            args.envs,
+            args.sample,
+            jax.random.PRNGKey(args.seed),
+            args.close_in_grasp_box,
+            env,
+            args.squeeze_when_grasped,
+        ),
     )
     print(json.dumps(line))
 

@@ -351,10 +351,10 @@ def test_start_curricula_train_on_a_cube_across_the_midline_and_leave_evaluation
     assert np.all(trained[pushed, 1] <= PUSHED_START_Y[1])
     assert np.all((trained[pushed, 0] >= CUBE_X[0]) & (trained[pushed, 0] <= CUBE_X[1]))
     np.testing.assert_array_equal(trained[~pushed], spawn[~pushed])
-    table_q, table_xy, _ = pregrasp_poses(trainer.env.model, trainer.env.right)
-    for q, xy in zip(trained_qpos[pregrasp][:, right], trained[pregrasp]):
+    table_q, table_xyz, _ = pregrasp_poses(trainer.env.model, trainer.env.right)
+    for q, xyz in zip(trained_qpos[pregrasp][:, right], trained_qpos[pregrasp][:, c : c + 3]):
         row = np.flatnonzero(np.all(table_q == q, axis=1))
-        assert row.size == 1 and np.array_equal(table_xy[row[0]], xy), (q, xy)
+        assert row.size == 1 and np.array_equal(table_xyz[row[0]], xyz), (q, xyz)
     # Only the cube and the pre-grasp rows' right arm move: goals and the left arm are the
     # default draw's.
     np.testing.assert_array_equal(np.asarray(trainer.state.env_state.task.goal), np.asarray(default.task.goal))
@@ -392,3 +392,44 @@ def test_pregrasp_starts_put_the_open_right_hand_around_the_cube_so_closing_gras
     assert np.asarray(grasping(state.data)).all()
     with pytest.raises(ValueError, match="pregrasp_start_fraction"):
         PickCubeEnv(pregrasp_start_fraction=-0.5)
+
+
+def test_held_starts_put_the_lifted_cube_in_the_closed_right_hand_and_it_stays(batched):
+    """`task.held_start_fraction`: the reset puts the cube above the pushed-start box, lifted
+    by HELD_LIFT, with the right TCP at its centre, the pads on its faces and the gripper
+    commanded shut. With every joint held and the gripper closed, MJX keeps it grasped in
+    the air (reward stage 3 or 4): the carry is all that is left."""
+    from jax_kernels.envs.pick_cube import CUBE_HALF, HELD_LIFT, PUSHED_START_Y, PickCubeEnv
+
+    _, step = batched
+    env = PickCubeEnv(episode_length=6, held_start_fraction=1.0)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(7), 4))
+    c, right = env.cube_qpos, env.right
+    cube = np.asarray(state.data.qpos[:, c : c + 3])
+    tcp = np.asarray(state.data.site_xpos[:, right.tcp_site])
+    assert np.all((cube[:, 1] >= PUSHED_START_Y[0]) & (cube[:, 1] <= PUSHED_START_Y[1])), cube
+    assert np.all((cube[:, 2] >= CUBE_HALF + HELD_LIFT[0]) & (cube[:, 2] <= CUBE_HALF + HELD_LIFT[1])), cube
+    np.testing.assert_allclose(tcp, cube, atol=2e-3)
+    opening = np.asarray(jax.vmap(lambda d: env.finger_opening(d, right))(state.data))
+    np.testing.assert_allclose(opening, 2 * CUBE_HALF, atol=1e-6)
+    hold = jnp.zeros((4, 16)).at[:, 15].set(-1.0)  # every joint held, the right gripper shut
+    for _ in range(10):
+        state = step(state.replace(step_count=jnp.zeros(4, jnp.int32)), hold)
+    lifted = np.asarray(state.data.qpos[:, c + 2])
+    assert np.asarray(jax.vmap(env.right_grasping)(state.data)).all()
+    assert np.all(lifted > CUBE_HALF + 0.8 * HELD_LIFT[0]), lifted
+    stages = np.asarray(jax.vmap(lambda d, t: env.reward(d, t)[1])(state.data, state.task))
+    assert np.all((stages == 3) | (stages == 4)), stages
+    with pytest.raises(ValueError, match="held_start_fraction"):
+        PickCubeEnv(held_start_fraction=2.0)
+
+
+def test_make_env_builds_each_task_once_per_set_of_arguments(pick_cube_env):
+    """The trainers and phases of one process share an env (and its traced MJX step)
+    exactly when they ask for the same task with the same arguments."""
+    from jax_kernels.envs import make_env
+
+    assert make_env("two_robot_pick_cube", episode_length=6) is pick_cube_env
+    other = make_env("two_robot_pick_cube", episode_length=7)
+    assert other is not pick_cube_env and other.episode_length == 7
+    assert make_env("two_robot_pick_cube", episode_length=6, physics_precision=None) is not pick_cube_env

@@ -6,6 +6,7 @@ Env modules are imported on first use, so listing tasks builds nothing until ask
 from __future__ import annotations
 
 import importlib
+import json
 
 import jax
 import jax.numpy as jnp
@@ -82,11 +83,26 @@ def _jit_with_precision(fn, precision: str | None):
     return call
 
 
+# Built envs by their arguments. An env is never changed after `make_env`, so the phases
+# and trainers of one process that ask for the same task share one object, and with it
+# the traces of its jitted `reset`, `step` and `batched_step` (the MJX step's trace is
+# most of a program's build time: seconds per trainer on a CPU).
+_BUILT: dict[str, object] = {}
+
+
 def make_env(name: str, physics_precision: str | None = PHYSICS_MATMUL_PRECISION, **kwargs):
-    """Build task `name`; `physics_precision` is the matmul precision that `reset` and `step`
-    are traced with (None: JAX's default, TF32 on recent GPUs)."""
+    """Task `name`, built once per process for each set of arguments; `physics_precision`
+    is the matmul precision that `reset` and `step` are traced with (None: JAX's default,
+    TF32 on recent GPUs)."""
     if name not in _REGISTRY:
         raise KeyError(f"unknown task {name!r}; known tasks: {', '.join(task_names())}")
+    key = json.dumps([name, physics_precision, kwargs], sort_keys=True, default=repr)
+    if key not in _BUILT:
+        _BUILT[key] = _build_env(name, physics_precision, kwargs)
+    return _BUILT[key]
+
+
+def _build_env(name: str, physics_precision: str | None, kwargs: dict):
     _, module, cls, *fixed = _REGISTRY[name]
     kwargs = {**(fixed[0] if fixed else {}), **kwargs}
     env = getattr(importlib.import_module(module), cls)(**kwargs)

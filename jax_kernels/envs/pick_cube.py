@@ -30,6 +30,7 @@ from jax_kernels.envs.randomization import Randomization, disturbance_step, samp
 from jax_kernels.envs.two_panda import (
     ACTION_SIZE,
     GRIPPER_ACTIONS,
+    GRIPPER_LOW,
     HOME_QPOS,
     TwoPandaModel,
     action_to_ctrl,
@@ -60,6 +61,11 @@ PUSHED_START_Y = (0.05, 0.15)
 # down, fingers open, the cube's faces square to the pads. The right arm's joints come from
 # a table of PREGRASP_POSES inverse-kinematics solutions computed once on the CPU.
 PREGRASP_POSES = 64
+# Held starts (`held_start_fraction`, training only, one stage past the pre-grasp starts):
+# the cube lifted this far (m) above its resting height, square in the closed right hand
+# (pads on its faces, the gripper commanded shut), over the pushed-start box. The carry and
+# the placing are what is left. Their rows come from the same inverse kinematics.
+HELD_LIFT = (0.05, 0.25)
 # Grasp shaping (`grasp_shaping`, a documented deviation from FACTS section 1): where the
 # right TCP is within this box of the cube centre (xy radius, |dz|), the pads straddle it.
 GRASP_BOX_XY = 0.015
@@ -178,11 +184,13 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         grasp_shaping: bool = False,
         pushed_start_fraction: float = 0.0,
         pregrasp_start_fraction: float = 0.0,
+        held_start_fraction: float = 0.0,
     ):
         self.episode_length = episode_length
         self.grasp_shaping = grasp_shaping
         self._set_pushed_start_fraction(pushed_start_fraction)
         self.pregrasp_start_fraction = start_share("pregrasp_start_fraction", pregrasp_start_fraction)
+        self.held_start_fraction = start_share("held_start_fraction", held_start_fraction)
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF)))
         self._setup_sensors(depth_size, history_length)
@@ -193,13 +201,16 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         self.cube_qvel = self.model.free_joint_qvel("cube")
         if self.pregrasp_start_fraction > 0.0:
             self.pregrasp_table = pregrasp_poses(self.model, self.right)
+        if self.held_start_fraction > 0.0:
+            self.held_table = pregrasp_poses(self.model, self.right, seed=1, lift=HELD_LIFT)
         self._data_template = self.model.make_data()
         self.spec = self._task_spec(
             "Left arm pushes a cube across the table, right arm carries it to a goal (handover).", OBS_SIZE
         )
 
-    # Pick YCB (a subclass with its own spawn) has no pre-grasp starts.
+    # Pick YCB (a subclass with its own spawn) has no pre-grasp or held starts.
     pregrasp_start_fraction: float = 0.0
+    held_start_fraction: float = 0.0
 
     def _set_pushed_start_fraction(self, fraction: float) -> None:
         # A training curriculum: this share of resets skips stage 1 (the left arm's push), so
@@ -289,6 +300,8 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         )
         if self.pregrasp_start_fraction > 0.0:  # static: the default draws exactly as before
             qpos, ctrl = self._pregrasp_start(jax.random.fold_in(key, 2), qpos, ctrl)
+        if self.held_start_fraction > 0.0:  # static, as above
+            qpos, ctrl = self._held_start(jax.random.fold_in(key, 3), qpos, ctrl)
         data = self._data_template.replace(qpos=qpos, ctrl=ctrl)
         # Kinematics only: the next physics step recomputes everything else.
         data = mjx.kinematics(self.model.mjx_model, data)
@@ -297,14 +310,35 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
 
     def _pregrasp_start(self, key: jax.Array, qpos: jax.Array, ctrl: jax.Array):
         """With probability `pregrasp_start_fraction`, one row of the pre-grasp table: the
-        right arm's joints and the cube's xy and yaw (fingers stay open, as at home)."""
+        right arm's joints and the cube's position and yaw (resting on the table; fingers stay
+        open, as at home)."""
+        use, row = self._table_row(key, self.pregrasp_table, self.pregrasp_start_fraction)
+        return self._place_right_hand(use, row, self.pregrasp_table, qpos, ctrl)
+
+    def _held_start(self, key: jax.Array, qpos: jax.Array, ctrl: jax.Array):
+        """With probability `held_start_fraction`, one row of the held table: the right arm's
+        joints and the lifted cube's position and yaw, the right fingers on the cube's faces
+        and commanded shut (what a -1 gripper action commands). Takes precedence over the
+        pre-grasp and pushed starts."""
+        use, row = self._table_row(key, self.held_table, self.held_start_fraction)
+        qpos, ctrl = self._place_right_hand(use, row, self.held_table, qpos, ctrl)
+        fingers = self.right.qpos[7:]
+        qpos = qpos.at[fingers].set(jnp.where(use, CUBE_HALF, qpos[fingers]))
+        ctrl = ctrl.at[self.right.ctrl[7:]].set(jnp.where(use, GRIPPER_LOW, ctrl[self.right.ctrl[7:]]))
+        return qpos, ctrl
+
+    @staticmethod
+    def _table_row(key: jax.Array, table, fraction: float):
         k_use, k_row = jax.random.split(key)
-        right_q, cube_xy, cube_yaw = (jnp.asarray(a) for a in self.pregrasp_table)
-        row = jax.random.randint(k_row, (), 0, right_q.shape[0])
-        use = jax.random.bernoulli(k_use, self.pregrasp_start_fraction)
+        return jax.random.bernoulli(k_use, fraction), jax.random.randint(k_row, (), 0, table[0].shape[0])
+
+    def _place_right_hand(self, use, row, table, qpos: jax.Array, ctrl: jax.Array):
+        """Where `use`: the right arm's joints and the cube's position and yaw from `row` of
+        `table` (`pregrasp_poses`); the right arm's ctrl holds its joints."""
+        right_q, cube_xyz, cube_yaw = (jnp.asarray(a) for a in table)
         arm, c = self.right.qpos[:7], self.cube_qpos
         qpos = qpos.at[arm].set(jnp.where(use, right_q[row], qpos[arm]))
-        qpos = qpos.at[c : c + 2].set(jnp.where(use, cube_xy[row], qpos[c : c + 2]))
+        qpos = qpos.at[c : c + 3].set(jnp.where(use, cube_xyz[row], qpos[c : c + 3]))
         qpos = qpos.at[c + 3 : c + 7].set(jnp.where(use, quat_from_yaw(cube_yaw[row]), qpos[c + 3 : c + 7]))
         ctrl = ctrl.at[self.right.ctrl].set(qpos[self.right.qpos])
         return qpos, ctrl
@@ -419,22 +453,25 @@ def start_share(name: str, fraction: float) -> float:
     return float(fraction)
 
 
-def pregrasp_poses(model: TwoPandaModel, arm, count: int = PREGRASP_POSES, seed: int = 0):
+def pregrasp_poses(model: TwoPandaModel, arm, count: int = PREGRASP_POSES, seed: int = 0, lift=(0.0, 0.0)):
     """`count` pre-grasp starts, solved once in CPU MuJoCo by damped least squares from the
-    home pose: cube xy drawn in the pushed-start box, the right TCP at the cube's centre with
-    the hand pointing down, and the cube's yaw set square to the hand. Returns numpy arrays
-    (right-arm joints (count, 7), cube xy (count, 2), cube yaw (count,)); raises if a target
-    is not reached within 2 mm (the box lies inside the right arm's workspace)."""
+    home pose: cube xy drawn in the pushed-start box and lifted by a height drawn in `lift`
+    above its resting height (none by default), the right TCP at the cube's centre with the
+    hand pointing down, and the cube's yaw set square to the hand. Returns numpy arrays
+    (right-arm joints (count, 7), cube position (count, 3), cube yaw (count,)); raises if a
+    target is not reached within 2 mm (the box lies inside the right arm's workspace)."""
     m = model.mj_model
     d = mujoco.MjData(m)
     rng = np.random.default_rng(seed)
     cols = np.asarray(arm.qvel[:7])
     lo = np.asarray(model.joint_low[:7], np.float64)
     hi = np.asarray(model.joint_high[:7], np.float64)
-    joints, xys, yaws = [], [], []
+    joints, targets, yaws = [], [], []
     for _ in range(count):
         xy = rng.uniform([CUBE_X[0], PUSHED_START_Y[0]], [CUBE_X[1], PUSHED_START_Y[1]])
-        target = np.array([xy[0], xy[1], CUBE_HALF])
+        # Drawn only when lifting, so that the pre-grasp table's stream stays as it was.
+        height = rng.uniform(*lift) if lift[1] > 0.0 else 0.0
+        target = np.array([xy[0], xy[1], CUBE_HALF + height])
         d.qpos[:] = m.qpos0
         d.qpos[arm.qpos] = HOME_QPOS
         for _ in range(300):
@@ -447,6 +484,6 @@ def pregrasp_poses(model: TwoPandaModel, arm, count: int = PREGRASP_POSES, seed:
             raise RuntimeError(f"pre-grasp IK missed the cube at {target} by {miss:.4f} m")
         x_axis = d.site_xmat[arm.tcp_site].reshape(3, 3)[:, 0]
         joints.append(d.qpos[arm.qpos[:7]].copy())
-        xys.append(xy)
+        targets.append(target)
         yaws.append(np.arctan2(x_axis[1], x_axis[0]))
-    return np.asarray(joints, np.float32), np.asarray(xys, np.float32), np.asarray(yaws, np.float32)
+    return np.asarray(joints, np.float32), np.asarray(targets, np.float32), np.asarray(yaws, np.float32)

@@ -324,6 +324,12 @@ pub struct TaskConfig {
     /// 0: no curriculum.
     #[serde(default)]
     pub pregrasp_start_fraction: f64,
+    /// Pick Cube with PPO, training envs only: the fraction of resets that start with the
+    /// cube already lifted in the closed right hand (stage 3: the carry and the placing are
+    /// left), taking precedence over the pre-grasp and pushed starts. Evaluation spawns as
+    /// FACTS section 1 says. 0: no curriculum.
+    #[serde(default)]
+    pub held_start_fraction: f64,
 }
 
 /// Tasks whose reward has the grasp shaping that `task.grasp_shaping` switches on.
@@ -334,7 +340,7 @@ pub const GRASP_SHAPING_TASKS: [&str; 1] = ["two_robot_pick_cube"];
 pub const PUSHED_START_TASKS: [&str; 2] = ["two_robot_pick_cube", "two_robot_pick_ycb"];
 
 /// The task whose training envs can start with the right hand around the cube
-/// (`task.pregrasp_start_fraction`).
+/// (`task.pregrasp_start_fraction`) or holding it lifted (`task.held_start_fraction`).
 pub const PREGRASP_START_TASKS: [&str; 1] = ["two_robot_pick_cube"];
 
 /// Tasks whose reward has the approach stage that `task.approach_reward` switches.
@@ -681,6 +687,7 @@ impl PipelineConfig {
         };
         start_curriculum("task.pushed_start_fraction", self.task.pushed_start_fraction, &PUSHED_START_TASKS)?;
         start_curriculum("task.pregrasp_start_fraction", self.task.pregrasp_start_fraction, &PREGRASP_START_TASKS)?;
+        start_curriculum("task.held_start_fraction", self.task.held_start_fraction, &PREGRASP_START_TASKS)?;
         let p = &self.ppo;
         check!("ppo.rollout_steps", p.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
         check!("ppo.gamma", p.gamma, |v| (0.0..=1.0).contains(&v), "0 to 1");
@@ -983,6 +990,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
             grasp_shaping: false,
             pushed_start_fraction: 0.0,
             pregrasp_start_fraction: 0.0,
+            held_start_fraction: 0.0,
         },
         ppo: PpoConfig::default(),
         train: TrainConfig::default(),
@@ -1201,6 +1209,13 @@ mod tests {
         assert!(err.contains("train.algorithm = \"ppo\""), "{err}");
         let cfg = parse_str(MINIMAL, &["task.pregrasp_start_fraction=0.25"]).unwrap();
         assert_eq!(cfg.task.pregrasp_start_fraction, 0.25);
+        // The held starts: the same rules.
+        let err =
+            parse_str(MINIMAL, &["train.algorithm=\"sac\"", "task.held_start_fraction=0.25"]).unwrap_err().to_string();
+        assert!(err.contains("key `task.held_start_fraction` = 0.25") && err.contains("\"ppo\" only"), "{err}");
+        let err = parse_str(MINIMAL, &["task.held_start_fraction=1.5"]).unwrap_err().to_string();
+        assert!(err.contains("key `task.held_start_fraction` = 1.5") && err.contains("0 to 1"), "{err}");
+        assert_eq!(parse_str(MINIMAL, &["task.held_start_fraction=0.25"]).unwrap().task.held_start_fraction, 0.25);
     }
 
     #[test]
