@@ -106,7 +106,8 @@ def test_lazily_resetting_batched_step_is_vmapped_step_bit_for_bit(env, fns, sta
 
     lazy = batched_step(env)
     actions = jax.random.uniform(jax.random.PRNGKey(3), (4, N, env.spec.action_size), minval=-1.0, maxval=1.0)
-    assert "cond" in str(jax.make_jaxpr(lazy)(start, actions[0]))
+    # The function `make_env`'s persistent program traces (and, through its export, runs).
+    assert "cond" in str(jax.make_jaxpr(lazy.fn)(start, actions[0]))
     # Env 0 ends on the first step, env 1 on the third; no env ends on the second or fourth.
     count = start.step_count.at[0].set(env.episode_length - 1).at[1].set(env.episode_length - 3)
     want = got = start.replace(step_count=count)

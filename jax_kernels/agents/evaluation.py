@@ -22,7 +22,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-from jax_kernels.envs import batched_step
+from jax_kernels.envs import batched_reset, batched_step
 
 
 def data_parallel_envs(tree):
@@ -56,7 +56,7 @@ def evaluate_episodes(
     v_step = batched_step(env)
     # One beta per env, as the auto-reset inside `step` passes it.
     keys, betas = jax.random.split(key, num_envs), jnp.full(num_envs, rand_beta, jnp.float32)
-    env_state = layout(jax.vmap(env.reset)(*layout((keys, betas))))
+    env_state = layout(batched_reset(env)(*layout((keys, betas))))
     policy_carry = None if init_carry is None else init_carry(env_state)
 
     def one_step(carry, t):

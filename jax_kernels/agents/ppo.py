@@ -21,7 +21,7 @@ from flax import struct
 from jax_kernels.agents.evaluation import evaluate_episodes
 from jax_kernels.agents.metrics import episode_metrics
 from jax_kernels.agents.networks import Critic, GaussianActor
-from jax_kernels.envs import batched_step
+from jax_kernels.envs import batched_reset, batched_step
 from jax_kernels.rma.policy import network_input, RmaActor, RmaCritic
 
 LOG_2PI = jnp.log(2.0 * jnp.pi)
@@ -334,7 +334,7 @@ def make_ppo(env, cfg: PpoConfig, env_layout: Callable | None = None, eval_env=N
 
     optimiser = make_optimiser(cfg)
     update = make_ppo_update(actor.apply, critic.apply, optimiser, cfg)
-    v_reset = jax.vmap(env.reset)
+    v_reset = batched_reset(env)
     v_step = batched_step(env)
     if cfg.batch_size % cfg.num_minibatches:
         raise ValueError(

@@ -58,7 +58,7 @@ from jax_kernels.agents.evaluation import evaluate_episodes
 from jax_kernels.agents.metrics import episode_metrics
 from jax_kernels.agents.replay import ReplayBuffer, Transition
 from jax_kernels.agents.sac_networks import LOG_STD_MAX, LOG_STD_MIN, TanhGaussianActor, TwinQ
-from jax_kernels.envs import batched_step
+from jax_kernels.envs import batched_reset, batched_step
 from jax_kernels.rma.policy import network_input, RmaTanhActor, RmaTwinQ
 
 LOG_2PI = math.log(2.0 * math.pi)
@@ -295,7 +295,7 @@ def make_sac(
 
     actor_opt, critic_opt, alpha_opt = make_opt(), make_opt(), optax.adam(cfg.learning_rate)
     target_entropy = float(-act_size if cfg.target_entropy is None else cfg.target_entropy)
-    v_reset = jax.vmap(env.reset)
+    v_reset = batched_reset(env)
     v_step = batched_step(env)
     per_iter = cfg.transitions_per_iteration
     num_updates = cfg.num_updates
@@ -311,7 +311,7 @@ def make_sac(
 
     def _unbatched_extra():
         """One transition's `extra`, zeros (the buffer's example row)."""
-        one = jax.eval_shape(lambda k: transition_extra(jax.vmap(env.reset)(jax.random.split(k, 1))), jax.random.PRNGKey(0))
+        one = jax.eval_shape(lambda k: transition_extra(v_reset(jax.random.split(k, 1))), jax.random.PRNGKey(0))
         return jax.tree.map(lambda x: jnp.zeros(x.shape[1:], x.dtype), one)
 
     def init(key, reward_params=None) -> SacState:

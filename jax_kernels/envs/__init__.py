@@ -5,6 +5,7 @@ Env modules are imported on first use, so listing tasks builds nothing until ask
 
 from __future__ import annotations
 
+import functools
 import importlib
 import json
 
@@ -12,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from jax_kernels.envs.base import EnvState, TaskSpec, auto_reset
+from jax_kernels.programs import PersistentProgram
 
 _REGISTRY: dict[str, tuple] = {
     "two_robot_pick_cube": (
@@ -98,24 +100,27 @@ def make_env(name: str, physics_precision: str | None = PHYSICS_MATMUL_PRECISION
         raise KeyError(f"unknown task {name!r}; known tasks: {', '.join(task_names())}")
     key = json.dumps([name, physics_precision, kwargs], sort_keys=True, default=repr)
     if key not in _BUILT:
-        _BUILT[key] = _build_env(name, physics_precision, kwargs)
+        _BUILT[key] = _build_env(name, physics_precision, kwargs, key)
     return _BUILT[key]
 
 
-def _build_env(name: str, physics_precision: str | None, kwargs: dict):
+def _build_env(name: str, physics_precision: str | None, kwargs: dict, fingerprint: str):
     _, module, cls, *fixed = _REGISTRY[name]
     kwargs = {**(fixed[0] if fixed else {}), **kwargs}
     env = getattr(importlib.import_module(module), cls)(**kwargs)
     # `reset` and `step` as jitted functions: every program that contains them (training
     # iteration, evaluation, export) reuses one trace of the MJX step per signature, instead
     # of retracing it (seconds) in each; XLA inlines them, so the compiled code is the same.
-    step, advance = env.step, env.advance
-    env.reset = _jit_with_precision(env.reset, physics_precision)
+    reset, step, advance = env.reset, env.step, env.advance
+    env.reset = _jit_with_precision(reset, physics_precision)
     env.step = _jit_with_precision(step, physics_precision)
     # The trainers' batched step, traced under `vmap` in one pass: batching the jitted
     # per-env step's jaxpr instead costs a second pass over it (about 3 s of a 6-9 s
-    # trace of Pick Cube on a small CPU, in every process). See `batched_step`.
-    env.batched_step = _jit_with_precision(_lazily_resetting(env, advance), physics_precision)
+    # trace of Pick Cube on a small CPU). See `batched_step`. Its trace is also kept
+    # across processes (`programs`): the env's build arguments are all it closes over.
+    precision = None if physics_precision is None else functools.partial(jax.default_matmul_precision, physics_precision)
+    env.batched_step = PersistentProgram(_lazily_resetting(env, advance), f"{name}-batched-step", fingerprint, precision)
+    env.batched_reset = PersistentProgram(jax.vmap(reset), f"{name}-batched-reset", fingerprint, precision)
     return env
 
 
@@ -135,10 +140,16 @@ def _lazily_resetting(env, advance):
     return step
 
 
+def batched_reset(env):
+    """`env.reset` over a leading env axis of keys (and betas): `make_env`'s persistent
+    program, or `vmap(env.reset)` for an env built otherwise."""
+    return getattr(env, "batched_reset", None) or jax.vmap(env.reset)
+
+
 def batched_step(env):
     """`env.step` over a leading env axis: `make_env`'s one-pass batched trace (which
     resets lazily), or `vmap(env.step)` for an env built otherwise."""
     return getattr(env, "batched_step", None) or jax.vmap(env.step)
 
 
-__all__ = ["EnvState", "TaskSpec", "batched_step", "make_env", "task_names"]
+__all__ = ["EnvState", "TaskSpec", "batched_reset", "batched_step", "make_env", "task_names"]

@@ -23,7 +23,7 @@ import optax
 from flax import struct
 
 from jax_kernels.agents.evaluation import evaluate_episodes
-from jax_kernels.envs import batched_step
+from jax_kernels.envs import batched_reset, batched_step
 from jax_kernels.rma.networks import Adapter
 from jax_kernels.rma.policy import z_hat_refresh_due
 
@@ -82,7 +82,7 @@ def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig, env_layout: 
 
     def init(key, policy_params):
         k_adapter, k_env, key = jax.random.split(key, 3)
-        env_state = jax.vmap(env.reset)(jax.random.split(k_env, cfg.num_envs))
+        env_state = batched_reset(env)(jax.random.split(k_env, cfg.num_envs))
         depth = env_state.depth[:1] if cfg.use_depth else None
         adapter_vars = adapter.init(k_adapter, env_state.history[:1], depth)
         opt_state = optimiser.init(adapter_vars["params"])
