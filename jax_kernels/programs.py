@@ -26,6 +26,7 @@ import pickle
 import re
 import tempfile
 import threading
+import time
 import warnings
 
 import jax
@@ -34,6 +35,9 @@ import jax
 CACHE_ENV = "BIGRASP_PROGRAM_CACHE"
 # Bumped when what a program file holds changes.
 FORMAT = 1
+# Program files unused this long are deleted when a new one is written: every change to the
+# sources keys new files, and nothing else would ever remove the old ones.
+STALE_AFTER_S = 14 * 24 * 3600
 # The JAX settings that change what a traced function lowers to.
 _TRACE_SETTINGS = (
     "jax_enable_x64",
@@ -141,7 +145,9 @@ class PersistentProgram:
             try:
                 # Pickled by this module (below) into the user's own cache directory.
                 stored = pickle.loads(path.read_bytes())
-                return export.deserialize(bytearray(stored["exported"])), stored["out_tree"]
+                program = export.deserialize(bytearray(stored["exported"])), stored["out_tree"]
+                os.utime(path)  # in use: not stale
+                return program
             except Exception as err:  # a torn or foreign file: trace again and replace it
                 _warn_once(f"program cache: {path} unreadable ({type(err).__name__}: {err}); tracing again")
         out_tree = None
@@ -178,3 +184,16 @@ class PersistentProgram:
             os.replace(tmp, path)
         except OSError as err:
             _warn_once(f"program cache: cannot write {path.parent} ({err}); programs are traced in each process")
+            return
+        _remove_stale(path.parent)
+
+
+def _remove_stale(directory: pathlib.Path) -> None:
+    """Delete the program files of `directory` not used for STALE_AFTER_S."""
+    cutoff = time.time() - STALE_AFTER_S
+    for old in directory.glob("*.program"):
+        try:
+            if old.stat().st_mtime < cutoff:
+                old.unlink()
+        except OSError:
+            pass  # another process removed or replaced it

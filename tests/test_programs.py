@@ -69,6 +69,19 @@ def test_a_damaged_program_file_is_traced_again_and_replaced(cache_dir):
     assert PersistentProgram(_step, "toy-step", "f")(_state(), action)["count"] == 1
 
 
+def test_writing_a_program_removes_files_unused_for_two_weeks(cache_dir):
+    import os
+    import time
+
+    stale, recent = cache_dir / "old-step-0.program", cache_dir / "other-step-0.program"
+    for path, age in ((stale, programs.STALE_AFTER_S + 60), (recent, programs.STALE_AFTER_S - 3600)):
+        path.write_bytes(b"x")
+        os.utime(path, (time.time() - age, time.time() - age))
+    PersistentProgram(_step, "toy-step", "f")(_state(), jnp.ones((3, 2)))
+    assert not stale.exists() and recent.exists()
+    assert len(list(cache_dir.glob("toy-step-*.program"))) == 1
+
+
 def test_switched_off_it_jits_the_function_and_writes_nothing(cache_dir, monkeypatch):
     monkeypatch.setenv(programs.CACHE_ENV, "0")
     program = PersistentProgram(_step, "toy-step", "f")
