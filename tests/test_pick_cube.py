@@ -364,6 +364,13 @@ def test_start_curricula_train_on_a_cube_across_the_midline_and_leave_evaluation
         type(trainer.env)(pushed_start_fraction=1.5)
 
 
+def _four_starts(env):
+    """Four reset states of `env` and their cube positions and right TCP positions."""
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(7), 4))
+    cube = np.asarray(state.data.qpos[:, env.cube_qpos : env.cube_qpos + 3])
+    return state, cube, np.asarray(state.data.site_xpos[:, env.right.tcp_site])
+
+
 def test_pregrasp_starts_put_the_open_right_hand_around_the_cube_so_closing_grasps(pick_cube_env, batched):
     """`task.pregrasp_start_fraction`: the reset puts the cube in the pushed-start box with the
     right TCP at its centre and the fingers open around it (no contact yet); closing the
@@ -372,10 +379,8 @@ def test_pregrasp_starts_put_the_open_right_hand_around_the_cube_so_closing_gras
 
     _, step = batched
     env = PickCubeEnv(episode_length=6, pregrasp_start_fraction=1.0)
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(7), 4))
-    c, right = env.cube_qpos, env.right
-    cube = np.asarray(state.data.qpos[:, c : c + 3])
-    tcp = np.asarray(state.data.site_xpos[:, right.tcp_site])
+    state, cube, tcp = _four_starts(env)
+    right = env.right
     assert np.all((cube[:, 1] >= PUSHED_START_Y[0]) & (cube[:, 1] <= PUSHED_START_Y[1])), cube
     assert np.all((cube[:, 0] >= CUBE_X[0]) & (cube[:, 0] <= CUBE_X[1])), cube
     assert np.all(np.linalg.norm(cube[:, :2] - tcp[:, :2], axis=1) < GRASP_BOX_XY), cube - tcp
@@ -403,10 +408,8 @@ def test_held_starts_put_the_lifted_cube_in_the_closed_right_hand_and_it_stays(b
 
     _, step = batched
     env = PickCubeEnv(episode_length=6, held_start_fraction=1.0)
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(7), 4))
+    state, cube, tcp = _four_starts(env)
     c, right = env.cube_qpos, env.right
-    cube = np.asarray(state.data.qpos[:, c : c + 3])
-    tcp = np.asarray(state.data.site_xpos[:, right.tcp_site])
     assert np.all((cube[:, 1] >= PUSHED_START_Y[0]) & (cube[:, 1] <= PUSHED_START_Y[1])), cube
     assert np.all((cube[:, 2] >= CUBE_HALF + HELD_LIFT[0]) & (cube[:, 2] <= CUBE_HALF + HELD_LIFT[1])), cube
     np.testing.assert_allclose(tcp, cube, atol=2e-3)
