@@ -100,11 +100,12 @@ def _warn_once(message: str) -> None:
 class PersistentProgram:
     """`fn(*args)` (pytrees of arrays in and out) as a program traced once per signature
     across processes. `name` and `fingerprint` identify what `fn` computes besides its
-    arguments: two functions given the same ones must compute the same thing. `context` (a
+    arguments: two functions given the same ones must compute the same thing (None: nothing
+    identifies it, so it is jitted as is and never persisted). `context` (a
     context-manager factory, e.g. a matmul precision) is entered around tracing and, where
     nothing is exported, around calling."""
 
-    def __init__(self, fn, name: str, fingerprint: str, context=None):
+    def __init__(self, fn, name: str, fingerprint: str | None, context=None):
         self.fn = fn
         self.name = name
         self.fingerprint = fingerprint
@@ -114,7 +115,7 @@ class PersistentProgram:
         self.traced = 0  # programs this process traced (the others it loaded or reused)
 
     def __call__(self, *args):
-        if not enabled():
+        if self.fingerprint is None or not enabled():
             with self._context():
                 return self._jitted(*args)
         leaves, in_tree = jax.tree.flatten(args)

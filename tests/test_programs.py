@@ -105,3 +105,24 @@ def test_make_env_persists_the_batched_mjx_step_and_reset(pick_cube_env):
     for got, ref in zip(jax.tree.leaves(again), jax.tree.leaves(stepped)):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
     assert np.abs(np.asarray(stepped.data.qpos) - np.asarray(states.data.qpos)).max() > 0
+
+
+def test_without_a_fingerprint_it_jits_the_function_and_writes_nothing(cache_dir):
+    program = PersistentProgram(_step, "toy-step", None)
+    out = program(_state(), jnp.ones((3, 2)))
+    assert program.traced == 0 and not list(cache_dir.iterdir())
+    np.testing.assert_array_equal(np.asarray(out["pos"]), np.asarray(jax.jit(_step)(_state(), jnp.ones((3, 2)))["pos"]))
+
+
+def test_make_env_neither_shares_nor_persists_an_env_whose_arguments_json_cannot_hold(pick_cube_env):
+    """A numpy scalar (or array) has no exact JSON form, and its repr may be truncated: such
+    an env gets no key, so it is built anew and its programs are never written to disk."""
+    from jax_kernels.envs import make_env
+
+    first = make_env("two_robot_pick_cube", episode_length=6, pushed_start_fraction=np.float32(0.25))
+    second = make_env("two_robot_pick_cube", episode_length=6, pushed_start_fraction=np.float32(0.25))
+    assert first is not second
+    assert first.batched_step.fingerprint is None and first.batched_reset.fingerprint is None
+    # JSON-native arguments still key one shared, persisted env.
+    assert make_env("two_robot_pick_cube", episode_length=6) is pick_cube_env
+    assert pick_cube_env.batched_step.fingerprint is not None

@@ -98,13 +98,18 @@ def make_env(name: str, physics_precision: str | None = PHYSICS_MATMUL_PRECISION
     TF32 on recent GPUs)."""
     if name not in _REGISTRY:
         raise KeyError(f"unknown task {name!r}; known tasks: {', '.join(task_names())}")
-    key = json.dumps([name, physics_precision, kwargs], sort_keys=True, default=repr)
+    try:
+        key = json.dumps([name, physics_precision, kwargs], sort_keys=True)
+    except TypeError:
+        # An argument JSON cannot hold exactly (e.g. an array, whose repr is truncated): no
+        # key would tell two such envs apart, so this one is neither shared nor persisted.
+        return _build_env(name, physics_precision, kwargs, None)
     if key not in _BUILT:
         _BUILT[key] = _build_env(name, physics_precision, kwargs, key)
     return _BUILT[key]
 
 
-def _build_env(name: str, physics_precision: str | None, kwargs: dict, fingerprint: str):
+def _build_env(name: str, physics_precision: str | None, kwargs: dict, fingerprint: str | None):
     _, module, cls, *fixed = _REGISTRY[name]
     kwargs = {**(fixed[0] if fixed else {}), **kwargs}
     env = getattr(importlib.import_module(module), cls)(**kwargs)
