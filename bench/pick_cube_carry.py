@@ -37,7 +37,7 @@ def main() -> None:
     import jax.numpy as jnp
 
     from jax_kernels.envs import batched_reset, batched_step, make_env
-    from jax_kernels.envs.two_panda import GRIPPER_ACTIONS
+    from jax_kernels.envs.two_panda import ACTION_PER_ARM, GRIPPER_ACTIONS
 
     env = make_env("two_robot_pick_cube", held_start_fraction=1.0)
     n = args.envs
@@ -50,10 +50,11 @@ def main() -> None:
         actions = np.zeros((n, env.spec.action_size), np.float32)
         actions[:, left_grip], actions[:, right_grip] = 1.0, -1.0  # left hand open, right shut
         if joint is not None:
-            actions[:, right_grip - 7 + joint] = action
+            actions[:, ACTION_PER_ARM + joint] = action  # the right arm's joints follow the left's 8
+        actions = jnp.asarray(actions)  # on the device once per motion, not per step
         state, grasped, heights = start, [], []
         for _ in range(args.steps):
-            state = step(state, jnp.asarray(actions))
+            state = step(state, actions)
             grasped.append(np.asarray(grasping(state.data)))
             heights.append(np.asarray(state.data.qpos[:, cube_z]))
         grasped, heights = np.stack(grasped), np.stack(heights)

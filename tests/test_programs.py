@@ -82,9 +82,13 @@ def test_writing_a_program_removes_files_unused_for_two_weeks(cache_dir):
     assert len(list(cache_dir.glob("toy-step-*.program"))) == 1
 
 
-def test_switched_off_it_jits_the_function_and_writes_nothing(cache_dir, monkeypatch):
-    monkeypatch.setenv(programs.CACHE_ENV, "0")
-    program = PersistentProgram(_step, "toy-step", "f")
+@pytest.mark.parametrize("fingerprint, switch", [("f", "0"), (None, None)], ids=["switched-off", "no-fingerprint"])
+def test_switched_off_or_without_a_fingerprint_it_jits_the_function_and_writes_nothing(
+    cache_dir, monkeypatch, fingerprint, switch
+):
+    if switch is not None:
+        monkeypatch.setenv(programs.CACHE_ENV, switch)
+    program = PersistentProgram(_step, "toy-step", fingerprint)
     out = program(_state(), jnp.ones((3, 2)))
     assert program.traced == 0 and not list(cache_dir.iterdir())
     np.testing.assert_array_equal(np.asarray(out["pos"]), np.asarray(jax.jit(_step)(_state(), jnp.ones((3, 2)))["pos"]))
@@ -105,13 +109,6 @@ def test_make_env_persists_the_batched_mjx_step_and_reset(pick_cube_env):
     for got, ref in zip(jax.tree.leaves(again), jax.tree.leaves(stepped)):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
     assert np.abs(np.asarray(stepped.data.qpos) - np.asarray(states.data.qpos)).max() > 0
-
-
-def test_without_a_fingerprint_it_jits_the_function_and_writes_nothing(cache_dir):
-    program = PersistentProgram(_step, "toy-step", None)
-    out = program(_state(), jnp.ones((3, 2)))
-    assert program.traced == 0 and not list(cache_dir.iterdir())
-    np.testing.assert_array_equal(np.asarray(out["pos"]), np.asarray(jax.jit(_step)(_state(), jnp.ones((3, 2)))["pos"]))
 
 
 def test_make_env_neither_shares_nor_persists_an_env_whose_arguments_json_cannot_hold(pick_cube_env):
