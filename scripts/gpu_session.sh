@@ -16,9 +16,10 @@
 # RUNS_DIR (default $OUT/runs) keeps them elsewhere: a run directory there that holds a
 # checkpoint is resumed (`run --resume`), so a second call on the still-warm machine
 # with RUNS_DIR=runs (git-ignored, kept between calls) goes on where the first stopped.
-# On a fresh machine, carry the run instead: here `bash scripts/pack_runs.sh runs/carry.tgz
-# PARENT NAME` (NAME as this script names it: CONFIG's basename, a dash, the spec's index),
-# carry `runs/carry.tgz` and `.device`, and start the call with `tar xzf runs/carry.tgz -C runs`. The
+# On a fresh machine, carry the run instead: save the runs.tgz a call returned (or its
+# .00, .01 parts) as runs/carry.tgz here, carry `runs/carry.tgz` and `.device`, and set
+# CARRY_RUNS=runs/carry.tgz with the same RUNS_DIR (scripts/unpack_runs.sh: a warm machine's
+# runs that hold a checkpoint stay as they are, so the same command fits either machine). The
 # carry limit (64 MiB) counts the tracked files (about 23 MiB, mostly docs/raw) and `.device`
 # (21 MiB): one portable checkpoint (17 MiB for Push Box) and its labels fit, a second does
 # not; pack_runs.sh leaves `checkpoints/pretrain_latest` out of a run past pretraining (a
@@ -47,6 +48,11 @@ fi
 frac=${SESSION_MEM_FRACTION:-$(python3 -c "print(round($share / max($n, 1), 2))")}
 out=${RUNS_DIR:-${OUT:-/tmp/out}/runs}
 mkdir -p "$out"
+if [ -n "${CARRY_RUNS:-}" ]; then
+  # The runs.tgz of an earlier call with the same RUNS_DIR, carried: a fresh machine
+  # unpacks its runs (and resumes them below); a warm one keeps its own, env states too.
+  bash scripts/unpack_runs.sh "$CARRY_RUNS" "$(dirname "$out")" || exit 1
+fi
 pids=()
 i=0
 for spec in "$@"; do

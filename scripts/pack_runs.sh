@@ -4,7 +4,8 @@
 # Leaves out each checkpoint's state.npz (every env state: hundreds of MB at 4,096 envs)
 # and the previous checkpoint versions, keeping portable.npz (networks, optimisers, keys,
 # counters), so `run --resume` can go on with the run on another machine (fresh envs).
-# Also left out: `checkpoints/pretrain_latest` of a run that has a `latest` checkpoint.
+# Also left out: `checkpoints/pretrain_latest` of a run that has a `latest` checkpoint, and
+# archives (`*.tgz`, its parts). scripts/unpack_runs.sh unpacks one on another machine.
 # An archive over 15 MiB (a returned file may have 16) is split into OUT.tgz.00, .01, ...;
 # `cat OUT.tgz.* > OUT.tgz` joins them.
 set -euo pipefail
@@ -18,7 +19,9 @@ for name in "$@"; do
     skip+=("--exclude=${run#"$parent"/}/checkpoints/pretrain_latest")
   done < <(find "$parent/$name" -maxdepth 4 -path '*/checkpoints/latest/manifest.json')
 done
-tar czf "$tgz" --exclude=state.npz --exclude='.*.prev' --exclude='.*.partial' "${skip[@]}" -C "$parent" "$@"
+# Archives beside the runs (a carried runs/carry.tgz) are not runs: they stay behind too.
+tar czf "$tgz" --exclude=state.npz --exclude='.*.prev' --exclude='.*.partial' --exclude='*.tgz' \
+  --exclude='*.tgz.[0-9][0-9]' "${skip[@]}" -C "$parent" "$@"
 if [ "$(stat -c %s "$tgz")" -gt $((15 * 1024 * 1024)) ]; then
   split -b 15m -d "$tgz" "$tgz."
   rm "$tgz"

@@ -90,3 +90,62 @@ def test_pack_runs_keeps_what_a_resume_reads_and_drops_the_rest(tmp_path):
         "past/checkpoints/latest/manifest.json",
         "past/checkpoints/latest/portable.npz",
     }, packed
+
+
+def unpack(archive: Path, dest: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        ["bash", str(ROOT / "scripts/unpack_runs.sh"), str(archive), str(dest)], capture_output=True, text=True
+    )
+
+
+def test_unpack_runs_restores_packed_runs_on_a_fresh_machine_and_keeps_a_warm_ones(tmp_path):
+    """scripts/unpack_runs.sh (gpu_session.sh's CARRY_RUNS) on what pack_runs.sh packed:
+    a fresh machine gets every run back; on a warm one a run that holds a checkpoint keeps
+    its own files (its env states too) and only the runs it lacks are added. A carried
+    archive beside the runs is not packed again, and split parts are joined."""
+    src = tmp_path / "src"
+    files = {
+        "runs/a/metrics.arrow": b"a-metrics",
+        "runs/a/checkpoints/latest/manifest.json": b"a-manifest",
+        "runs/a/checkpoints/latest/portable.npz": b"a-portable",
+        "runs/a/checkpoints/latest/state.npz": b"a-state",
+        "runs/b/checkpoints/latest/manifest.json": b"b-manifest",
+        "runs/b/checkpoints/latest/portable.npz": b"b-portable",
+        "runs/stdout-0.log": b"log",
+        "runs/carry.tgz": b"an older archive",
+    }
+    for name, data in files.items():
+        (src / name).parent.mkdir(parents=True, exist_ok=True)
+        (src / name).write_bytes(data)
+    archive = tmp_path / "runs.tgz"
+    packed = packed_files(archive, src, "runs")
+    assert "runs/carry.tgz" not in packed and "runs/a/checkpoints/latest/state.npz" not in packed
+
+    fresh = tmp_path / "fresh"
+    out = unpack(archive, fresh)
+    assert out.returncode == 0, out.stderr
+    restored = {str(p.relative_to(fresh)) for p in fresh.rglob("*") if p.is_file()}
+    assert restored == packed, restored
+    assert (fresh / "runs/a/checkpoints/latest/portable.npz").read_bytes() == b"a-portable"
+    assert "2 run(s) unpacked" in out.stderr
+
+    warm = tmp_path / "warm"
+    (warm / "runs/a/checkpoints/latest").mkdir(parents=True)
+    (warm / "runs/a/checkpoints/latest/manifest.json").write_bytes(b"newer")
+    (warm / "runs/a/checkpoints/latest/state.npz").write_bytes(b"env states")
+    (warm / "runs/stdout-0.log").write_bytes(b"warm log")
+    # The parts pack_runs.sh splits a large archive into, named by the archive.
+    subprocess.run(["split", "-b", "100", "-d", str(archive), f"{archive}."], check=True)
+    archive.unlink()
+    assert len(list(tmp_path.glob("runs.tgz.*"))) >= 2
+    out = unpack(archive, warm)
+    assert out.returncode == 0, out.stderr
+    assert "runs/a already holds a checkpoint" in out.stderr and "1 run(s) unpacked" in out.stderr
+    assert (warm / "runs/a/checkpoints/latest/manifest.json").read_bytes() == b"newer"
+    assert (warm / "runs/a/checkpoints/latest/state.npz").read_bytes() == b"env states"
+    assert not (warm / "runs/a/metrics.arrow").exists()
+    assert (warm / "runs/stdout-0.log").read_bytes() == b"warm log"
+    assert (warm / "runs/b/checkpoints/latest/portable.npz").read_bytes() == b"b-portable"
+
+    out = unpack(tmp_path / "missing.tgz", tmp_path / "none")
+    assert out.returncode != 0 and "no archive" in out.stderr and "missing.tgz" in out.stderr
