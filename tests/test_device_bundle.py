@@ -98,7 +98,7 @@ def unpack(archive: Path, dest: Path) -> subprocess.CompletedProcess:
     )
 
 
-def test_unpack_runs_restores_packed_runs_on_a_fresh_machine_and_keeps_a_warm_ones(tmp_path):
+def test_unpack_runs_restores_packed_runs_on_a_fresh_machine_and_leaves_a_warm_machines_own(tmp_path):
     """scripts/unpack_runs.sh (gpu_session.sh's CARRY_RUNS) on what pack_runs.sh packed:
     a fresh machine gets every run back; on a warm one a run that holds a checkpoint keeps
     its own files (its env states too) and only the runs it lacks are added. A carried
