@@ -158,7 +158,8 @@ def _write_leaves(leaves, counters: dict[str, float], directory: str, portable: 
 
 def _load_leaves(state, directory: str, shardings=None, counter_names: tuple = ()):
     """(state with the stored leaves, counters); shapes and dtypes must match `state`'s.
-    With `shardings` (a tree like the state's) the leaves are placed that way. In a
+    With `shardings` (a tree like the state's) the leaves are placed that way, else as
+    `state`'s own leaves are. In a
     multi-process run process 0 alone reads the file and sends the values to the others
     (whose `directory` is not read); `counter_names` are the counters sent along."""
     leaves, treedef = jax.tree.flatten(state)
@@ -186,7 +187,12 @@ def _load_leaves(state, directory: str, shardings=None, counter_names: tuple = (
         counters = {k: float(v) for k, v in zip(counter_names, np.asarray(values)) if not np.isnan(v)}
     else:
         new, counters = _read_leaves(leaves, directory)
-    return jax.device_put(jax.tree.unflatten(treedef, new), shardings), counters
+    if shardings is not None:
+        return jax.device_put(jax.tree.unflatten(treedef, new), shardings), counters
+    # Placed as the state it replaces: a committed leaf loaded uncommitted would make the
+    # next call of every jitted function on the state compile a second program.
+    placed = [jax.device_put(x, old.sharding) if getattr(old, "committed", False) else jax.device_put(x) for x, old in zip(new, leaves)]
+    return jax.tree.unflatten(treedef, placed), counters
 
 
 def _stored_leaf(z, path: str, name: str, ref):

@@ -178,6 +178,11 @@ class TrajectoryExport:
     def __iter__(self):
         n, k = self.num_envs, self.chunk_steps
         state = self._reset(self.keys, self.beta)
+        # The reset of uncommitted keys is uncommitted, a chunk's output placed like the
+        # parameters: placed so from the start, every chunk is one compiled program.
+        leaf = jax.tree.leaves(self.params)[0]
+        if getattr(leaf, "committed", False):
+            state = jax.device_put(state, leaf.sharding)
         episode = np.zeros(n, np.int64)
         t = 0
         while t < self.steps:

@@ -138,3 +138,23 @@ def test_a_non_finite_reward_fit_is_discarded_and_located(smoke_bigrasp_run, bas
         assert np.isfinite(out["reward_grad_norm_max"]) and out["reward_grad_norm_max"] > 0
     finally:
         trainer.load_checkpoint(str(run / "checkpoints" / "best"))
+
+
+def test_a_loaded_checkpoint_runs_the_fresh_states_compiled_step(smoke_bigrasp_run):
+    """A resumed run's state is placed as a fresh run's: the jitted SAC step runs one
+    compiled program before and after `load_checkpoint`. (A state loaded uncommitted made
+    the first step of every resumed Bi-GRASP run compile the step a second time.)"""
+    import tomllib
+
+    import jax
+
+    from jax_kernels.api import make_trainer
+
+    run, _ = smoke_bigrasp_run
+    trainer = make_trainer(json.dumps(tomllib.loads((run / "config.toml").read_text())))
+    fresh = [(x.sharding, x.committed) for x in jax.tree.leaves(trainer.state)]
+    trainer.train_iteration()
+    trainer.load_checkpoint(str(run / "checkpoints" / "best"))
+    assert [(x.sharding, x.committed) for x in jax.tree.leaves(trainer.state)] == fresh
+    assert math.isfinite(float(trainer.train_iteration()["critic_loss"]))
+    assert trainer._step._cache_size() == 1

@@ -187,6 +187,24 @@ def test_trajectory_export_rolls_out_the_checkpoint(smoke_bigrasp_run, tmp_path,
     np.testing.assert_allclose(reward.reshape(STEPS, ENVS)[:-1][steady], recomputed, atol=2e-5)
 
 
+def test_trajectory_chunks_run_one_compiled_program(smoke_bigrasp_run):
+    """The first chunk starts from the reset, the others from a chunk's output: both are
+    placed alike, so the chunk compiles once. (They were not, and every export compiled
+    its chunk twice.)"""
+    import tomllib
+
+    from jax_kernels.export import TrajectoryExport
+
+    run, _ = smoke_bigrasp_run
+    request = dict(
+        config=tomllib.loads((run / "config.toml").read_text()), phase="base",
+        checkpoint=str(run / "checkpoints" / "best"), num_envs=ENVS, steps=STEPS, chunk_steps=CHUNK,
+    )
+    export = TrajectoryExport(json.dumps(request))
+    assert [len(rows["t"]) for rows in export] == [CHUNK * ENVS] * 3 + [2 * ENVS]
+    assert export._chunk._cache_size() == 1
+
+
 def test_export_bad_input_exits_2_naming_the_path(smoke_bigrasp_run, tmp_path):
     run, _ = smoke_bigrasp_run
     existing = tmp_path / "exists.arrow"

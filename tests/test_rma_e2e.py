@@ -177,9 +177,12 @@ def test_deployment_never_reads_the_privileged_vector(adapter_trainer):
     poisoned["params"] = dict(s.policy_params["params"])
     poisoned["params"]["encoder"] = jax.tree.map(lambda x: x * jnp.nan, s.policy_params["params"]["encoder"])
     key, n = jax.random.PRNGKey(3), trainer.eval_envs
+    # Typed as the trainer's own ramp factor (a float32 array, not a weakly typed Python
+    # float), so that these calls run the CLI run's compiled program.
+    beta = jnp.float32(0.0)
 
     def evaluate(policy_params, refresh_every, privileged):
-        run = trainer._evaluate(s.adapter_vars, policy_params, key, n, 0.0, refresh_every, privileged)
+        run = trainer._evaluate(s.adapter_vars, policy_params, key, n, beta, refresh_every, privileged)
         return jax.device_get(run)
 
     clean, deployed = evaluate(s.policy_params, 1, False), evaluate(poisoned, 1, False)
