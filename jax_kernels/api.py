@@ -159,9 +159,9 @@ def _write_leaves(leaves, counters: dict[str, float], directory: str, portable: 
 def _load_leaves(state, directory: str, shardings=None, counter_names: tuple = ()):
     """(state with the stored leaves, counters); shapes and dtypes must match `state`'s.
     With `shardings` (a tree like the state's) the leaves are placed that way, else as
-    `state`'s own leaves are. In a
-    multi-process run process 0 alone reads the file and sends the values to the others
-    (whose `directory` is not read); `counter_names` are the counters sent along."""
+    `state`'s own leaves are. In a multi-process run process 0 alone reads the file and
+    sends the values to the others (whose `directory` is not read); `counter_names` are
+    the counters sent along."""
     leaves, treedef = jax.tree.flatten(state)
     portable = not os.path.exists(os.path.join(directory, CHECKPOINT_FILE)) and os.path.exists(
         os.path.join(directory, PORTABLE_CHECKPOINT_FILE)
