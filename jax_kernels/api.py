@@ -191,7 +191,10 @@ def _load_leaves(state, directory: str, shardings=None, counter_names: tuple = (
         return jax.device_put(jax.tree.unflatten(treedef, new), shardings), counters
     # Placed as the state it replaces: a committed leaf loaded uncommitted would make the
     # next call of every jitted function on the state compile a second program.
-    placed = [jax.device_put(x, old.sharding) if getattr(old, "committed", False) else jax.device_put(x) for x, old in zip(new, leaves)]
+    placed = [
+        jax.device_put(x, old.sharding) if getattr(old, "committed", False) else jax.device_put(x)
+        for x, old in zip(new, leaves)
+    ]
     return jax.tree.unflatten(treedef, placed), counters
 
 
