@@ -2,7 +2,7 @@
 
   python bench/pick_cube_stages.py RUN_DIR [--checkpoint best|latest] [--envs 512] [--sample]
                                     [--close-in-grasp-box] [--squeeze-when-grasped]
-                                    [--pregrasp-starts | --held-starts]
+                                    [--reach-starts | --pregrasp-starts | --held-starts]
 
 Loads the checkpoint into the trainer of the run's config and rolls out one episode per
 env (the mean action, or with --sample the policy's Gaussian), at the run's randomisation
@@ -39,6 +39,9 @@ speed while grasped.
 --pregrasp-starts starts every episode where the pre-grasp curriculum (`task.pregrasp_start_fraction`)
 starts its share of training episodes: the open right hand around the pushed cube, so that
 closing alone reaches the grasp stage. It tells whether the policy closes there.
+--reach-starts starts every episode where the reach curriculum (`task.reach_start_fraction`)
+does: the pushed cube at rest and the open right hand partway from home to a pre-grasp pose.
+It tells whether the policy reaches the grasp from a given distance.
 --held-starts starts every episode where the held curriculum (`task.held_start_fraction`)
 does: the cube lifted in the closed right hand. It tells what the policy does with a cube
 already in the air.
@@ -234,6 +237,11 @@ def main() -> None:
         help="start every episode from the pre-grasp curriculum's state (open right hand around the pushed cube)",
     )
     starts.add_argument(
+        "--reach-starts",
+        action="store_true",
+        help="start every episode from the reach curriculum's state (the open right hand partway to the pushed cube)",
+    )
+    starts.add_argument(
         "--held-starts",
         action="store_true",
         help="start every episode from the held curriculum's state (the cube lifted in the closed right hand)",
@@ -251,12 +259,14 @@ def main() -> None:
     args = parser.parse_args()
     cfg, trainer = load_base_trainer(args.run_dir, args.checkpoint)
     env = None
-    if args.pregrasp_starts or args.held_starts:
-        start = "held_start_fraction" if args.held_starts else "pregrasp_start_fraction"
+    if args.reach_starts or args.pregrasp_starts or args.held_starts:
+        start = {"reach_starts": "reach", "pregrasp_starts": "pregrasp", "held_starts": "held"}
+        start = next(f"{v}_start_fraction" for k, v in start.items() if getattr(args, k))
         env = _make_task({**cfg, "task": {**cfg["task"], start: 1.0}}, training=True)
     line = dict(
         run_dir=str(args.run_dir),
         checkpoint=args.checkpoint,
+        reach_starts=args.reach_starts,
         pregrasp_starts=args.pregrasp_starts,
         held_starts=args.held_starts,
         global_env_steps=trainer.global_env_steps,

@@ -83,7 +83,7 @@ def memory_estimate(config_json: str) -> dict:
 
 # Task keys of the training-only start curricula: training envs reset with them, evaluation
 # envs and later phases without.
-START_CURRICULA = ("pushed_start_fraction", "pregrasp_start_fraction", "held_start_fraction")
+START_CURRICULA = ("pushed_start_fraction", "reach_start_fraction", "pregrasp_start_fraction", "held_start_fraction")
 
 
 def _make_task(cfg: dict, training: bool = False):

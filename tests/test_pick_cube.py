@@ -399,6 +399,48 @@ def test_pregrasp_starts_put_the_open_right_hand_around_the_cube_so_closing_gras
         PickCubeEnv(pregrasp_start_fraction=-0.5)
 
 
+def test_reach_starts_put_the_open_right_hand_partway_to_a_pregrasp_pose_without_touching(batched):
+    """`task.reach_start_fraction`: the reset puts the cube resting in the pushed-start box
+    and the right arm on the joint-space line from its (noisy) home pose to the pre-grasp
+    row of that cube, at shares spread over [0, 1], fingers open. Held there for 8 steps
+    (real MJX contacts), the hand touches nothing: the cube neither moves nor is grasped."""
+    from jax_kernels.envs.pick_cube import CUBE_HALF, PUSHED_START_Y, START_NOISE, PickCubeEnv
+    from jax_kernels.envs.two_panda import HOME_QPOS
+
+    _, step = batched
+    env = PickCubeEnv(episode_length=6, reach_start_fraction=1.0)
+    state, cube, tcp = _four_starts(env)
+    right = env.right
+    assert np.all((cube[:, 1] >= PUSHED_START_Y[0]) & (cube[:, 1] <= PUSHED_START_Y[1])), cube
+    np.testing.assert_allclose(cube[:, 2], CUBE_HALF, atol=1e-6)
+    table_q, table_cube, _ = env.pregrasp_table
+    q = np.asarray(state.data.qpos[:, right.qpos[:7]])
+    shares = []
+    for k in range(4):
+        row = int(np.argmin(np.linalg.norm(table_cube - cube[k], axis=1)))
+        np.testing.assert_allclose(table_cube[row], cube[k], atol=1e-6)
+        line = table_q[row] - HOME_QPOS[:7]
+        share = float(np.dot(q[k] - HOME_QPOS[:7], line) / np.dot(line, line))
+        # Off the line by no more than the home pose's joint noise (4 sigma, shrunk by 1 - u).
+        assert np.abs(q[k] - HOME_QPOS[:7] - share * line).max() < 4 * START_NOISE, (k, share)
+        shares.append(share)
+    assert min(shares) > -0.1 and max(shares) < 1.1 and max(shares) - min(shares) > 0.2, shares
+    # The TCP is on its way: no farther from the cube than at home (15-16 cm), and the nearer the larger u.
+    dist = np.linalg.norm(tcp - cube, axis=1)
+    assert np.all(dist < 0.2), dist
+    assert np.argmin(dist) == np.argmax(shares), (dist, shares)
+    opening = np.asarray(jax.vmap(lambda d: env.finger_opening(d, right))(state.data))
+    np.testing.assert_allclose(opening, 0.08, atol=1e-6)
+    hold = jnp.zeros((4, 16)).at[:, 15].set(1.0)  # every joint held, the right gripper open
+    for _ in range(8):
+        state = step(state.replace(step_count=jnp.zeros(4, jnp.int32)), hold)
+    moved = np.linalg.norm(np.asarray(state.data.qpos[:, env.cube_qpos : env.cube_qpos + 3]) - cube, axis=1)
+    assert np.all(moved < 2e-3), moved
+    assert not np.asarray(jax.vmap(env.right_grasping)(state.data)).any()
+    with pytest.raises(ValueError, match="reach_start_fraction"):
+        PickCubeEnv(reach_start_fraction=1.5)
+
+
 def test_held_starts_put_the_lifted_cube_in_the_closed_right_hand_and_it_stays(batched):
     """`task.held_start_fraction`: the reset puts the cube above the pushed-start box, lifted
     by HELD_LIFT, with the right TCP at its centre, the pads on its faces and the gripper

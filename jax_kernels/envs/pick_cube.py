@@ -61,6 +61,11 @@ PUSHED_START_Y = (0.05, 0.15)
 # down, fingers open, the cube's faces square to the pads. The right arm's joints come from
 # a table of PREGRASP_POSES inverse-kinematics solutions computed once on the CPU.
 PREGRASP_POSES = 64
+# Reach starts (`reach_start_fraction`, training only, between the pushed and the pre-grasp
+# starts): the cube in the pushed-start box and the right arm partway along the joint-space
+# line from its home pose to a pre-grasp row, a share drawn in [0, 1]. The home TCP sits
+# about 15 cm above the pushed cube, and the line clears the cube and the table all the way
+# (no contact closer than 0 mm in CPU MuJoCo at eleven points of every row).
 # Held starts (`held_start_fraction`, training only, one stage past the pre-grasp starts):
 # the cube lifted this far (m) above its resting height, square in the closed right hand
 # (pads on its faces, the gripper commanded shut), over the pushed-start box. The carry and
@@ -185,12 +190,14 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         pushed_start_fraction: float = 0.0,
         pregrasp_start_fraction: float = 0.0,
         held_start_fraction: float = 0.0,
+        reach_start_fraction: float = 0.0,
     ):
         self.episode_length = episode_length
         self.grasp_shaping = grasp_shaping
         self._set_pushed_start_fraction(pushed_start_fraction)
         self.pregrasp_start_fraction = start_share("pregrasp_start_fraction", pregrasp_start_fraction)
         self.held_start_fraction = start_share("held_start_fraction", held_start_fraction)
+        self.reach_start_fraction = start_share("reach_start_fraction", reach_start_fraction)
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF)))
         self._setup_sensors(depth_size, history_length)
@@ -199,7 +206,7 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         self.cube_geom = self.model.geom_id("cube_geom")
         self.cube_qpos = self.model.free_joint_qpos("cube")
         self.cube_qvel = self.model.free_joint_qvel("cube")
-        if self.pregrasp_start_fraction > 0.0:
+        if self.pregrasp_start_fraction > 0.0 or self.reach_start_fraction > 0.0:
             self.pregrasp_table = pregrasp_poses(self.model, self.right)
         if self.held_start_fraction > 0.0:
             self.held_table = pregrasp_poses(self.model, self.right, seed=1, lift=HELD_LIFT)
@@ -208,9 +215,10 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
             "Left arm pushes a cube across the table, right arm carries it to a goal (handover).", OBS_SIZE
         )
 
-    # Pick YCB (a subclass with its own spawn) has no pre-grasp or held starts.
+    # Pick YCB (a subclass with its own spawn) has no reach, pre-grasp or held starts.
     pregrasp_start_fraction: float = 0.0
     held_start_fraction: float = 0.0
+    reach_start_fraction: float = 0.0
 
     def _set_pushed_start_fraction(self, fraction: float) -> None:
         # A training curriculum: this share of resets skips stage 1 (the left arm's push), so
@@ -298,7 +306,10 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
             minval=jnp.array([GOAL_X[0], GOAL_Y[0], GOAL_Z[0]]),
             maxval=jnp.array([GOAL_X[1], GOAL_Y[1], GOAL_Z[1]]),
         )
-        if self.pregrasp_start_fraction > 0.0:  # static: the default draws exactly as before
+        # Later curricula take precedence: reach, then pre-grasp, then held starts.
+        if self.reach_start_fraction > 0.0:  # static: the default draws exactly as before
+            qpos, ctrl = self._reach_start(jax.random.fold_in(key, 4), qpos, ctrl)
+        if self.pregrasp_start_fraction > 0.0:  # static, as above
             qpos, ctrl = self._pregrasp_start(jax.random.fold_in(key, 2), qpos, ctrl)
         if self.held_start_fraction > 0.0:  # static, as above
             qpos, ctrl = self._held_start(jax.random.fold_in(key, 3), qpos, ctrl)
@@ -307,6 +318,21 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         data = mjx.kinematics(self.model.mjx_model, data)
         task = PickCubeTask(goal=goal, left_arm_init=qpos[self.left.qpos[:7]])
         return data, task
+
+    def _reach_start(self, key: jax.Array, qpos: jax.Array, ctrl: jax.Array):
+        """With probability `reach_start_fraction`, the cube's position and yaw from one row
+        of the pre-grasp table and the right arm a share u ~ U(0, 1) of the way from its home
+        pose (noise included) to that row's joints, fingers open: the reach to the grasp is
+        left, shorter the larger u."""
+        k_row, k_share = jax.random.split(key)
+        use, row = self._table_row(k_row, self.pregrasp_table, self.reach_start_fraction)
+        arm = self.right.qpos[:7]
+        home = qpos[arm]
+        qpos, ctrl = self._place_right_hand(use, row, self.pregrasp_table, qpos, ctrl)
+        share = jax.random.uniform(k_share, ())
+        qpos = qpos.at[arm].set(jnp.where(use, home + share * (qpos[arm] - home), home))
+        ctrl = ctrl.at[self.right.ctrl].set(qpos[self.right.qpos])
+        return qpos, ctrl
 
     def _pregrasp_start(self, key: jax.Array, qpos: jax.Array, ctrl: jax.Array):
         """With probability `pregrasp_start_fraction`, one row of the pre-grasp table: the

@@ -330,6 +330,13 @@ pub struct TaskConfig {
     /// FACTS section 1 says. 0: no curriculum.
     #[serde(default)]
     pub held_start_fraction: f64,
+    /// Pick Cube with PPO, training envs only: the fraction of resets that start with the
+    /// cube in the pushed-start box and the right arm partway (a share drawn in [0, 1]) from
+    /// its home pose to a pre-grasp pose, fingers open, so that the reach to the grasp is
+    /// practised from every distance. The pre-grasp and held starts take precedence over it.
+    /// 0: no curriculum.
+    #[serde(default)]
+    pub reach_start_fraction: f64,
 }
 
 /// Tasks whose reward has the grasp shaping that `task.grasp_shaping` switches on.
@@ -340,7 +347,8 @@ pub const GRASP_SHAPING_TASKS: [&str; 1] = ["two_robot_pick_cube"];
 pub const PUSHED_START_TASKS: [&str; 2] = ["two_robot_pick_cube", "two_robot_pick_ycb"];
 
 /// The task whose training envs can start with the right hand around the cube
-/// (`task.pregrasp_start_fraction`) or holding it lifted (`task.held_start_fraction`).
+/// (`task.pregrasp_start_fraction`), holding it lifted (`task.held_start_fraction`) or partway
+/// along the reach to it (`task.reach_start_fraction`).
 pub const PREGRASP_START_TASKS: [&str; 1] = ["two_robot_pick_cube"];
 
 /// Tasks whose reward has the approach stage that `task.approach_reward` switches.
@@ -688,6 +696,7 @@ impl PipelineConfig {
         start_curriculum("task.pushed_start_fraction", self.task.pushed_start_fraction, &PUSHED_START_TASKS)?;
         start_curriculum("task.pregrasp_start_fraction", self.task.pregrasp_start_fraction, &PREGRASP_START_TASKS)?;
         start_curriculum("task.held_start_fraction", self.task.held_start_fraction, &PREGRASP_START_TASKS)?;
+        start_curriculum("task.reach_start_fraction", self.task.reach_start_fraction, &PREGRASP_START_TASKS)?;
         let p = &self.ppo;
         check!("ppo.rollout_steps", p.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
         check!("ppo.gamma", p.gamma, |v| (0.0..=1.0).contains(&v), "0 to 1");
@@ -991,6 +1000,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
             pushed_start_fraction: 0.0,
             pregrasp_start_fraction: 0.0,
             held_start_fraction: 0.0,
+            reach_start_fraction: 0.0,
         },
         ppo: PpoConfig::default(),
         train: TrainConfig::default(),
@@ -1216,6 +1226,14 @@ mod tests {
         let err = parse_str(MINIMAL, &["task.held_start_fraction=1.5"]).unwrap_err().to_string();
         assert!(err.contains("key `task.held_start_fraction` = 1.5") && err.contains("0 to 1"), "{err}");
         assert_eq!(parse_str(MINIMAL, &["task.held_start_fraction=0.25"]).unwrap().task.held_start_fraction, 0.25);
+        // The reach starts: the same rules.
+        let err = parse_str(MINIMAL, &["task.name=\"two_robot_pick_ycb\"", "task.reach_start_fraction=0.25"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("key `task.reach_start_fraction` = 0.25") && err.contains("two_robot_pick_cube"), "{err}");
+        let err = parse_str(MINIMAL, &["task.reach_start_fraction=-1"]).unwrap_err().to_string();
+        assert!(err.contains("key `task.reach_start_fraction` = -1") && err.contains("0 to 1"), "{err}");
+        assert_eq!(parse_str(MINIMAL, &["task.reach_start_fraction=0.25"]).unwrap().task.reach_start_fraction, 0.25);
     }
 
     #[test]
