@@ -2,7 +2,7 @@
 
   python bench/pick_cube_stages.py RUN_DIR [--checkpoint best|latest] [--envs 512] [--sample]
                                     [--close-in-grasp-box] [--squeeze-when-grasped]
-                                    [--reach-starts | --pregrasp-starts | --held-starts]
+                                    [--pushed-starts | --reach-starts | --pregrasp-starts | --held-starts]
 
 Loads the checkpoint into the trainer of the run's config and rolls out one episode per
 env (the mean action, or with --sample the policy's Gaussian), at the run's randomisation
@@ -39,6 +39,9 @@ speed while grasped.
 --pregrasp-starts starts every episode where the pre-grasp curriculum (`task.pregrasp_start_fraction`)
 starts its share of training episodes: the open right hand around the pushed cube, so that
 closing alone reaches the grasp stage. It tells whether the policy closes there.
+--pushed-starts starts every episode where the pushed curriculum (`task.pushed_start_fraction`)
+does: the cube at rest across the midline, both arms at home. It tells whether the policy
+grasps once the push is done.
 --reach-starts starts every episode where the reach curriculum (`task.reach_start_fraction`)
 does: the pushed cube at rest and the open right hand partway from home to a pre-grasp pose.
 It tells whether the policy reaches the grasp from a given distance.
@@ -237,6 +240,11 @@ def main() -> None:
         help="start every episode from the pre-grasp curriculum's state (open right hand around the pushed cube)",
     )
     starts.add_argument(
+        "--pushed-starts",
+        action="store_true",
+        help="start every episode from the pushed curriculum's state (the cube at rest across the midline)",
+    )
+    starts.add_argument(
         "--reach-starts",
         action="store_true",
         help="start every episode from the reach curriculum's state (the open right hand partway to the pushed cube)",
@@ -259,13 +267,14 @@ def main() -> None:
     args = parser.parse_args()
     cfg, trainer = load_base_trainer(args.run_dir, args.checkpoint)
     env = None
-    if args.reach_starts or args.pregrasp_starts or args.held_starts:
-        start = {"reach_starts": "reach", "pregrasp_starts": "pregrasp", "held_starts": "held"}
+    if args.pushed_starts or args.reach_starts or args.pregrasp_starts or args.held_starts:
+        start = {"pushed_starts": "pushed", "reach_starts": "reach", "pregrasp_starts": "pregrasp", "held_starts": "held"}
         start = next(f"{v}_start_fraction" for k, v in start.items() if getattr(args, k))
         env = _make_task({**cfg, "task": {**cfg["task"], start: 1.0}}, training=True)
     line = dict(
         run_dir=str(args.run_dir),
         checkpoint=args.checkpoint,
+        pushed_starts=args.pushed_starts,
         reach_starts=args.reach_starts,
         pregrasp_starts=args.pregrasp_starts,
         held_starts=args.held_starts,
