@@ -24,6 +24,7 @@ from jax_kernels.preference.trainer import BigraspTrainer as BigraspKernels
 from jax_kernels.rma.adaptation import AdaptConfig, make_adaptation
 from jax_kernels.rma.finetune import make_finetune
 from jax_kernels.envs import batched_step, make_env, task_names
+from jax_kernels.envs.pick_cube import PUSHED_START_Y
 from jax_kernels.runtime import device_description
 
 CHECKPOINT_FILE = "state.npz"
@@ -103,6 +104,10 @@ def _make_task(cfg: dict, training: bool = False):
         kwargs["grasp_shaping"] = True
     if training:  # the config allows the curricula for some tasks' PPO only
         kwargs.update({key: float(task[key]) for key in START_CURRICULA if task.get(key)})
+        # Passed only when moved (the config allows that for Pick Cube only), so that the
+        # default builds the env make_env already memoised.
+        if task.get("pushed_start_y") and tuple(task["pushed_start_y"]) != PUSHED_START_Y:
+            kwargs["pushed_start_y"] = tuple(float(y) for y in task["pushed_start_y"])
     if cfg.get("randomization"):
         kwargs["randomization"] = cfg["randomization"]
     return make_env(task["name"], **kwargs)

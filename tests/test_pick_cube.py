@@ -441,6 +441,30 @@ def test_reach_starts_put_the_open_right_hand_partway_to_a_pregrasp_pose_without
         PickCubeEnv(reach_start_fraction=1.5)
 
 
+def test_pushed_start_y_moves_every_start_curriculums_box():
+    """`task.pushed_start_y`: the pushed, reach, pre-grasp and held starts all draw the
+    cube's y from the given range (here [0, 0.05], below the default box, where the GPU
+    policy's own pushes left it), and the pre-grasp IK still puts the TCP at the cube."""
+    from jax_kernels.api import _make_task
+    from jax_kernels.envs.pick_cube import PickCubeEnv
+
+    box = (0.0, 0.05)
+    for start in ("pushed", "reach", "pregrasp", "held"):
+        env = PickCubeEnv(episode_length=6, pushed_start_y=box, **{f"{start}_start_fraction": 1.0})
+        _, cube, tcp = _four_starts(env)
+        assert np.all((cube[:, 1] >= box[0]) & (cube[:, 1] <= box[1])), (start, cube)
+        if start in ("pregrasp", "held"):
+            np.testing.assert_allclose(tcp, cube, atol=2e-3)
+    # The config's key reaches the training env only, and the default builds the default env.
+    cfg = {"task": {"name": "two_robot_pick_cube", "pushed_start_fraction": 1.0, "pushed_start_y": [0.0, 0.05]}}
+    assert _make_task(cfg, training=True).pushed_start_y == box
+    assert _make_task(cfg).pushed_start_y == (0.05, 0.15)
+    cfg["task"]["pushed_start_y"] = [0.05, 0.15]
+    assert _make_task(cfg, training=True) is _make_task({"task": {**cfg["task"], "pushed_start_y": None}}, training=True)
+    with pytest.raises(ValueError, match="pushed_start_y"):
+        PickCubeEnv(pushed_start_y=(0.1, 0.05))
+
+
 def test_held_starts_put_the_lifted_cube_in_the_closed_right_hand_and_it_stays(batched):
     """`task.held_start_fraction`: the reset puts the cube above the pushed-start box, lifted
     by HELD_LIFT, with the right TCP at its centre, the pads on its faces and the gripper

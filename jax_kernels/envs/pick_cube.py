@@ -191,6 +191,7 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         pregrasp_start_fraction: float = 0.0,
         held_start_fraction: float = 0.0,
         reach_start_fraction: float = 0.0,
+        pushed_start_y: tuple[float, float] = PUSHED_START_Y,
     ):
         self.episode_length = episode_length
         self.grasp_shaping = grasp_shaping
@@ -198,6 +199,10 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         self.pregrasp_start_fraction = start_share("pregrasp_start_fraction", pregrasp_start_fraction)
         self.held_start_fraction = start_share("held_start_fraction", held_start_fraction)
         self.reach_start_fraction = start_share("reach_start_fraction", reach_start_fraction)
+        low, high = (float(y) for y in pushed_start_y)
+        if not 0.0 <= low < high <= 0.2:
+            raise ValueError(f"pushed_start_y must be (low, high) with 0 <= low < high <= 0.2, got {pushed_start_y}")
+        self.pushed_start_y = (low, high)
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF)))
         self._setup_sensors(depth_size, history_length)
@@ -207,9 +212,9 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         self.cube_qpos = self.model.free_joint_qpos("cube")
         self.cube_qvel = self.model.free_joint_qvel("cube")
         if self.pregrasp_start_fraction > 0.0 or self.reach_start_fraction > 0.0:
-            self.pregrasp_table = pregrasp_poses(self.model, self.right)
+            self.pregrasp_table = pregrasp_poses(self.model, self.right, box_y=self.pushed_start_y)
         if self.held_start_fraction > 0.0:
-            self.held_table = pregrasp_poses(self.model, self.right, seed=1, lift=HELD_LIFT)
+            self.held_table = pregrasp_poses(self.model, self.right, seed=1, lift=HELD_LIFT, box_y=self.pushed_start_y)
         self._data_template = self.model.make_data()
         self.spec = self._task_spec(
             "Left arm pushes a cube across the table, right arm carries it to a goal (handover).", OBS_SIZE
@@ -219,6 +224,7 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
     pregrasp_start_fraction: float = 0.0
     held_start_fraction: float = 0.0
     reach_start_fraction: float = 0.0
+    pushed_start_y: tuple[float, float] = PUSHED_START_Y
 
     def _set_pushed_start_fraction(self, fraction: float) -> None:
         # A training curriculum: this share of resets skips stage 1 (the left arm's push), so
@@ -286,8 +292,8 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
             pushed_xy = jax.random.uniform(
                 k_pushed_xy,
                 (2,),
-                minval=jnp.array([CUBE_X[0], PUSHED_START_Y[0]]),
-                maxval=jnp.array([CUBE_X[1], PUSHED_START_Y[1]]),
+                minval=jnp.array([CUBE_X[0], self.pushed_start_y[0]]),
+                maxval=jnp.array([CUBE_X[1], self.pushed_start_y[1]]),
             )
             xy = jnp.where(jax.random.bernoulli(k_pushed, self.pushed_start_fraction), pushed_xy, xy)
         return xy
@@ -479,9 +485,11 @@ def start_share(name: str, fraction: float) -> float:
     return float(fraction)
 
 
-def pregrasp_poses(model: TwoPandaModel, arm, count: int = PREGRASP_POSES, seed: int = 0, lift=(0.0, 0.0)):
+def pregrasp_poses(
+    model: TwoPandaModel, arm, count: int = PREGRASP_POSES, seed: int = 0, lift=(0.0, 0.0), box_y=PUSHED_START_Y
+):
     """`count` pre-grasp starts, solved once in CPU MuJoCo by damped least squares from the
-    home pose: cube xy drawn in the pushed-start box and lifted by a height drawn in `lift`
+    home pose: cube xy drawn in the pushed-start box (y in `box_y`) and lifted by a height drawn in `lift`
     above its resting height (none by default), the right TCP at the cube's centre with the
     hand pointing down, and the cube's yaw set square to the hand. Returns numpy arrays
     (right-arm joints (count, 7), cube position (count, 3), cube yaw (count,)); raises if a
@@ -494,7 +502,7 @@ def pregrasp_poses(model: TwoPandaModel, arm, count: int = PREGRASP_POSES, seed:
     hi = np.asarray(model.joint_high[:7], np.float64)
     joints, targets, yaws = [], [], []
     for _ in range(count):
-        xy = rng.uniform([CUBE_X[0], PUSHED_START_Y[0]], [CUBE_X[1], PUSHED_START_Y[1]])
+        xy = rng.uniform([CUBE_X[0], box_y[0]], [CUBE_X[1], box_y[1]])
         # Drawn only when lifting, so that the pre-grasp table's stream stays as it was.
         height = rng.uniform(*lift) if lift[1] > 0.0 else 0.0
         target = np.array([xy[0], xy[1], CUBE_HALF + height])

@@ -337,6 +337,17 @@ pub struct TaskConfig {
     /// 0: no curriculum.
     #[serde(default)]
     pub reach_start_fraction: f64,
+    /// Pick Cube, training envs only: the y range (m, low and high) of the box across the
+    /// midline where the pushed, reach, pre-grasp and held starts put the cube.
+    #[serde(default = "default_pushed_start_y")]
+    pub pushed_start_y: [f64; 2],
+}
+
+/// Where the left arm's pushes of the thirtieth session's runs left the cube (median y 0.13).
+pub const DEFAULT_PUSHED_START_Y: [f64; 2] = [0.05, 0.15];
+
+fn default_pushed_start_y() -> [f64; 2] {
+    DEFAULT_PUSHED_START_Y
 }
 
 /// Tasks whose reward has the grasp shaping that `task.grasp_shaping` switches on.
@@ -697,6 +708,20 @@ impl PipelineConfig {
         start_curriculum("task.pregrasp_start_fraction", self.task.pregrasp_start_fraction, &PREGRASP_START_TASKS)?;
         start_curriculum("task.held_start_fraction", self.task.held_start_fraction, &PREGRASP_START_TASKS)?;
         start_curriculum("task.reach_start_fraction", self.task.reach_start_fraction, &PREGRASP_START_TASKS)?;
+        let [low, high] = self.task.pushed_start_y;
+        let shown = format!("[{low}, {high}]");
+        if !(0.0 <= low && low < high && high <= 0.2) {
+            return Err(range("task.pushed_start_y", shown, "[low, high] with 0 <= low < high <= 0.2"));
+        }
+        if self.task.pushed_start_y != DEFAULT_PUSHED_START_Y
+            && !PREGRASP_START_TASKS.contains(&self.task.name.as_str())
+        {
+            return Err(range(
+                "task.pushed_start_y",
+                shown,
+                "[0.05, 0.15] (other ranges for two_robot_pick_cube only)",
+            ));
+        }
         let p = &self.ppo;
         check!("ppo.rollout_steps", p.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
         check!("ppo.gamma", p.gamma, |v| (0.0..=1.0).contains(&v), "0 to 1");
@@ -1001,6 +1026,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
             pregrasp_start_fraction: 0.0,
             held_start_fraction: 0.0,
             reach_start_fraction: 0.0,
+            pushed_start_y: DEFAULT_PUSHED_START_Y,
         },
         ppo: PpoConfig::default(),
         train: TrainConfig::default(),
@@ -1234,6 +1260,22 @@ mod tests {
         let err = parse_str(MINIMAL, &["task.reach_start_fraction=-1"]).unwrap_err().to_string();
         assert!(err.contains("key `task.reach_start_fraction` = -1") && err.contains("0 to 1"), "{err}");
         assert_eq!(parse_str(MINIMAL, &["task.reach_start_fraction=0.25"]).unwrap().task.reach_start_fraction, 0.25);
+        // The pushed-start box's y range: ordered, inside [0, 0.2], Pick Cube only.
+        assert_eq!(parse_str(MINIMAL, &["task.pushed_start_y=[0.0, 0.15]"]).unwrap().task.pushed_start_y, [0.0, 0.15]);
+        let err = parse_str(MINIMAL, &["task.pushed_start_y=[0.15, 0.05]"]).unwrap_err().to_string();
+        assert!(
+            err.contains("key `task.pushed_start_y` = [0.15, 0.05]") && err.contains("0 <= low < high <= 0.2"),
+            "{err}"
+        );
+        let err = parse_str(MINIMAL, &["task.pushed_start_y=[-0.1, 0.15]"]).unwrap_err().to_string();
+        assert!(err.contains("key `task.pushed_start_y` = [-0.1, 0.15]"), "{err}");
+        let err = parse_str(MINIMAL, &["task.name=\"two_robot_pick_ycb\"", "task.pushed_start_y=[0.0, 0.15]"])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("key `task.pushed_start_y` = [0, 0.15]") && err.contains("two_robot_pick_cube only"),
+            "{err}"
+        );
     }
 
     #[test]
