@@ -65,7 +65,7 @@ PREGRASP_POSES = 64
 # starts): the cube in the pushed-start box and the right arm partway along the joint-space
 # line from its home pose to a pre-grasp row, a share drawn in [0, 1]. The home TCP sits
 # about 15 cm above the pushed cube, and the line clears the cube and the table all the way
-# (no contact closer than 0 mm in CPU MuJoCo at eleven points of every row).
+# (no penetrating contact in CPU MuJoCo at eleven points of each of the default box's rows).
 # Held starts (`held_start_fraction`, training only, one stage past the pre-grasp starts):
 # the cube lifted this far (m) above its resting height, square in the closed right hand
 # (pads on its faces, the gripper commanded shut), over the pushed-start box. The carry and
