@@ -1229,37 +1229,31 @@ mod tests {
         assert!(err.contains("train.algorithm = \"ppo\""), "{err}");
         let cfg = parse_str(MINIMAL, &["task.pushed_start_fraction=0.5"]).unwrap();
         assert_eq!(cfg.task.pushed_start_fraction, 0.5);
-        // The pre-grasp starts: a share, Pick Cube's PPO training only.
-        let err = parse_str(MINIMAL, &["task.pregrasp_start_fraction=-0.1"]).unwrap_err().to_string();
-        assert!(err.contains("key `task.pregrasp_start_fraction` = -0.1") && err.contains("0 to 1"), "{err}");
-        let err = parse_str(MINIMAL, &["task.name=\"two_robot_pick_ycb\"", "task.pregrasp_start_fraction=0.5"])
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("key `task.pregrasp_start_fraction` = 0.5") && err.contains("two_robot_pick_cube"),
-            "{err}"
-        );
-        let err = parse_str(MINIMAL, &["train.algorithm=\"sac\"", "task.pregrasp_start_fraction=0.5"])
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("train.algorithm = \"ppo\""), "{err}");
-        let cfg = parse_str(MINIMAL, &["task.pregrasp_start_fraction=0.25"]).unwrap();
-        assert_eq!(cfg.task.pregrasp_start_fraction, 0.25);
-        // The held starts: the same rules.
-        let err =
-            parse_str(MINIMAL, &["train.algorithm=\"sac\"", "task.held_start_fraction=0.25"]).unwrap_err().to_string();
-        assert!(err.contains("key `task.held_start_fraction` = 0.25") && err.contains("\"ppo\" only"), "{err}");
-        let err = parse_str(MINIMAL, &["task.held_start_fraction=1.5"]).unwrap_err().to_string();
-        assert!(err.contains("key `task.held_start_fraction` = 1.5") && err.contains("0 to 1"), "{err}");
-        assert_eq!(parse_str(MINIMAL, &["task.held_start_fraction=0.25"]).unwrap().task.held_start_fraction, 0.25);
-        // The reach starts: the same rules.
-        let err = parse_str(MINIMAL, &["task.name=\"two_robot_pick_ycb\"", "task.reach_start_fraction=0.25"])
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("key `task.reach_start_fraction` = 0.25") && err.contains("two_robot_pick_cube"), "{err}");
-        let err = parse_str(MINIMAL, &["task.reach_start_fraction=-1"]).unwrap_err().to_string();
-        assert!(err.contains("key `task.reach_start_fraction` = -1") && err.contains("0 to 1"), "{err}");
-        assert_eq!(parse_str(MINIMAL, &["task.reach_start_fraction=0.25"]).unwrap().task.reach_start_fraction, 0.25);
+        // The pre-grasp, held and reach starts: each a share, Pick Cube's PPO training only.
+        for key in ["pregrasp_start_fraction", "held_start_fraction", "reach_start_fraction"] {
+            for bad in ["-0.1", "-1", "1.5"] {
+                let err = parse_str(MINIMAL, &[&format!("task.{key}={bad}")]).unwrap_err().to_string();
+                assert!(err.contains(&format!("key `task.{key}` = {bad}")) && err.contains("0 to 1"), "{err}");
+            }
+            let set = format!("task.{key}=0.25");
+            let err = parse_str(MINIMAL, &["task.name=\"two_robot_pick_ycb\"", &set]).unwrap_err().to_string();
+            assert!(err.contains(&format!("key `task.{key}` = 0.25")) && err.contains("two_robot_pick_cube"), "{err}");
+            let err = parse_str(MINIMAL, &["train.algorithm=\"sac\"", &set]).unwrap_err().to_string();
+            assert!(
+                err.contains(&format!("key `task.{key}` = 0.25")) && err.contains("train.algorithm = \"ppo\" only"),
+                "{err}"
+            );
+            let task = parse_str(MINIMAL, &[&set]).unwrap().task;
+            let read = [task.pregrasp_start_fraction, task.held_start_fraction, task.reach_start_fraction];
+            let expected = ["pregrasp_start_fraction", "held_start_fraction", "reach_start_fraction"].map(|k| {
+                if k == key {
+                    0.25
+                } else {
+                    0.0
+                }
+            });
+            assert_eq!(read, expected, "{key}");
+        }
         // The pushed-start box's y range: ordered, inside [0, 0.2], Pick Cube only.
         assert_eq!(parse_str(MINIMAL, &["task.pushed_start_y=[0.0, 0.15]"]).unwrap().task.pushed_start_y, [0.0, 0.15]);
         let err = parse_str(MINIMAL, &["task.pushed_start_y=[0.15, 0.05]"]).unwrap_err().to_string();
