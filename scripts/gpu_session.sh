@@ -63,7 +63,9 @@ for spec in "$@"; do
   # its own status; --kill-after: one that hangs after the interrupt is killed (137).
   limit=(); [ "$learn" -gt 0 ] && limit=(timeout --preserve-status --signal=INT --kill-after=120 "$learn")
   dir="$out/$(basename "$cfg" .toml)-$i"
-  if [ -f "$dir/checkpoints/latest/manifest.json" ]; then
+  # Any phase's checkpoint: a run cut in pretraining holds only `pretrain_latest`, one
+  # carried from adaptation may hold no base `latest` (scripts/pack_runs.sh).
+  if compgen -G "$dir/checkpoints/*/manifest.json" >/dev/null; then
     cmd=(run --resume "$dir")
   else
     cmd=(run "$cfg" --out "$dir" "${extra[@]}")

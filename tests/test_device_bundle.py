@@ -57,8 +57,9 @@ def packed_files(archive: Path, parent: Path, *names: str) -> set[str]:
 
 def test_pack_runs_keeps_what_a_resume_reads_and_drops_the_rest(tmp_path):
     """scripts/pack_runs.sh, as gpu_session.sh calls it (a folder of run directories):
-    portable checkpoints and tables travel; env states, previous versions and the
-    pretraining checkpoint of a run past pretraining (never read again) stay behind."""
+    portable checkpoints and tables travel; env states, previous versions, the
+    pretraining checkpoint of a run past pretraining and the base `latest` of a run in
+    adaptation that has a `best` (neither read again) stay behind."""
     files = [
         "runs/past/metrics.arrow",
         "runs/past/checkpoints/latest/manifest.json",
@@ -70,6 +71,18 @@ def test_pack_runs_keeps_what_a_resume_reads_and_drops_the_rest(tmp_path):
         # Cut during pretraining: its pretraining checkpoint is what a resume reads.
         "runs/pretraining/checkpoints/pretrain_latest/manifest.json",
         "runs/pretraining/checkpoints/pretrain_latest/portable.npz",
+        # In adaptation with a `best` base policy: the base `latest` is never read again.
+        "runs/adapting/checkpoints/latest/manifest.json",
+        "runs/adapting/checkpoints/latest/portable.npz",
+        "runs/adapting/checkpoints/best/manifest.json",
+        "runs/adapting/checkpoints/best/portable.npz",
+        "runs/adapting/checkpoints/adapter_latest/manifest.json",
+        "runs/adapting/checkpoints/adapter_latest/portable.npz",
+        # In adaptation without a `best`: the base `latest` is the policy it adapts to.
+        "runs/no_best/checkpoints/latest/manifest.json",
+        "runs/no_best/checkpoints/latest/portable.npz",
+        "runs/no_best/checkpoints/adapter_latest/manifest.json",
+        "runs/no_best/checkpoints/adapter_latest/portable.npz",
     ]
     for name in files:
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
@@ -82,6 +95,14 @@ def test_pack_runs_keeps_what_a_resume_reads_and_drops_the_rest(tmp_path):
         "runs/past/checkpoints/latest/portable.npz",
         "runs/pretraining/checkpoints/pretrain_latest/manifest.json",
         "runs/pretraining/checkpoints/pretrain_latest/portable.npz",
+        "runs/adapting/checkpoints/best/manifest.json",
+        "runs/adapting/checkpoints/best/portable.npz",
+        "runs/adapting/checkpoints/adapter_latest/manifest.json",
+        "runs/adapting/checkpoints/adapter_latest/portable.npz",
+        "runs/no_best/checkpoints/latest/manifest.json",
+        "runs/no_best/checkpoints/latest/portable.npz",
+        "runs/no_best/checkpoints/adapter_latest/manifest.json",
+        "runs/no_best/checkpoints/adapter_latest/portable.npz",
     }, packed
     # A single run directory named directly (the carry's form) is handled alike.
     packed = packed_files(archive, tmp_path / "runs", "past")

@@ -1,0 +1,85 @@
+"""Does `bench --physics-only` slow down as its random actions drive the arms around?
+
+  python bench/physics_drift.py [--task two_robot_pick_cube] [--envs 128] [--iters 6]
+                                [--platform cpu|gpu]
+
+`bench`'s physics part steps every env with uniform random actions in [-1, 1]: every
+joint moves its full +-0.1 rad per control step, in a random walk from the start pose
+(with auto-reset every episode). A policy's actions at PPO's start are much gentler
+(N(0, 0.61), from log-std -0.5). MJX's Newton solver stops when it converges or after
+`opt.iterations`, and a vmapped solve runs until its slowest env stops, so contact-heavy
+poses in a few envs cost the whole batch. For each action distribution this prints one
+JSON line per iteration of `ppo.rollout_steps` (50) control steps: the wall time and the
+mean number of active contacts (distance < 0). (MJX does not write its solver's iteration
+count back into `Data`, so that count cannot be read here.) Run it alone on the machine:
+the wall times are the measurement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+STEPS_PER_ITERATION = 50
+POLICY_START_STD = 0.61  # exp(-0.5): PPO's initial action std (FACTS section 5)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", default="two_robot_pick_cube")
+    parser.add_argument("--envs", type=int, default=128)
+    parser.add_argument("--iters", type=int, default=6, help="iterations of 50 control steps")
+    parser.add_argument("--platform", default="cpu", choices=["cpu", "gpu"])
+    parser.add_argument("--order", default="uniform,policy_start", help="action distributions, in turn")
+    args = parser.parse_args()
+
+    from jax_kernels.runtime import configure
+
+    configure(args.platform)
+    import jax
+    import jax.numpy as jnp
+
+    from jax_kernels.envs import batched_reset, batched_step, make_env
+
+    env = make_env(args.task)
+    n, size = args.envs, env.spec.action_size
+    step = batched_step(env)
+    samplers = {
+        "uniform": lambda k: jax.random.uniform(k, (n, size), minval=-1.0, maxval=1.0),
+        "policy_start": lambda k: jnp.clip(POLICY_START_STD * jax.random.normal(k, (n, size)), -1.0, 1.0),
+    }
+
+    def iteration(sample):
+        def run(state, key):
+            def body(s, k):
+                s = step(s, sample(k))
+                dist = s.data.contact.dist
+                active = jnp.sum(dist < 0, axis=-1) if dist.size else jnp.zeros(n)
+                return s, active
+
+            state, active = jax.lax.scan(body, state, jax.random.split(key, STEPS_PER_ITERATION))
+            return state, dict(active_contacts=jnp.mean(active))
+
+        return jax.jit(run, donate_argnums=0)
+
+    start = jax.jit(batched_reset(env))
+    for name in args.order.split(","):
+        sample = samplers[name]
+        run = iteration(sample)
+        state = start(jax.random.split(jax.random.PRNGKey(0), n), jnp.zeros(n))
+        jax.block_until_ready(run(state, jax.random.PRNGKey(99)))  # compile (donates its copy)
+        state = start(jax.random.split(jax.random.PRNGKey(0), n), jnp.zeros(n))
+        for i in range(args.iters):
+            t0 = time.perf_counter()
+            state, stats = run(state, jax.random.PRNGKey(i))
+            stats = jax.device_get(stats)
+            row = dict(task=args.task, envs=n, actions=name, iteration=i, seconds=time.perf_counter() - t0)
+            row.update({k: float(np.asarray(v)) for k, v in stats.items()})
+            print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
