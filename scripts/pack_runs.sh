@@ -5,7 +5,7 @@
 # and the previous checkpoint versions, keeping portable.npz (networks, optimisers, keys,
 # counters), so `run --resume` can go on with the run on another machine (fresh envs).
 # Also left out: `checkpoints/pretrain_latest` of a run that has a `latest` checkpoint, the
-# base `checkpoints/latest` of a run in or past adaptation that has a `best`, and archives
+# base `checkpoints/latest` of a run in or past adaptation whose base phase chose a `best`, and archives
 # (`*.tgz`, its parts). scripts/unpack_runs.sh unpacks one on another machine.
 # An archive over 15 MiB (a returned file may have 16) is split into OUT.tgz.00, .01, ...;
 # `cat OUT.tgz.* > OUT.tgz` joins them.
@@ -19,13 +19,13 @@ for name in "$@"; do
     run=${manifest%/checkpoints/latest/manifest.json}
     skip+=("--exclude=${run#"$parent"/}/checkpoints/pretrain_latest")
   done < <(find "$parent/$name" -maxdepth 4 -path '*/checkpoints/latest/manifest.json')
-  # A run whose adaptation phase has checkpointed reads its base policy from `best` (the
-  # checkpoint the adaptation started from) and never its base `latest` again: 4.8 MB for
-  # a Lift YCB RMA run at 4,096 envs. Without a `best` (no evaluation after the ramp),
-  # `latest` is the base policy and stays.
+  # A run whose adaptation phase has checkpointed reads its base policy from the `best`
+  # that phases.json names (the checkpoint the adaptation started from) and never its
+  # base `latest` again: 4.8 MB for a Lift YCB RMA run at 4,096 envs. Without one (no
+  # evaluation after the ramp), `latest` is the base policy and stays.
   while IFS= read -r manifest; do
     run=${manifest%/checkpoints/adapter_latest/manifest.json}
-    if [ -f "$run/checkpoints/best/manifest.json" ]; then
+    if [ -f "$run/checkpoints/best/manifest.json" ] && grep -Eq '"best_checkpoint": *"best"' "$run/phases.json" 2>/dev/null; then
       skip+=("--exclude=${run#"$parent"/}/checkpoints/latest")
     fi
   done < <(find "$parent/$name" -maxdepth 4 -path '*/checkpoints/adapter_latest/manifest.json')

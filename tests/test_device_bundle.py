@@ -78,15 +78,22 @@ def test_pack_runs_keeps_what_a_resume_reads_and_drops_the_rest(tmp_path):
         "runs/adapting/checkpoints/best/portable.npz",
         "runs/adapting/checkpoints/adapter_latest/manifest.json",
         "runs/adapting/checkpoints/adapter_latest/portable.npz",
-        # In adaptation without a `best`: the base `latest` is the policy it adapts to.
+        "runs/adapting/phases.json",
+        # In adaptation with no `best` chosen (phases.json names none): the base `latest`
+        # is the policy it adapts to, whatever else lies in `checkpoints/`.
         "runs/no_best/checkpoints/latest/manifest.json",
         "runs/no_best/checkpoints/latest/portable.npz",
+        "runs/no_best/checkpoints/best/manifest.json",
         "runs/no_best/checkpoints/adapter_latest/manifest.json",
         "runs/no_best/checkpoints/adapter_latest/portable.npz",
+        "runs/no_best/phases.json",
     ]
     for name in files:
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / name).write_bytes(b"x")
+    # What the orchestrator writes once the base phase chose its checkpoint.
+    (tmp_path / "runs/adapting/phases.json").write_text('{\n  "base": {\n    "best_checkpoint": "best"\n  }\n}\n')
+    (tmp_path / "runs/no_best/phases.json").write_text('{\n  "base": {\n    "best_checkpoint": null\n  }\n}\n')
     archive = tmp_path / "out.tgz"
     packed = packed_files(archive, tmp_path, "runs")
     assert packed == {
@@ -99,10 +106,13 @@ def test_pack_runs_keeps_what_a_resume_reads_and_drops_the_rest(tmp_path):
         "runs/adapting/checkpoints/best/portable.npz",
         "runs/adapting/checkpoints/adapter_latest/manifest.json",
         "runs/adapting/checkpoints/adapter_latest/portable.npz",
+        "runs/adapting/phases.json",
         "runs/no_best/checkpoints/latest/manifest.json",
         "runs/no_best/checkpoints/latest/portable.npz",
+        "runs/no_best/checkpoints/best/manifest.json",
         "runs/no_best/checkpoints/adapter_latest/manifest.json",
         "runs/no_best/checkpoints/adapter_latest/portable.npz",
+        "runs/no_best/phases.json",
     }, packed
     # A single run directory named directly (the carry's form) is handled alike.
     packed = packed_files(archive, tmp_path / "runs", "past")
