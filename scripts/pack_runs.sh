@@ -5,8 +5,8 @@
 # and the previous checkpoint versions, keeping portable.npz (networks, optimisers, keys,
 # counters), so `run --resume` can go on with the run on another machine (fresh envs).
 # Also left out: `checkpoints/pretrain_latest` of a run that has a `latest` checkpoint, the
-# base `checkpoints/latest` of a run in or past adaptation whose base phase chose a `best`, and archives
-# (`*.tgz`, its parts). scripts/unpack_runs.sh unpacks one on another machine.
+# base `checkpoints/latest` of a run in or past adaptation whose base phase chose a `best`,
+# and archives (`*.tgz`, its parts). scripts/unpack_runs.sh unpacks one on another machine.
 # An archive over 15 MiB (a returned file may have 16) is split into OUT.tgz.00, .01, ...;
 # `cat OUT.tgz.* > OUT.tgz` joins them.
 set -euo pipefail
