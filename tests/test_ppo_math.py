@@ -33,6 +33,66 @@ def test_gae_matches_numpy():
     np.testing.assert_allclose(np.asarray(ret), ref_ret, rtol=1e-5, atol=1e-5)
 
 
+def numpy_finite_horizon_gae(rewards, values, next_values, dones, terminated, gamma, lam):
+    """From the definition: at each step, the lam^(n-1)-weighted mean of the n-step returns
+    that end by its episode's or the rollout's end, minus V."""
+    T, N = rewards.shape
+    adv = np.zeros((T, N))
+    for i in range(N):
+        for t in range(T):
+            end = t
+            while end < T - 1 and not dones[end, i]:
+                end += 1
+            weighted, weights = 0.0, 0.0
+            for n in range(1, end - t + 2):
+                last = t + n - 1
+                g = sum(gamma**k * rewards[t + k, i] for k in range(n))
+                g += gamma**n * (1 - terminated[last, i]) * next_values[last, i]
+                weighted += lam ** (n - 1) * g
+                weights += lam ** (n - 1)
+            adv[t, i] = weighted / weights - values[t, i]
+    return adv, adv + values
+
+
+def test_finite_horizon_gae_matches_its_definition_and_standard_gae_far_from_the_end():
+    rng = np.random.default_rng(2)
+    T, N = 23, 4
+    rewards, values, next_values = (rng.normal(size=(T, N)) for _ in range(3))
+    dones = (rng.random((T, N)) < 0.15).astype(np.float32)
+    terminated = dones * (rng.random((T, N)) < 0.5)
+    args = tuple(jnp.asarray(x) for x in (rewards, values, next_values, dones, terminated))
+    adv, ret = compute_gae(*args, 0.8, 0.9, finite_horizon=True)
+    ref_adv, ref_ret = numpy_finite_horizon_gae(rewards, values, next_values, dones, terminated, 0.8, 0.9)
+    np.testing.assert_allclose(np.asarray(adv), ref_adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(ret), ref_ret, rtol=1e-5, atol=1e-5)
+    # It differs from standard GAE where a segment is short...
+    std_adv, _ = compute_gae(*args, 0.8, 0.9)
+    assert np.max(np.abs(np.asarray(adv) - np.asarray(std_adv))) > 1e-2
+    # ...and agrees with it far from every segment's end (lam^180 ~ 6e-9), on a rollout
+    # where, as in a real one, V of the state reached at t is the value at t + 1.
+    rewards, values = rng.normal(size=(2, 200, 2)).astype(np.float32)
+    next_values = np.concatenate([values[1:], rng.normal(size=(1, 2)).astype(np.float32)])
+    no_done = np.zeros((200, 2), np.float32)
+    long = tuple(jnp.asarray(x) for x in (rewards, values, next_values, no_done, no_done))
+    fin, _ = compute_gae(*long, 0.8, 0.9, finite_horizon=True)
+    std, _ = compute_gae(*long, 0.8, 0.9)
+    np.testing.assert_allclose(np.asarray(fin[:20]), np.asarray(std[:20]), rtol=1e-4, atol=1e-4)
+    assert np.max(np.abs(np.asarray(fin[-5:]) - np.asarray(std[-5:]))) > 1e-2
+
+
+def test_the_config_key_reaches_the_trainers_ppo_settings():
+    """`ppo.finite_horizon_gae` goes from the Rust-resolved config into the PpoConfig whose
+    `finite_horizon_gae` the update passes to compute_gae; off unless set."""
+    from pathlib import Path
+
+    from bigrasp import resolve_config
+    from jax_kernels.api import _ppo_config
+
+    smoke = Path(__file__).resolve().parents[1] / "pipelines" / "smoke.toml"
+    assert _ppo_config(resolve_config(smoke, [])).finite_horizon_gae is False
+    assert _ppo_config(resolve_config(smoke, ["ppo.finite_horizon_gae=true"])).finite_horizon_gae is True
+
+
 def test_truncation_bootstraps_and_termination_does_not():
     # One step, done: truncated keeps gamma * V(final), terminated drops it.
     r, v, nv = jnp.array([[1.0]]), jnp.array([[0.0]]), jnp.array([[10.0]])

@@ -33,6 +33,10 @@ class PpoConfig:
     rollout_steps: int = 50
     gamma: float = 0.8
     gae_lambda: float = 0.9
+    # ManiSkill's PPO default (its `finite_horizon_gae`): each step's lambda-return weights
+    # only the n-step returns that fit before its episode or rollout ends, renormalised, so
+    # steps near a rollout's end do not lean on the one bootstrapped return (compute_gae).
+    finite_horizon_gae: bool = False
     clip_coef: float = 0.2
     clip_value_loss: bool = True
     learning_rate: float = 3e-4
@@ -113,14 +117,36 @@ def gaussian_entropy(log_std):
     return jnp.sum(log_std + 0.5 * (1.0 + LOG_2PI), axis=-1)
 
 
-def compute_gae(rewards, values, next_values, dones, terminated, gamma, lam):
+def compute_gae(rewards, values, next_values, dones, terminated, gamma, lam, finite_horizon=False):
     """GAE over a [T, N] rollout.
 
     `next_values[t]` is V of the observation reached at step t (before any auto-reset),
     so a time-limit truncation bootstraps and only `terminated` cuts the value.
     `dones` cuts the advantage recursion at episode boundaries.
+
+    `finite_horizon`: with G(n) the n-step return from step t (bootstrapped as above) and N
+    the steps left before t's episode or the rollout ends, the advantage is
+    sum_n lam^(n-1) G(n) / sum_n lam^(n-1) - V(t) over n = 1..N. Standard GAE gives the
+    last return the weight lam^(N-1) instead, which dominates near the rollout's end. Both
+    agree far from it. Computed backwards as S(t) = c(t) r(t) + gamma V'(t) + gamma lam S(t+1)
+    with c(t) = 1 + lam c(t+1), both sums cut at a done.
     """
-    deltas = rewards + gamma * (1.0 - terminated) * next_values - values
+    bootstrap = (1.0 - terminated) * next_values
+    if finite_horizon:
+
+        def backward_finite(carry, x):
+            s_next, c_next = carry
+            reward, boot, done = x
+            keep = 1.0 - done
+            c = 1.0 + lam * keep * c_next
+            s = c * reward + gamma * boot + gamma * lam * keep * s_next
+            return (s, c), s / c
+
+        zeros = jnp.zeros_like(rewards[0])
+        _, lam_returns = jax.lax.scan(backward_finite, (zeros, zeros), (rewards, bootstrap, dones), reverse=True)
+        return lam_returns - values, lam_returns
+
+    deltas = rewards + gamma * bootstrap - values
 
     def backward(adv_next, x):
         delta, done = x
@@ -220,7 +246,14 @@ def make_ppo_update(policy, value_fn, optimiser, cfg: PpoConfig):
         critic_obs = traj.obs if traj.critic_obs is None else traj.critic_obs
         next_values = value_fn(critic_params, traj.final_obs)
         advantages, returns = compute_gae(
-            traj.reward, traj.value, next_values, traj.done, traj.terminated, cfg.gamma, cfg.gae_lambda
+            traj.reward,
+            traj.value,
+            next_values,
+            traj.done,
+            traj.terminated,
+            cfg.gamma,
+            cfg.gae_lambda,
+            finite_horizon=cfg.finite_horizon_gae,
         )
         flat = jax.tree.map(
             lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]),

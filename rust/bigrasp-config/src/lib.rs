@@ -384,6 +384,9 @@ pub struct PpoConfig {
     pub rollout_steps: u32,
     pub gamma: f64,
     pub gae_lambda: f64,
+    /// ManiSkill's finite-horizon GAE: each step's lambda-return renormalised over the
+    /// n-step returns that end by its episode's or the rollout's end.
+    pub finite_horizon_gae: bool,
     pub clip_coef: f64,
     pub clip_value_loss: bool,
     pub learning_rate: f64,
@@ -417,6 +420,7 @@ impl Default for PpoConfig {
             rollout_steps: 50,
             gamma: 0.8,
             gae_lambda: 0.9,
+            finite_horizon_gae: false,
             clip_coef: 0.2,
             clip_value_loss: true,
             learning_rate: 3e-4,
@@ -1146,6 +1150,16 @@ mod tests {
         let err =
             parse_str(MINIMAL, &["ppo.lr_schedule=\"adaptive_kl\"", "ppo.desired_kl=0.08"]).unwrap_err().to_string();
         assert!(err.contains("`ppo.desired_kl` = 0.08") && err.contains("half of ppo.target_kl"), "{err}");
+    }
+
+    #[test]
+    fn finite_horizon_gae_is_an_opt_in_bool() {
+        assert!(!parse_str(MINIMAL, &[]).unwrap().ppo.finite_horizon_gae);
+        let cfg = parse_str(MINIMAL, &["ppo.finite_horizon_gae=true"]).unwrap();
+        assert!(cfg.ppo.finite_horizon_gae);
+        assert_eq!(parse_str(&cfg.to_toml(), &[]).unwrap(), cfg);
+        let err = parse_str(MINIMAL, &["ppo.finite_horizon_gae=1"]).unwrap_err().to_string();
+        assert!(err.contains("`ppo.finite_horizon_gae`") && err.contains("expected a boolean"), "{err}");
     }
 
     #[test]
