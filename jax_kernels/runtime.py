@@ -18,10 +18,15 @@ _stop_requested = False
 _barriers = 0
 
 
-def install_stop_handlers() -> None:
+def install_stop_handlers() -> int:
     """SIGINT and SIGTERM ask a run to stop: the orchestrator finishes the current
     iteration, checkpoints and exits with code 130. A second SIGINT aborts at once.
-    (Only the CLI calls this, from the main thread.)"""
+    (Only the CLI calls this, from the main thread.)
+
+    Python runs these handlers only when the main thread next runs Python code, which a
+    long compile or a CPU iteration can put off for minutes. So the signal number is also
+    written, at once, to a pipe (`signal.set_wakeup_fd`), and the read end is returned:
+    the CLI acknowledges the signal from its own thread while the iteration goes on."""
     import signal
 
     def ask_to_stop(signum, _frame):
@@ -32,6 +37,10 @@ def install_stop_handlers() -> None:
 
     signal.signal(signal.SIGINT, ask_to_stop)
     signal.signal(signal.SIGTERM, ask_to_stop)
+    read_end, write_end = os.pipe()
+    os.set_blocking(write_end, False)
+    signal.set_wakeup_fd(write_end, warn_on_full_buffer=False)
+    return read_end
 
 
 def stop_requested() -> bool:

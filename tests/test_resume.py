@@ -75,12 +75,14 @@ def reference_ppo(tmp_path_factory):
 
 
 def _stop(proc, sig, path, rows):
-    """Send `sig` once `path` holds `rows` rows; the run finishes the iteration under way,
-    checkpoints it and exits 130. Returns the iterations it reached."""
+    """Send `sig` once `path` holds `rows` rows; the run says so at once, finishes the
+    iteration under way, checkpoints it and exits 130. Returns the iterations it reached."""
     wait_for_rows(proc, path, rows)
     proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 130, stderr
+    # Acknowledged as it arrived (the CLI's own thread), saying what happens next.
+    assert f"{sig.name} received: a training run stops after its current iteration" in stderr, stderr
     summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["interrupted"] is True and rows <= summary["iterations"] < ITERATIONS
     manifest = json.loads((path.parent / "checkpoints" / "latest" / "manifest.json").read_text())

@@ -67,6 +67,44 @@ fn kernel_output(dict: &Bound<'_, PyAny>) -> PyResult<KernelOutput> {
     Ok(out)
 }
 
+/// Say at once that a stop was asked for. The runtime's handlers only run when Python next
+/// gets the main thread (after a compile or a long CPU iteration); `signals` is the read end
+/// of the pipe its wakeup fd writes each signal's number to as the signal arrives.
+#[cfg(unix)]
+fn acknowledge_stop_signals(signals: i32) {
+    use std::io::Read;
+    use std::os::fd::FromRawFd;
+    // SAFETY: the runtime made this pipe for this reader alone and never touches its read end.
+    let mut pipe = unsafe { std::fs::File::from_raw_fd(signals) };
+    let spawned = std::thread::Builder::new().name("stop-signals".into()).spawn(move || {
+        let mut stop_asked = false;
+        let mut signum = [0u8; 1];
+        while let Ok(1) = pipe.read(&mut signum) {
+            // POSIX fixes both numbers.
+            let name = match i32::from(signum[0]) {
+                2 => "SIGINT",
+                15 => "SIGTERM",
+                _ => continue,
+            };
+            if !stop_asked {
+                stop_asked = true;
+                tracing::warn!(
+                    "{name} received: a training run stops after its current iteration and writes a checkpoint \
+                     (`run --resume` goes on from it); a second Ctrl-C aborts without one"
+                );
+            } else if name == "SIGINT" {
+                tracing::warn!("second SIGINT: aborting, without a checkpoint of the current iteration");
+            }
+        }
+    });
+    if let Err(err) = spawned {
+        tracing::debug!("no thread to acknowledge stop signals: {err}");
+    }
+}
+
+#[cfg(not(unix))]
+fn acknowledge_stop_signals(_signals: i32) {}
+
 struct PyBackend;
 
 impl Backend for PyBackend {
@@ -74,7 +112,8 @@ impl Backend for PyBackend {
         with_py(|py| {
             let runtime = py.import(RUNTIME)?;
             runtime.call_method1("configure", (platform,))?;
-            runtime.call_method0("install_stop_handlers")?;
+            let signals: i32 = runtime.call_method0("install_stop_handlers")?.extract()?;
+            acknowledge_stop_signals(signals);
             Ok(())
         })
     }
