@@ -3,12 +3,13 @@
   python bench/physics_drift.py [--task two_robot_pick_cube] [--envs 128] [--iters 6]
                                 [--platform cpu|gpu]
 
-`bench`'s physics part steps every env with uniform random actions in [-1, 1]: every
-joint moves its full +-0.1 rad per control step, in a random walk from the start pose
-(with auto-reset every episode). A policy's actions at PPO's start are much gentler
-(N(0, 0.61), from log-std -0.5). MJX's Newton solver stops when it converges or after
-`opt.iterations`, and a vmapped solve runs until its slowest env stops, so contact-heavy
-poses in a few envs cost the whole batch. For each action distribution this prints one
+`bench`'s physics part steps every env with uniform random actions in [-1, 1], a random
+walk from the start pose (with auto-reset every episode); PPO's first policies act with
+N(0, 0.61) noise (log-std -0.5), clipped. MJX's Newton solver stops when it converges or
+after `opt.iterations`, and a vmapped solve runs until its slowest env stops, so if one
+distribution reached contact-heavy poses more often, the whole batch would pay for it.
+In the forty-second session `bench` timed physics below the full training loop on an
+H200, and this compares the two distributions. For each action distribution this prints one
 JSON line per iteration of `ppo.rollout_steps` (50) control steps: the wall time and the
 mean number of active contacts (distance < 0). (MJX does not write its solver's iteration
 count back into `Data`, so that count cannot be read here.) Run it alone on the machine:
