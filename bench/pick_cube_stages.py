@@ -267,9 +267,9 @@ def main() -> None:
     args = parser.parse_args()
     cfg, trainer = load_base_trainer(args.run_dir, args.checkpoint)
     env = None
-    if args.pushed_starts or args.reach_starts or args.pregrasp_starts or args.held_starts:
-        start = {"pushed_starts": "pushed", "reach_starts": "reach", "pregrasp_starts": "pregrasp", "held_starts": "held"}
-        start = next(f"{v}_start_fraction" for k, v in start.items() if getattr(args, k))
+    starts = {"pushed_starts": "pushed", "reach_starts": "reach", "pregrasp_starts": "pregrasp", "held_starts": "held"}
+    start = next((f"{v}_start_fraction" for k, v in starts.items() if getattr(args, k)), None)
+    if start is not None:
         env = _make_task({**cfg, "task": {**cfg["task"], start: 1.0}}, training=True)
     line = dict(
         run_dir=str(args.run_dir),

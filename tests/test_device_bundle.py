@@ -96,24 +96,16 @@ def test_pack_runs_keeps_what_a_resume_reads_and_drops_the_rest(tmp_path):
     (tmp_path / "runs/no_best/phases.json").write_text('{\n  "base": {\n    "best_checkpoint": null\n  }\n}\n')
     archive = tmp_path / "out.tgz"
     packed = packed_files(archive, tmp_path, "runs")
-    assert packed == {
-        "runs/past/metrics.arrow",
-        "runs/past/checkpoints/latest/manifest.json",
-        "runs/past/checkpoints/latest/portable.npz",
-        "runs/pretraining/checkpoints/pretrain_latest/manifest.json",
-        "runs/pretraining/checkpoints/pretrain_latest/portable.npz",
-        "runs/adapting/checkpoints/best/manifest.json",
-        "runs/adapting/checkpoints/best/portable.npz",
-        "runs/adapting/checkpoints/adapter_latest/manifest.json",
-        "runs/adapting/checkpoints/adapter_latest/portable.npz",
-        "runs/adapting/phases.json",
-        "runs/no_best/checkpoints/latest/manifest.json",
-        "runs/no_best/checkpoints/latest/portable.npz",
-        "runs/no_best/checkpoints/best/manifest.json",
-        "runs/no_best/checkpoints/adapter_latest/manifest.json",
-        "runs/no_best/checkpoints/adapter_latest/portable.npz",
-        "runs/no_best/phases.json",
-    }, packed
+    # Exactly what was made, less what a resume never reads.
+    dropped = {
+        "runs/past/checkpoints/latest/state.npz",
+        "runs/past/checkpoints/.latest.prev/manifest.json",
+        "runs/past/checkpoints/pretrain_latest/portable.npz",
+        "runs/past/checkpoints/pretrain_latest/manifest.json",
+        "runs/adapting/checkpoints/latest/manifest.json",
+        "runs/adapting/checkpoints/latest/portable.npz",
+    }
+    assert packed == set(files) - dropped, packed
     # A single run directory named directly (the carry's form) is handled alike.
     packed = packed_files(archive, tmp_path / "runs", "past")
     assert packed == {

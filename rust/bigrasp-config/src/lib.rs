@@ -720,11 +720,9 @@ impl PipelineConfig {
         if self.task.pushed_start_y != DEFAULT_PUSHED_START_Y
             && !PREGRASP_START_TASKS.contains(&self.task.name.as_str())
         {
-            return Err(range(
-                "task.pushed_start_y",
-                shown,
-                "[0.05, 0.15] (other ranges for two_robot_pick_cube only)",
-            ));
+            let [default_low, default_high] = DEFAULT_PUSHED_START_Y;
+            let allowed = format!("[{default_low}, {default_high}] (other ranges for two_robot_pick_cube only)");
+            return Err(range("task.pushed_start_y", shown, &allowed));
         }
         let p = &self.ppo;
         check!("ppo.rollout_steps", p.rollout_steps, |v| (1..=10_000).contains(&v), "1 to 10000");
@@ -1244,7 +1242,8 @@ mod tests {
         let cfg = parse_str(MINIMAL, &["task.pushed_start_fraction=0.5"]).unwrap();
         assert_eq!(cfg.task.pushed_start_fraction, 0.5);
         // The pre-grasp, held and reach starts: each a share, Pick Cube's PPO training only.
-        for key in ["pregrasp_start_fraction", "held_start_fraction", "reach_start_fraction"] {
+        let keys = ["pregrasp_start_fraction", "held_start_fraction", "reach_start_fraction"];
+        for key in keys {
             for bad in ["-0.1", "-1", "1.5"] {
                 let err = parse_str(MINIMAL, &[&format!("task.{key}={bad}")]).unwrap_err().to_string();
                 assert!(err.contains(&format!("key `task.{key}` = {bad}")) && err.contains("0 to 1"), "{err}");
@@ -1259,13 +1258,7 @@ mod tests {
             );
             let task = parse_str(MINIMAL, &[&set]).unwrap().task;
             let read = [task.pregrasp_start_fraction, task.held_start_fraction, task.reach_start_fraction];
-            let expected = ["pregrasp_start_fraction", "held_start_fraction", "reach_start_fraction"].map(|k| {
-                if k == key {
-                    0.25
-                } else {
-                    0.0
-                }
-            });
+            let expected = keys.map(|k| if k == key { 0.25 } else { 0.0 });
             assert_eq!(read, expected, "{key}");
         }
         // The pushed-start box's y range: ordered, inside [0, 0.2], Pick Cube only.
