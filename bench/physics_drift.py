@@ -1,7 +1,7 @@
 """Does `bench --physics-only` slow down as its random actions drive the arms around?
 
   python bench/physics_drift.py [--task two_robot_pick_cube] [--envs 128] [--iters 6]
-                                [--platform cpu|gpu]
+                                [--platform cpu|gpu] [--rand-beta B]
 
 `bench`'s physics part steps every env with uniform random actions in [-1, 1], a random
 walk from the start pose (with auto-reset every episode); PPO's first policies act with
@@ -13,7 +13,13 @@ H200, and this compares the two distributions. For each action distribution this
 JSON line per iteration of `ppo.rollout_steps` (50) control steps: the wall time and the
 mean number of active contacts (distance < 0). (MJX does not write its solver's iteration
 count back into `Data`, so that count cannot be read here.) Run it alone on the machine:
-the wall times are the measurement.
+the wall times are the measurement. `--rand-beta B` turns domain randomisation on and
+resets every env at ramp factor B.
+
+The answer (forty-third session, H200, 4,096 envs): no. Uniform actions ran 2.25-2.29 s
+per iteration (90.6k env-steps/s), PPO-like ones 2.27-2.39 s. `bench`'s physics rows
+were low because its first timed call compiled a second program (fixed; `bench` now
+reports `physics_programs_compiled`).
 """
 
 from __future__ import annotations
@@ -35,6 +41,12 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=6, help="iterations of 50 control steps")
     parser.add_argument("--platform", default="cpu", choices=["cpu", "gpu"])
     parser.add_argument("--order", default="uniform,policy_start", help="action distributions, in turn")
+    parser.add_argument(
+        "--rand-beta",
+        type=float,
+        default=None,
+        help="with domain randomisation on, at this ramp factor (0: defaults, 1: full ranges); off when not given",
+    )
     args = parser.parse_args()
 
     from jax_kernels.runtime import configure
@@ -45,7 +57,12 @@ def main() -> None:
 
     from jax_kernels.envs import batched_reset, batched_step, make_env
 
-    env = make_env(args.task)
+    if args.rand_beta is None:
+        env, beta = make_env(args.task), 0.0
+    else:
+        # A ramp from step 0 to 1, so that beta is exactly the factor passed to every reset.
+        env = make_env(args.task, randomization=dict(enabled=True, start_step=0, end_step=1))
+        beta = args.rand_beta
     n, size = args.envs, env.spec.action_size
     step = batched_step(env)
     samplers = {
@@ -70,14 +87,15 @@ def main() -> None:
     for name in args.order.split(","):
         sample = samplers[name]
         run = iteration(sample)
-        state = start(jax.random.split(jax.random.PRNGKey(0), n), jnp.zeros(n))
+        state = start(jax.random.split(jax.random.PRNGKey(0), n), jnp.full(n, beta))
         jax.block_until_ready(run(state, jax.random.PRNGKey(99)))  # compile (donates its copy)
-        state = start(jax.random.split(jax.random.PRNGKey(0), n), jnp.zeros(n))
+        state = start(jax.random.split(jax.random.PRNGKey(0), n), jnp.full(n, beta))
         for i in range(args.iters):
             t0 = time.perf_counter()
             state, stats = run(state, jax.random.PRNGKey(i))
             stats = jax.device_get(stats)
-            row = dict(task=args.task, envs=n, actions=name, iteration=i, seconds=time.perf_counter() - t0)
+            seconds = time.perf_counter() - t0
+            row = dict(task=args.task, envs=n, actions=name, rand_beta=args.rand_beta, iteration=i, seconds=seconds)
             row.update({k: float(np.asarray(v)) for k, v in stats.items()})
             print(json.dumps(row), flush=True)
 

@@ -23,7 +23,7 @@ from jax_kernels.agents.sac import SacConfig, make_sac
 from jax_kernels.preference.trainer import BigraspTrainer as BigraspKernels
 from jax_kernels.rma.adaptation import AdaptConfig, make_adaptation
 from jax_kernels.rma.finetune import make_finetune
-from jax_kernels.envs import batched_step, make_env, task_names
+from jax_kernels.envs import batched_reset, batched_step, make_env, task_names
 from jax_kernels.envs.pick_cube import PUSHED_START_Y
 from jax_kernels.runtime import device_description
 
@@ -650,8 +650,11 @@ def _bench_physics(env, n: int, steps: int, iterations: int) -> dict:
 
     physics = jax.jit(physics, donate_argnums=0)
     # With randomisation enabled, bench at the end of the ramp (every range at full width).
-    full_beta = env.rand.beta(np.iinfo(np.int64).max)
-    env_state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), n), full_beta)
+    full_beta = jnp.full(n, env.rand.beta(np.iinfo(np.int64).max))
+    # The trainers' reset program: its states are placed as `physics` returns them. A jitted
+    # `vmap(env.reset)` gave uncommitted arrays, so the first timed call compiled a second
+    # program (inside the timing: the forty-second session's 56k rows against 90k).
+    env_state = jax.jit(batched_reset(env))(jax.random.split(jax.random.PRNGKey(0), n), full_beta)
     t0 = time.perf_counter()
     env_state = jax.block_until_ready(physics(env_state, jax.random.PRNGKey(1)))
     physics_compile = time.perf_counter() - t0
@@ -661,7 +664,12 @@ def _bench_physics(env, n: int, steps: int, iterations: int) -> dict:
     jax.block_until_ready(env_state)
     physics_s = time.perf_counter() - t0
     del env_state
-    return dict(physics_env_steps_per_s=iterations * n * steps / physics_s, physics_compile_s=physics_compile)
+    return dict(
+        physics_env_steps_per_s=iterations * n * steps / physics_s,
+        physics_compile_s=physics_compile,
+        # One, or the timing above included a compile (jit's cache size: private, hence getattr).
+        physics_programs_compiled=getattr(physics, "_cache_size", lambda: None)(),
+    )
 
 
 def _run_iterations(trainer, count: int) -> tuple[float, dict]:

@@ -32,7 +32,9 @@ def install_stop_handlers() -> int:
     def ask_to_stop(signum, _frame):
         global _stop_requested
         if _stop_requested and signum == signal.SIGINT:
-            raise KeyboardInterrupt
+            # Signals that arrive together reach this handler once (CPython keeps one
+            # pending flag per signal), so this is a second Ctrl-C the user meant.
+            raise KeyboardInterrupt("second SIGINT: aborted without a checkpoint of the iteration under way")
         _stop_requested = True
 
     signal.signal(signal.SIGINT, ask_to_stop)

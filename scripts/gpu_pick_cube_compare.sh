@@ -35,7 +35,7 @@ frac=0.45; [ "$base_steps" -gt 0 ] || [ ${#variant[@]} -gt 0 ] || frac=0.9
 frac=${PICK_CUBE_MEM_FRACTION:-$frac}  # less when something else shares the GPU
 # train NAME MEM_FRACTION [--set ...]: one run, stopped (checkpointed) at SHAPED_SECONDS.
 train() {
-  XLA_PYTHON_CLIENT_MEM_FRACTION=$2 timeout --signal=INT "$shaped_s" bigrasp-pipeline --quiet run "$cfg" \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$2 timeout --signal=TERM "$shaped_s" bigrasp-pipeline --quiet run "$cfg" \
     --out "$runs/$1" "${common[@]}" "${@:3}" >"$out/$1.log" 2>&1
 }
 train shaped "$frac" --set task.grasp_shaping=true &

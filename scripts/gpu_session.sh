@@ -60,8 +60,11 @@ for spec in "$@"; do
   extra=()
   [[ "$spec" == *::* ]] && read -r -a extra <<<"${spec#*::}"
   # --preserve-status: a run stopped by the limit exits 130 (checkpointed), a failed one
-  # its own status; --kill-after: one that hangs after the interrupt is killed (137).
-  limit=(); [ "$learn" -gt 0 ] && limit=(timeout --preserve-status --signal=INT --kill-after=120 "$learn")
+  # its own status; --kill-after: one that hangs after the stop is killed (137). SIGTERM,
+  # not SIGINT: `timeout` signals its child and then its own process group, and a second
+  # SIGINT aborts a run without its checkpoint (the forty-third session lost an iteration
+  # of two runs so); a second SIGTERM changes nothing.
+  limit=(); [ "$learn" -gt 0 ] && limit=(timeout --preserve-status --signal=TERM --kill-after=120 "$learn")
   dir="$out/$(basename "$cfg" .toml)-$i"
   # Any phase's checkpoint: a run cut in pretraining holds only `pretrain_latest`, one
   # carried from adaptation may hold no base `latest` (scripts/pack_runs.sh).

@@ -74,11 +74,13 @@ def reference_ppo(tmp_path_factory):
     return out
 
 
-def _stop(proc, sig, path, rows):
-    """Send `sig` once `path` holds `rows` rows; the run says so at once, finishes the
-    iteration under way, checkpoints it and exits 130. Returns the iterations it reached."""
+def _stop(proc, sig, path, rows, times=1):
+    """Send `sig` `times` times back to back once `path` holds `rows` rows; the run says
+    so at once, finishes the iteration under way, checkpoints it and exits 130. Returns
+    the iterations it reached."""
     wait_for_rows(proc, path, rows)
-    proc.send_signal(sig)
+    for _ in range(times):
+        proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 130, stderr
     # Acknowledged as it arrived (the CLI's own thread), saying what happens next.
@@ -91,13 +93,15 @@ def _stop(proc, sig, path, rows):
 
 
 def test_stops_and_a_sigkill_resume_to_the_uninterrupted_metrics(reference_ppo, tmp_path):
-    """One run stopped by SIGTERM, its resume stopped by SIGINT, the next resume killed
+    """One run stopped by SIGTERM (twice), its resume stopped by SIGINT, the next resume killed
     with SIGKILL and its newest checkpoint damaged: the last resume falls back to the
     previous checkpoint and ends with the uninterrupted run's metrics, bit for bit."""
     out = tmp_path / "interrupted"
     metrics = out / "metrics.arrow"
     proc = start("--json", "run", "pipelines/smoke.toml", "--out", str(out), *PPO_ARGS)
-    after_term = _stop(proc, signal.SIGTERM, metrics, 3)
+    # Twice, as GNU `timeout` signals (its child, then its process group), which is how
+    # scripts/gpu_session.sh stops runs: a second SIGTERM must not abort the checkpoint.
+    after_term = _stop(proc, signal.SIGTERM, metrics, 3, times=2)
     proc = start("--json", "run", "--resume", str(out))
     after_int = _stop(proc, signal.SIGINT, metrics, max(after_term + 2, 6))
     assert after_int < 8, "stopped before the checkpoint at 8, which the kill below needs"

@@ -147,6 +147,19 @@ def adapter_trainer(rma_run):
     return trainer, jax.device_get(base.policy_params)
 
 
+def test_adaptation_envs_start_where_the_ramp_continues(rma_run):
+    """A fresh adaptation phase's envs are drawn at the ramp factor its first iteration
+    trains at (here the base's end of the ramp: 1), not at the defaults: a first rollout
+    on unrandomised envs trained the adapter, and scored it, on the easy case."""
+    from jax_kernels.api import AdaptTrainer
+
+    out, _, config_json = rma_run
+    trainer = AdaptTrainer(config_json, str(out / "checkpoints" / "best"))
+    beta = float(trainer.env.rand.beta(trainer.adapt_cfg.ramp_start_step))
+    assert beta == 1.0
+    np.testing.assert_array_equal(np.asarray(trainer.state.env_state.rand_beta), beta)
+
+
 def test_adapter_learns_to_predict_the_frozen_encoder(adapter_trainer):
     trainer, base_params = adapter_trainer
     first = jax.device_get(trainer.state.adapter_vars)

@@ -82,7 +82,12 @@ def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig, env_layout: 
 
     def init(key, policy_params):
         k_adapter, k_env, key = jax.random.split(key, 3)
-        env_state = batched_reset(env)(jax.random.split(k_env, cfg.num_envs))
+        # Drawn where the ramp starts, as every later reset is. At the defaults (beta 0),
+        # the first rollout of a phase that continues a full ramp ran on unrandomised envs:
+        # the forty-third session's Lift adapter succeeded in 0.90-0.96 of them, 0.58-0.79
+        # of the randomised ones.
+        betas = jnp.full(cfg.num_envs, env.rand.beta(cfg.ramp_start_step), jnp.float32)
+        env_state = batched_reset(env)(jax.random.split(k_env, cfg.num_envs), betas)
         depth = env_state.depth[:1] if cfg.use_depth else None
         adapter_vars = adapter.init(k_adapter, env_state.history[:1], depth)
         opt_state = optimiser.init(adapter_vars["params"])

@@ -83,7 +83,9 @@ def make_finetune(
 
     def init(key, actor_params, critic_params, adapter_vars):
         k_env, key = jax.random.split(key)
-        env_state = batched_reset(env)(jax.random.split(k_env, cfg.num_envs))
+        # Drawn where the ramp starts, as every later reset is (not at the defaults).
+        betas = jnp.full(cfg.num_envs, env.rand.beta(ramp_start_step), jnp.float32)
+        env_state = batched_reset(env)(jax.random.split(k_env, cfg.num_envs), betas)
         opt_state = optimiser.init((actor_params, critic_params))
         held = predict(adapter_vars, env_state)
         return FinetuneState(

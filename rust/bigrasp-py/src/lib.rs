@@ -92,8 +92,11 @@ fn acknowledge_stop_signals(signals: i32) {
                     "{name} received: a training run stops after its current iteration and writes a checkpoint \
                      (`run --resume` goes on from it); a second Ctrl-C aborts without one"
                 );
-            } else if name == "SIGINT" {
-                tracing::warn!("second SIGINT: aborting, without a checkpoint of the current iteration");
+            } else {
+                // Not "aborting": signals that arrive before Python's handler runs count as
+                // one there (GNU `timeout` sends two at once, to its child and to its process
+                // group), so only the runtime knows whether this one aborts, and says so.
+                tracing::debug!("{name} again: a second Ctrl-C after the first was handled aborts the run");
             }
         }
     });
