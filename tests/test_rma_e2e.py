@@ -363,3 +363,39 @@ def test_inconsistent_rma_configs_exit_2_and_create_nothing(tmp_path, overrides,
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr, proc.stderr
     assert not out.exists()
+
+
+def test_base_from_trains_a_new_adapter_on_another_runs_base_policy(rma_run, tmp_path):
+    """`run CONFIG --base-from RUN`: the base phase is RUN's (its chosen checkpoint, tables
+    and phases.json entry, copied), and this config's adaptation trains a new adapter on it."""
+    out, summary, _ = rma_run
+    new = tmp_path / "new_adapter"
+    args = ("--quiet", "--json", "run", "pipelines/smoke_rma.toml", "--base-from", str(out), "--out", str(new))
+    result = json.loads(cli(*args, "--set", "finetune.enabled=false").stdout.strip().splitlines()[-1])
+    source_phases = json.loads((out / "phases.json").read_text())
+    phases = json.loads((new / "phases.json").read_text())
+    assert phases["base"] == source_phases["base"] and phases["adaptation"]["iterations"] == 2
+    assert phases.get("finetune") is None
+    assert result["iterations"] == summary["iterations"] and result["best_success_once"] == summary["best_success_once"]
+    for name in ("manifest.json", "portable.npz"):
+        assert (new / "checkpoints" / "best" / name).read_bytes() == (out / "checkpoints" / "best" / name).read_bytes()
+    assert len(_rows(new / "metrics.arrow")) == len(_rows(out / "metrics.arrow"))
+    assert [r["iteration"] for r in _rows(new / "adaptation_metrics.arrow")] == [1, 2]
+    assert (new / "checkpoints" / "adapter_latest" / "manifest.json").is_file()
+    assert "base phase taken from another run" in (new / "run.log").read_text()
+
+
+def test_base_from_refuses_a_mismatched_or_unfinished_base_and_leaves_nothing(rma_run, tmp_path):
+    out, _, _ = rma_run
+    new = tmp_path / "refused"
+    args = ("--quiet", "run", "pipelines/smoke_rma.toml", "--out", str(new), "--base-from")
+    proc = cli(*args, str(out), "--set", "encoder.latent_size=4", check=False)
+    assert proc.returncode == 2 and "--base-from" in proc.stderr and "another encoder than" in proc.stderr, proc.stderr
+    assert not new.exists()
+    # A run directory whose base phase never finished.
+    unfinished = tmp_path / "unfinished"
+    unfinished.mkdir()
+    shutil.copy(out / "config.toml", unfinished / "config.toml")
+    proc = cli(*args, str(unfinished), check=False)
+    assert proc.returncode == 2 and "its base phase has not finished" in proc.stderr, proc.stderr
+    assert not new.exists()

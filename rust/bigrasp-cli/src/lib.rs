@@ -145,6 +145,12 @@ struct RunArgs {
     /// config saved in it (tables are cut back to that checkpoint first).
     #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "out", "overrides"])]
     resume: Option<PathBuf>,
+    /// Skip the base phase: take the finished base policy of RUN_DIR (its `best`, else
+    /// `latest` checkpoint, its tables) and go on with this config's adaptation (and
+    /// fine-tuning), e.g. to train another adapter without retraining the base policy.
+    /// The task, `train.algorithm`, `[encoder]` and the hidden sizes must match RUN_DIR's.
+    #[arg(long, value_name = "RUN_DIR", requires = "config")]
+    base_from: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -347,6 +353,17 @@ fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Re
         (None, Some(config)) => {
             // Everything is validated before the run directory exists.
             let cfg = bigrasp_config::load(config, &args.overrides)?;
+            let base_source = match &args.base_from {
+                Some(dir) => {
+                    let source = open_run(dir)?;
+                    let source_cfg = load_run_config(&source, &[])?;
+                    if let Some(why) = bigrasp_orchestrator::base_from_mismatch(&cfg, &source_cfg) {
+                        return Err(BadInput(format!("--base-from {}: {why}", dir.display())).into());
+                    }
+                    Some(source)
+                }
+                None => None,
+            };
             backend.configure(&cfg.run.platform.to_string()).map_err(OrchestratorError::from)?;
             check_task(backend, &cfg, config)?;
             let root = args.out.clone().unwrap_or_else(|| default_run_dir(&cfg.run.name));
@@ -358,12 +375,26 @@ fn cmd_run(cli: &Cli, args: &RunArgs, backend: &dyn Backend, log: &RunLog) -> Re
                 *slot = Some(file);
             }
             tracing::info!(run_dir = %run.root.display(), config = %config.display(), "run started");
+            if let Some(source) = &base_source {
+                match bigrasp_orchestrator::adopt_base_phase(source, &run) {
+                    Ok(checkpoint) => tracing::info!(
+                        source = %source.root.display(), checkpoint, "base phase taken from another run"
+                    ),
+                    Err(err) => {
+                        // The directory was made just now, empty: leave nothing half made.
+                        let _ = std::fs::remove_dir_all(&run.root);
+                        return Err(err.into());
+                    }
+                }
+            }
             (cfg, run)
         }
         (None, None) => return Err(BadInput("give a pipeline config or --resume RUN_DIR".into()).into()),
     };
     let quiet = cli.quiet || !std::io::stderr().is_terminal();
-    let summary = run_pipeline(backend, &cfg, &run, RunOptions::new(quiet), args.resume.is_some())?;
+    // A run on another's base phase starts as a resume does: the base phase is finished.
+    let resume = args.resume.is_some() || args.base_from.is_some();
+    let summary = run_pipeline(backend, &cfg, &run, RunOptions::new(quiet), resume)?;
     let steps_per_s = summary.base.env_steps_per_s as u64;
     if summary.interrupted {
         tracing::info!(run_dir = %run.root.display(), env_steps_per_s = steps_per_s, "run stopped at a checkpoint; `run --resume` goes on");

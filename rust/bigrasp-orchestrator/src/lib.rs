@@ -864,6 +864,71 @@ pub fn run_training(
     Ok(summary)
 }
 
+/// Why `cfg` cannot build on the finished base phase of `source` (a run made by `run` with
+/// config `source_cfg`), or None: the later phases load its policy's parameters, so the
+/// task, the learner and the encoder must be the same, and there must be a later phase.
+pub fn base_from_mismatch(cfg: &PipelineConfig, source_cfg: &PipelineConfig) -> Option<String> {
+    if !cfg.adaptation.enabled {
+        return Some("needs `adaptation.enabled = true`: the base phase is what it skips".into());
+    }
+    if cfg.preference.enabled {
+        return Some("is for RMA configs; a Bi-GRASP base phase is not taken from another run".into());
+    }
+    let same = [
+        ("task.name", cfg.task.name == source_cfg.task.name),
+        ("train.algorithm", cfg.train.algorithm == source_cfg.train.algorithm),
+        ("encoder", cfg.encoder == source_cfg.encoder),
+        ("ppo.hidden_sizes", cfg.ppo.hidden_sizes == source_cfg.ppo.hidden_sizes),
+        ("sac.hidden_sizes", cfg.sac.hidden_sizes == source_cfg.sac.hidden_sizes),
+    ];
+    let differ: Vec<&str> = same.iter().filter(|(_, ok)| !ok).map(|(key, _)| *key).collect();
+    (!differ.is_empty())
+        .then(|| format!("its base policy was trained with another {} than this config's", differ.join(", ")))
+}
+
+/// Start `run` (just created, empty but for its config) from the finished base phase of
+/// `source`: its chosen checkpoint (`best`, else `latest`), its tables and its entry in
+/// `phases.json`, so that `run_pipeline(.., resume = true)` goes straight to adaptation
+/// (report Algorithm 2 on an existing base policy: a new adapter, depth or length without
+/// retraining the base). Returns the checkpoint's name.
+pub fn adopt_base_phase(source: &RunDir, run: &RunDir) -> Result<&'static str, OrchestratorError> {
+    let phases = FinishedPhases::read(source)?;
+    let Some(base) = phases.base else {
+        return Err(OrchestratorError::Invalid(format!(
+            "{}: its base phase has not finished (no `base` in {PHASES_FILE}); finish it with `run --resume` first",
+            source.root.display()
+        )));
+    };
+    let name = best_or_latest(Some(&base), "best", "latest");
+    let from = source.checkpoint(name);
+    if CheckpointManifest::read(source, name)?.is_none() {
+        return Err(OrchestratorError::Invalid(format!(
+            "{}: the base phase's checkpoint `{name}` is missing or incomplete",
+            from.display()
+        )));
+    }
+    let to = run.checkpoint(name);
+    // Bad input as a whole: the source run directory is what cannot be read.
+    let io = |path: &Path| {
+        let path = path.display().to_string();
+        move |e: std::io::Error| OrchestratorError::Invalid(format!("{path}: {e}"))
+    };
+    std::fs::create_dir_all(&to).map_err(io(&to))?;
+    for entry in std::fs::read_dir(&from).map_err(io(&from))? {
+        let path = entry.map_err(io(&from))?.path();
+        if path.is_file() {
+            std::fs::copy(&path, to.join(path.file_name().unwrap_or_default())).map_err(io(&path))?;
+        }
+    }
+    for (table, target) in [(source.metrics(), run.metrics()), (source.eval(), run.eval())] {
+        if table.is_file() {
+            std::fs::copy(&table, &target).map_err(io(&table))?;
+        }
+    }
+    FinishedPhases { base: Some(base), ..FinishedPhases::default() }.write(run)?;
+    Ok(name)
+}
+
 /// The checkpoint of a finished phase that the next phase builds on: the best evaluation's
 /// when the phase saved one, else its last.
 fn best_or_latest(phase: Option<&PhaseSummary>, best: &'static str, latest: &'static str) -> &'static str {
