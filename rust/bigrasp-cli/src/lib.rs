@@ -148,7 +148,8 @@ struct RunArgs {
     /// Skip the base phase: take the finished base policy of RUN_DIR (its `best`, else
     /// `latest` checkpoint, its tables) and go on with this config's adaptation (and
     /// fine-tuning), e.g. to train another adapter without retraining the base policy.
-    /// The task, `train.algorithm`, `[encoder]` and the hidden sizes must match RUN_DIR's.
+    /// The task, `train.algorithm`, `[encoder]`, the hidden sizes, `task.num_envs`, the steps
+    /// per iteration and `[randomization]` must match RUN_DIR's.
     #[arg(long, value_name = "RUN_DIR", requires = "config")]
     base_from: Option<PathBuf>,
 }

@@ -866,7 +866,9 @@ pub fn run_training(
 
 /// Why `cfg` cannot build on the finished base phase of `source` (a run made by `run` with
 /// config `source_cfg`), or None: the later phases load its policy's parameters, so the
-/// task, the learner and the encoder must be the same, and there must be a later phase.
+/// task, the learner, the encoder and the networks must be the same, and there must be a
+/// later phase. The env steps per iteration and the ramp must be too: the adaptation
+/// continues the base's ramp from its iteration count times this config's batch.
 pub fn base_from_mismatch(cfg: &PipelineConfig, source_cfg: &PipelineConfig) -> Option<String> {
     if !cfg.adaptation.enabled {
         return Some("needs `adaptation.enabled = true`: the base phase is what it skips".into());
@@ -880,6 +882,10 @@ pub fn base_from_mismatch(cfg: &PipelineConfig, source_cfg: &PipelineConfig) -> 
         ("encoder", cfg.encoder == source_cfg.encoder),
         ("ppo.hidden_sizes", cfg.ppo.hidden_sizes == source_cfg.ppo.hidden_sizes),
         ("sac.hidden_sizes", cfg.sac.hidden_sizes == source_cfg.sac.hidden_sizes),
+        ("task.num_envs", cfg.task.num_envs == source_cfg.task.num_envs),
+        ("ppo.rollout_steps", cfg.ppo.rollout_steps == source_cfg.ppo.rollout_steps),
+        ("sac.steps_per_iteration", cfg.sac.steps_per_iteration == source_cfg.sac.steps_per_iteration),
+        ("randomization", cfg.randomization == source_cfg.randomization),
     ];
     let differ: Vec<&str> = same.iter().filter(|(_, ok)| !ok).map(|(key, _)| *key).collect();
     (!differ.is_empty())
