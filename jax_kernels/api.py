@@ -102,6 +102,8 @@ def _make_task(cfg: dict, training: bool = False):
         kwargs["approach_reward"] = False
     if task.get("grasp_shaping"):  # the config allows true for Pick Cube only
         kwargs["grasp_shaping"] = True
+    if task.get("tcp_orientation_obs"):  # the config allows true for Pick Cube only
+        kwargs["tcp_orientation_obs"] = True
     if training:  # the config allows the curricula for some tasks' PPO only
         kwargs.update({key: float(task[key]) for key in START_CURRICULA if task.get(key)})
         # Passed only when moved (the config allows that for Pick Cube only), so that the

@@ -97,6 +97,28 @@ def test_home_pose_tcps_face_each_other_over_the_table(pick_cube_env):
     assert 0.1 < left[2] < 0.25
 
 
+def test_tcp_orientation_obs_appends_both_hands_quaternions(pick_cube_env):
+    """`task.tcp_orientation_obs`: the 61 entries as before, then each hand's orientation
+    (w, x, y, z) as MuJoCo's own kinematics gives it at the reset's joints."""
+    from jax_kernels.envs import make_env
+
+    env = make_env("two_robot_pick_cube", episode_length=6, tcp_orientation_obs=True)
+    assert env.spec.observation_size == pick_cube_env.spec.observation_size + 8 == 69
+    key = jax.random.PRNGKey(3)
+    state, plain = jax.jit(env.reset)(key), jax.jit(pick_cube_env.reset)(key)
+    obs = np.asarray(state.obs)
+    assert obs.shape == (69,)
+    np.testing.assert_array_equal(obs[:61], np.asarray(plain.obs))
+    d = mujoco.MjData(env.model.mj_model)
+    d.qpos[:] = np.asarray(state.data.qpos)
+    mujoco.mj_kinematics(env.model.mj_model, d)
+    for i, arm in enumerate(env.model.arms):
+        hand = env.model.mj_model.site_bodyid[arm.tcp_site]
+        np.testing.assert_allclose(obs[61 + 4 * i : 65 + 4 * i], d.xquat[hand], atol=1e-5)
+    # The arms face each other: their hands' orientations differ.
+    assert not np.allclose(obs[61:65], obs[65:69], atol=1e-2)
+
+
 def _set_cube(state, i, pos):
     env_qpos = state.data.qpos
     c = 18  # cube free joint follows the two arms' 9 + 9 joints

@@ -46,6 +46,8 @@ GOAL_THRESHOLD = 0.025
 STATIC_QVEL = 0.2
 MAX_REWARD = 21.0
 OBS_SIZE = 61
+# `tcp_orientation_obs`: both hands' quaternions after the 61 entries above.
+TCP_ORIENTATION_SIZE = 8
 CUBE_X = (-0.05, 0.05)
 CUBE_Y = (-0.2, -0.1)
 GOAL_X = (-0.05, 0.05)
@@ -192,9 +194,11 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         held_start_fraction: float = 0.0,
         reach_start_fraction: float = 0.0,
         pushed_start_y: tuple[float, float] = PUSHED_START_Y,
+        tcp_orientation_obs: bool = False,
     ):
         self.episode_length = episode_length
         self.grasp_shaping = grasp_shaping
+        self.tcp_orientation_obs = tcp_orientation_obs
         self._set_pushed_start_fraction(pushed_start_fraction)
         self.pregrasp_start_fraction = start_share("pregrasp_start_fraction", pregrasp_start_fraction)
         self.held_start_fraction = start_share("held_start_fraction", held_start_fraction)
@@ -217,10 +221,13 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
             self.held_table = pregrasp_poses(self.model, self.right, seed=1, lift=HELD_LIFT, box_y=self.pushed_start_y)
         self._data_template = self.model.make_data()
         self.spec = self._task_spec(
-            "Left arm pushes a cube across the table, right arm carries it to a goal (handover).", OBS_SIZE
+            "Left arm pushes a cube across the table, right arm carries it to a goal (handover).",
+            OBS_SIZE + (TCP_ORIENTATION_SIZE if tcp_orientation_obs else 0),
         )
 
-    # Pick YCB (a subclass with its own spawn) has no reach, pre-grasp or held starts.
+    # Pick YCB (a subclass with its own spawn) has no reach, pre-grasp or held starts, and
+    # observes its hands' orientations always.
+    tcp_orientation_obs: bool = False
     pregrasp_start_fraction: float = 0.0
     held_start_fraction: float = 0.0
     reach_start_fraction: float = 0.0
@@ -407,6 +414,11 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
             cube - rtcp,
             task.goal - cube,
         ]
+        if self.tcp_orientation_obs:
+            # Both hands' orientations (w, x, y, z), as ManiSkill's two-robot tasks observe
+            # each TCP's pose (and Pick YCB here does): a grasp of a cube at a random yaw
+            # needs the hand's yaw, which the MLP would otherwise have to compute from 7 joints.
+            parts += [data.xquat[self.model.mj_model.site_bodyid[arm.tcp_site]] for arm in (self.left, self.right)]
         return jnp.concatenate(parts).astype(jnp.float32)
 
     def arm_grasping(self, data: mjx.Data, arm) -> jax.Array:

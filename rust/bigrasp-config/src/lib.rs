@@ -311,6 +311,11 @@ pub struct TaskConfig {
     /// grasp box; `jax_kernels/envs/pick_cube.py`). false: FACTS section 1's reward exactly.
     #[serde(default)]
     pub grasp_shaping: bool,
+    /// Pick Cube: observe both hands' orientations (quaternions) too, as ManiSkill's
+    /// two-robot tasks observe each TCP's pose (Pick YCB always does). false: the 61-entry
+    /// observation of the runs up to the forty-third session.
+    #[serde(default)]
+    pub tcp_orientation_obs: bool,
     /// Pick Cube and Pick YCB with PPO, training envs only: the fraction of resets that
     /// start with the object already pushed across the midline (stage 2), so the right arm
     /// practises grasps on an object at rest. Evaluation always spawns as FACTS section 1
@@ -696,6 +701,13 @@ impl PipelineConfig {
             &GRASP_SHAPING_TASKS,
             "the grasp shaping exists in",
         )?;
+        task_switch(
+            "task.tcp_orientation_obs",
+            self.task.tcp_orientation_obs,
+            false,
+            &GRASP_SHAPING_TASKS,
+            "the optional hand orientations exist in",
+        )?;
         // A training-start curriculum: a share in [0, 1], above 0 only for some tasks' PPO.
         let start_curriculum = |key: &str, value: f64, tasks: &[&str]| {
             if !(0.0..=1.0).contains(&value) {
@@ -1024,6 +1036,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
             history_length: 0,
             approach_reward: default_approach_reward(),
             grasp_shaping: false,
+            tcp_orientation_obs: false,
             pushed_start_fraction: 0.0,
             pregrasp_start_fraction: 0.0,
             held_start_fraction: 0.0,
@@ -1228,6 +1241,12 @@ mod tests {
         assert!(err.contains("key `task.grasp_shaping` = true") && err.contains("two_robot_pick_cube"), "{err}");
         let cfg = parse_str(MINIMAL, &["task.grasp_shaping=true"]).unwrap();
         assert!(cfg.task.grasp_shaping);
+        // The optional hand orientations: Pick Cube only (Pick YCB observes them always).
+        let err = parse_str(MINIMAL, &["task.name=\"two_robot_pick_ycb\"", "task.tcp_orientation_obs=true"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("key `task.tcp_orientation_obs` = true") && err.contains("two_robot_pick_cube"), "{err}");
+        assert!(parse_str(MINIMAL, &["task.tcp_orientation_obs=true"]).unwrap().task.tcp_orientation_obs);
         // The pushed-start curriculum: a share, Pick Cube's PPO training only.
         let err = parse_str(MINIMAL, &["task.pushed_start_fraction=1.5"]).unwrap_err().to_string();
         assert!(err.contains("key `task.pushed_start_fraction` = 1.5") && err.contains("0 to 1"), "{err}");
