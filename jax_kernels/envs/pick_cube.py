@@ -11,6 +11,8 @@ Observation (61 floats, index ranges):
   [42:45] cube position                           [45:49] cube quaternion (w, x, y, z)
   [49:52] goal position                           [52:55] cube - left TCP
   [55:58] cube - right TCP                        [58:61] goal - cube
+  with `tcp_orientation_obs` also (69 floats):
+  [61:65] left hand quaternion (w, x, y, z)       [65:69] right hand quaternion
 Action (16): per arm (left, then right) 7 joint deltas and 1 gripper target, all in [-1, 1].
 """
 
