@@ -358,6 +358,10 @@ fn default_pushed_start_y() -> [f64; 2] {
 /// Tasks whose reward has the grasp shaping that `task.grasp_shaping` switches on.
 pub const GRASP_SHAPING_TASKS: [&str; 1] = ["two_robot_pick_cube"];
 
+/// Tasks whose observation can add the hands' orientations (`task.tcp_orientation_obs`);
+/// Pick YCB (and the Lift tasks built on it) and Stack Cube observe them always.
+pub const TCP_ORIENTATION_TASKS: [&str; 1] = ["two_robot_pick_cube"];
+
 /// The handover tasks whose training envs can start with the object pushed across
 /// (`task.pushed_start_fraction`).
 pub const PUSHED_START_TASKS: [&str; 2] = ["two_robot_pick_cube", "two_robot_pick_ycb"];
@@ -705,7 +709,7 @@ impl PipelineConfig {
             "task.tcp_orientation_obs",
             self.task.tcp_orientation_obs,
             false,
-            &GRASP_SHAPING_TASKS,
+            &TCP_ORIENTATION_TASKS,
             "the optional hand orientations exist in",
         )?;
         // A training-start curriculum: a share in [0, 1], above 0 only for some tasks' PPO.
