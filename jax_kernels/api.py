@@ -324,10 +324,32 @@ class _Trainer:
         _save_leaves(self.state, {k: getattr(self, k) for k in self._counters}, directory)
 
     def load_checkpoint(self, directory: str) -> None:
+        portable = not os.path.exists(os.path.join(directory, CHECKPOINT_FILE))
         self.state, counters = _load_leaves(self.state, directory, self._shardings, self._counters)
         for k in self._counters:
             if k in counters:
                 setattr(self, k, type(getattr(self, k))(counters[k]))
+        if portable and self._training_env is not None:
+            self._redraw_env_states()
+
+    # The env a base trainer's training envs reset with (None: a trainer whose fresh env
+    # states already start where its ramp stands, or that has none).
+    _training_env = None
+
+    def _redraw_env_states(self) -> None:
+        """A portable checkpoint holds no env states, so the trainer's own fresh ones stand,
+        drawn at the ramp's start (beta 0): one rollout of a resumed late run would run on
+        unrandomised envs. Draw them again, from their own keys, where the ramp stands now,
+        and placed as the iteration's output places them (so nothing compiles twice)."""
+        env, state = self._training_env, self.state
+        beta = env.rand.beta(self.global_env_steps)
+        layout = self._shardings.env_state if self._shardings is not None else None
+
+        def redraw(keys):
+            return batched_reset(env)(keys, jnp.full(keys.shape[0], beta, jnp.float32))
+
+        env_state = jax.jit(redraw, out_shardings=layout)(state.env_state.key)
+        self.state = state.replace(env_state=env_state)
 
     def load_parameters(self, directory: str) -> None:
         """Of an abstract trainer: every portable leaf of a checkpoint (full or portable) as
@@ -382,6 +404,7 @@ class PpoTrainer(_Trainer):
         self.actor, _, init, train_iteration, evaluate = make_ppo(
             train_env, self.ppo_cfg, env_layout=data_parallel_envs, eval_env=self.env
         )
+        self._training_env = train_env
         seed = int(cfg["run"]["seed"])
         self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
         self._build_data_parallel(init, train_iteration, self.ppo_cfg.num_envs)
@@ -409,6 +432,7 @@ class SacTrainer(_Trainer):
         self.sac_cfg = SacConfig.from_pipeline(cfg)
         self.eval_envs = int(cfg["eval"]["num_envs"])
         self.actor, _, init, train_iteration, evaluate = make_sac(self.env, self.sac_cfg, env_layout=data_parallel_envs)
+        self._training_env = self.env
         seed = int(cfg["run"]["seed"])
         self._train_key, self._eval_key = jax.random.split(jax.random.PRNGKey(seed))
         self._build_data_parallel(init, train_iteration, self.sac_cfg.num_envs)

@@ -311,3 +311,35 @@ def test_disk_full_stops_with_a_clear_error_and_keeps_the_last_checkpoint(tmp_pa
     assert manifest["iteration"] == 4
     proc = cli("--json", "run", "--resume", str(copy))
     assert json.loads(proc.stdout.strip().splitlines()[-1])["iterations"] == ITERATIONS
+
+
+def test_a_portable_resume_redraws_its_envs_where_the_ramp_stands(reference_ppo, tmp_path):
+    """A portable checkpoint holds no env states. The resumed trainer's fresh ones were drawn
+    at the ramp's start (beta 0), so one rollout of a late run ran on unrandomised envs;
+    they are drawn again at the checkpoint's ramp factor, placed so that the training
+    iteration runs the program it compiled."""
+    import tomllib
+
+    import jax
+    import numpy as np
+
+    from jax_kernels.api import CHECKPOINT_FILE, PpoTrainer
+
+    cfg = tomllib.loads((reference_ppo / "config.toml").read_text())
+    # A ramp over the first iteration's env steps: full from iteration 1 on.
+    cfg["randomization"].update(enabled=True, start_step=0, end_step=1)
+    config_json = json.dumps(cfg)
+    trainer = PpoTrainer(config_json)
+    trainer.train_iteration()
+    trainer.save_checkpoint(str(tmp_path))
+    (tmp_path / CHECKPOINT_FILE).unlink()
+    resumed = PpoTrainer(config_json)
+    fresh = resumed.state.env_state
+    assert float(np.asarray(fresh.rand_beta).max()) == 0.0 == float(np.abs(np.asarray(fresh.obs_noise)).max())
+    resumed.load_checkpoint(str(tmp_path))
+    redrawn = resumed.state.env_state
+    np.testing.assert_array_equal(np.asarray(redrawn.rand_beta), 1.0)
+    # Drawn at that factor, not only labelled: the per-episode observation noise is on.
+    assert float(np.abs(np.asarray(redrawn.obs_noise)).max()) > 0.0
+    jax.block_until_ready(resumed.train_iteration())
+    assert resumed._train_iteration._cache_size() == 1

@@ -963,7 +963,8 @@ fn load_resume_point(
                     tracing::warn!(
                         checkpoint = name,
                         "portable checkpoint (no state.npz): networks, optimisers, keys and counters \
-                         resume; env states start afresh and any replay buffer starts empty"
+                         resume; env states are drawn afresh where the randomisation ramp stands, and any \
+                         replay buffer starts empty"
                     );
                 }
                 return Ok(Some(m));
