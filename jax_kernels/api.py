@@ -23,7 +23,7 @@ from jax_kernels.agents.sac import SacConfig, make_sac
 from jax_kernels.preference.trainer import BigraspTrainer as BigraspKernels
 from jax_kernels.rma.adaptation import AdaptConfig, make_adaptation
 from jax_kernels.rma.finetune import make_finetune
-from jax_kernels.envs import batched_reset, batched_step, make_env, task_names
+from jax_kernels.envs import batched_reset_at, batched_step, make_env, task_names
 from jax_kernels.envs.pick_cube import PUSHED_START_Y
 from jax_kernels.runtime import device_description
 
@@ -344,11 +344,7 @@ class _Trainer:
         env, state = self._training_env, self.state
         beta = env.rand.beta(self.global_env_steps)
         layout = self._shardings.env_state if self._shardings is not None else None
-
-        def redraw(keys):
-            return batched_reset(env)(keys, jnp.full(keys.shape[0], beta, jnp.float32))
-
-        env_state = jax.jit(redraw, out_shardings=layout)(state.env_state.key)
+        env_state = jax.jit(lambda keys: batched_reset_at(env, keys, beta), out_shardings=layout)(state.env_state.key)
         self.state = state.replace(env_state=env_state)
 
     def load_parameters(self, directory: str) -> None:
@@ -676,11 +672,11 @@ def _bench_physics(env, n: int, steps: int, iterations: int) -> dict:
 
     physics = jax.jit(physics, donate_argnums=0)
     # With randomisation enabled, bench at the end of the ramp (every range at full width).
-    full_beta = jnp.full(n, env.rand.beta(np.iinfo(np.int64).max))
+    full_beta = env.rand.beta(np.iinfo(np.int64).max)
     # The trainers' reset program: its states are placed as `physics` returns them. A jitted
     # `vmap(env.reset)` gave uncommitted arrays, so the first timed call compiled a second
     # program (inside the timing: the forty-second session's 56k rows against 90k).
-    env_state = jax.jit(batched_reset(env))(jax.random.split(jax.random.PRNGKey(0), n), full_beta)
+    env_state = jax.jit(lambda keys: batched_reset_at(env, keys, full_beta))(jax.random.split(jax.random.PRNGKey(0), n))
     t0 = time.perf_counter()
     env_state = jax.block_until_ready(physics(env_state, jax.random.PRNGKey(1)))
     physics_compile = time.perf_counter() - t0

@@ -151,10 +151,16 @@ def batched_reset(env):
     return getattr(env, "batched_reset", None) or jax.vmap(env.reset)
 
 
+def batched_reset_at(env, keys: jax.Array, beta) -> "EnvState":
+    """`batched_reset(env)` of one env per key, every one at ramp factor `beta` (a scalar):
+    what a phase's fresh envs need to start where its randomisation ramp stands."""
+    return batched_reset(env)(keys, jnp.full(keys.shape[0], beta, jnp.float32))
+
+
 def batched_step(env):
     """`env.step` over a leading env axis: `make_env`'s one-pass batched trace (which
     resets lazily), or `vmap(env.step)` for an env built otherwise."""
     return getattr(env, "batched_step", None) or jax.vmap(env.step)
 
 
-__all__ = ["EnvState", "TaskSpec", "batched_reset", "batched_step", "make_env", "task_names"]
+__all__ = ["EnvState", "TaskSpec", "batched_reset", "batched_reset_at", "batched_step", "make_env", "task_names"]

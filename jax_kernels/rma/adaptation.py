@@ -23,7 +23,7 @@ import optax
 from flax import struct
 
 from jax_kernels.agents.evaluation import evaluate_episodes
-from jax_kernels.envs import batched_reset, batched_step
+from jax_kernels.envs import batched_reset_at, batched_step
 from jax_kernels.rma.networks import Adapter
 from jax_kernels.rma.policy import z_hat_refresh_due
 
@@ -86,8 +86,7 @@ def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig, env_layout: 
         # the first rollout of a phase that continues a full ramp ran on unrandomised envs:
         # the forty-third session's Lift adapter succeeded in 0.90-0.96 of them, 0.58-0.79
         # of the randomised ones.
-        betas = jnp.full(cfg.num_envs, env.rand.beta(cfg.ramp_start_step), jnp.float32)
-        env_state = batched_reset(env)(jax.random.split(k_env, cfg.num_envs), betas)
+        env_state = batched_reset_at(env, jax.random.split(k_env, cfg.num_envs), env.rand.beta(cfg.ramp_start_step))
         depth = env_state.depth[:1] if cfg.use_depth else None
         adapter_vars = adapter.init(k_adapter, env_state.history[:1], depth)
         opt_state = optimiser.init(adapter_vars["params"])

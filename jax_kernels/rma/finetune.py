@@ -32,7 +32,7 @@ from jax_kernels.agents.ppo import (
     make_ppo_update,
     rollout_metrics,
 )
-from jax_kernels.envs import batched_reset, batched_step
+from jax_kernels.envs import batched_reset_at, batched_step
 from jax_kernels.rma.policy import network_input, z_hat_refresh_due
 
 
@@ -84,8 +84,7 @@ def make_finetune(
     def init(key, actor_params, critic_params, adapter_vars):
         k_env, key = jax.random.split(key)
         # Drawn where the ramp starts, as every later reset is (not at the defaults).
-        betas = jnp.full(cfg.num_envs, env.rand.beta(ramp_start_step), jnp.float32)
-        env_state = batched_reset(env)(jax.random.split(k_env, cfg.num_envs), betas)
+        env_state = batched_reset_at(env, jax.random.split(k_env, cfg.num_envs), env.rand.beta(ramp_start_step))
         opt_state = optimiser.init((actor_params, critic_params))
         held = predict(adapter_vars, env_state)
         return FinetuneState(
