@@ -163,6 +163,13 @@ def _write_leaves(leaves, counters: dict[str, float], directory: str, portable: 
             os.fsync(f.fileno())
 
 
+def _holds_only_portable(directory: str) -> bool:
+    """The checkpoint in `directory` is `portable.npz` alone (its `state.npz` left behind)."""
+    return not os.path.exists(os.path.join(directory, CHECKPOINT_FILE)) and os.path.exists(
+        os.path.join(directory, PORTABLE_CHECKPOINT_FILE)
+    )
+
+
 def _load_leaves(state, directory: str, shardings=None, counter_names: tuple = ()):
     """(state with the stored leaves, counters); shapes and dtypes must match `state`'s.
     With `shardings` (a tree like the state's) the leaves are placed that way, else as
@@ -170,9 +177,7 @@ def _load_leaves(state, directory: str, shardings=None, counter_names: tuple = (
     sends the values to the others (whose `directory` is not read); `counter_names` are
     the counters sent along."""
     leaves, treedef = jax.tree.flatten(state)
-    portable = not os.path.exists(os.path.join(directory, CHECKPOINT_FILE)) and os.path.exists(
-        os.path.join(directory, PORTABLE_CHECKPOINT_FILE)
-    )
+    portable = _holds_only_portable(directory)
     if portable and jax.process_count() > 1:
         raise ValueError(
             f"{directory}: holds only a portable checkpoint ({PORTABLE_CHECKPOINT_FILE}); "
@@ -324,7 +329,7 @@ class _Trainer:
         _save_leaves(self.state, {k: getattr(self, k) for k in self._counters}, directory)
 
     def load_checkpoint(self, directory: str) -> None:
-        portable = not os.path.exists(os.path.join(directory, CHECKPOINT_FILE))
+        portable = _holds_only_portable(directory)
         self.state, counters = _load_leaves(self.state, directory, self._shardings, self._counters)
         for k in self._counters:
             if k in counters:
