@@ -117,8 +117,11 @@ def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig, env_layout: 
                 z_hat, new_stats = adapter.apply(variables, hist), batch_stats
             return jnp.mean(jnp.sum((z_hat - tgt) ** 2, axis=-1)), new_stats
 
-        def minibatch(carry, batch):
+        def minibatch(carry, indices):
             params, batch_stats, opt_state = carry
+            # Gathered here, one minibatch at a time: a permuted copy of the whole rollout's
+            # histories and depth images would double the phase's largest buffers.
+            batch = jax.tree.map(lambda x: x[indices], (history, depth, target))
             (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch_stats, *batch)
             updates, opt_state = optimiser.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), batch_stats, opt_state), loss
@@ -126,10 +129,7 @@ def make_adaptation(env, actor, latent_size: int, cfg: AdaptConfig, env_layout: 
         def epoch(carry, k):
             perm = jax.random.permutation(k, cfg.batch_size)
             mb = cfg.batch_size // cfg.num_minibatches
-            batches = jax.tree.map(
-                lambda x: x[perm].reshape((cfg.num_minibatches, mb) + x.shape[1:]), (history, depth, target)
-            )
-            return jax.lax.scan(minibatch, carry, batches)
+            return jax.lax.scan(minibatch, carry, perm.reshape((cfg.num_minibatches, mb)))
 
         key, k_update = jax.random.split(state.key)
         carry = (state.adapter_vars["params"], state.adapter_vars.get("batch_stats"), state.opt_state)
