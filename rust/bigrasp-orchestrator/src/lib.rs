@@ -18,9 +18,10 @@ use bigrasp_store::{
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
-/// A failure inside the kernels, with the Python traceback when there is one.
+/// A failure inside the kernels, with the Python traceback when there is one. An
+/// out-of-memory failure's message says what to lower.
 #[derive(Debug, Clone, thiserror::Error)]
-#[error("{message}")]
+#[error("{message}{}", out_of_memory_hint(.message))]
 pub struct KernelError {
     pub message: String,
     pub traceback: Option<String>,
@@ -29,6 +30,18 @@ pub struct KernelError {
 impl KernelError {
     pub fn new(message: impl Into<String>) -> Self {
         Self { message: message.into(), traceback: None }
+    }
+}
+
+/// XLA's word for an allocation the device could not make: its message names only the bytes.
+fn out_of_memory_hint(message: &str) -> &'static str {
+    if message.contains("RESOURCE_EXHAUSTED") {
+        "\nhint: the device ran out of memory. A phase's memory grows with `task.num_envs` times its \
+         rollout steps; the update's with the minibatch, so more minibatches (`ppo.num_minibatches`, \
+         `adaptation.num_minibatches`: the depth adapter's convolutions are the largest) need less. Runs \
+         sharing a GPU each get XLA_PYTHON_CLIENT_MEM_FRACTION of it (JAX's default 0.75)."
+    } else {
+        ""
     }
 }
 
@@ -1382,6 +1395,19 @@ pub fn evaluate_checkpoint(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_out_of_memory_kernel_error_says_what_to_lower() {
+        // XLA's own line, as the CPU gave it for the adaptation phase's 26 GB buffer.
+        let oom = KernelError::new("JaxRuntimeError: RESOURCE_EXHAUSTED: Out of memory allocating 26161578808 bytes.");
+        let shown = OrchestratorError::Kernel(oom).to_string();
+        assert!(shown.starts_with("kernel failed: JaxRuntimeError: RESOURCE_EXHAUSTED"), "{shown}");
+        for names in ["task.num_envs", "adaptation.num_minibatches", "XLA_PYTHON_CLIENT_MEM_FRACTION"] {
+            assert!(shown.contains(names), "{shown}");
+        }
+        let other = KernelError::new("ValueError: no such task").to_string();
+        assert_eq!(other, "ValueError: no such task", "other failures carry no memory hint");
+    }
 
     #[test]
     fn eval_summary_means_and_std() {
