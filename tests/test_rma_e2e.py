@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import json
 import math
+import pathlib
 import shutil
+import subprocess
+import sys
 import tomllib
 
 import jax
@@ -399,3 +402,22 @@ def test_base_from_refuses_a_mismatched_or_unfinished_base_and_leaves_nothing(rm
     proc = cli(*args, str(unfinished), check=False)
     assert proc.returncode == 2 and "its base phase has not finished" in proc.stderr, proc.stderr
     assert not new.exists()
+
+
+def test_adaptation_memory_reports_the_compiled_iteration_with_the_overrides(rma_run):
+    out, _, _ = rma_run
+    script = pathlib.Path(__file__).resolve().parents[1] / "bench" / "adaptation_memory.py"
+    proc = subprocess.run(
+        [sys.executable, str(script), str(out), "--set", "adaptation.num_minibatches=4"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert (report["num_envs"], report["rollout_steps"], report["num_minibatches"]) == (8, 10, 4)
+    # The compiled iteration holds at least the rollout's stored histories and privileged vectors.
+    assert report["rollout_sample_bytes"] > 0 and report["temp_bytes"] >= report["rollout_sample_bytes"], report
+    bad = subprocess.run(
+        [sys.executable, str(script), str(out), "--set", "adaptation.num_minibatches=0"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert bad.returncode != 0 and "adaptation.num_minibatches" in bad.stderr, bad.stderr
