@@ -7,8 +7,9 @@ for a GPU (or a share of one) before spending device time.
 RUN_DIR holds a finished base phase (its `config.toml` and `checkpoints/best` or `latest`);
 `--set` changes the adaptation's settings as `run --base-from RUN_DIR --set ...` would (the
 task's too, e.g. `task.depth_cameras=true`). Prints one JSON line: XLA's temporary, argument
-and output bytes of the compiled iteration, and the rollout's stored samples among them. The compiler is the platform's: a CPU figure is an
-estimate of the GPU's (the forty-fourth session's Lift YCB rows, docs/benchmarks.md).
+and output bytes of the compiled iteration, and the rollout's stored samples among them. The
+compiler is the platform's: a CPU figure is an estimate of the GPU's (docs/benchmarks.md,
+forty-fourth session).
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ def main() -> None:
     env_state = trainer.state.env_state
     # What the rollout stores for the update: every step's history, depth images and
     # privileged vector (a lower bound of the temporary bytes).
-    per_env = sum(x.size // x.shape[0] * x.dtype.itemsize for x in (env_state.history, env_state.depth, env_state.privileged))
+    stored = (env_state.history, env_state.depth, env_state.privileged)
+    per_env = sum(x.size // x.shape[0] * x.dtype.itemsize for x in stored)
     print(
         json.dumps(
             dict(
