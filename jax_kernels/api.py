@@ -346,11 +346,18 @@ class _Trainer:
         drawn at the ramp's start (beta 0): one rollout of a resumed late run would run on
         unrandomised envs. Draw them again, from their own keys, where the ramp stands now,
         and placed as the iteration's output places them (so nothing compiles twice)."""
-        env, state = self._training_env, self.state
+        env = self._training_env
         beta = env.rand.beta(self.global_env_steps)
         layout = self._shardings.env_state if self._shardings is not None else None
-        env_state = jax.jit(lambda keys: batched_reset_at(env, keys, beta), out_shardings=layout)(state.env_state.key)
-        self.state = state.replace(env_state=env_state)
+        keys = self._env_states().key
+        self._set_env_states(jax.jit(lambda k: batched_reset_at(env, k, beta), out_shardings=layout)(keys))
+
+    # Where the training envs' states lie in `state` (Bi-GRASP keeps them inside its SAC state).
+    def _env_states(self):
+        return self.state.env_state
+
+    def _set_env_states(self, env_state) -> None:
+        self.state = self.state.replace(env_state=env_state)
 
     def load_parameters(self, directory: str) -> None:
         """Of an abstract trainer: every portable leaf of a checkpoint (full or portable) as
@@ -459,6 +466,13 @@ class BigraspTrainer(BigraspKernels, _Trainer):
     def __init__(self, config_json: str, abstract: bool = False):
         self._abstract = abstract
         BigraspKernels.__init__(self, config_json, _make_task, abstract=abstract)
+        self._training_env = self.env
+
+    def _env_states(self):
+        return self.state.sac.env_state
+
+    def _set_env_states(self, env_state) -> None:
+        self.state = self.state.replace(sac=self.state.sac.replace(env_state=env_state))
 
 
 def make_trainer(config_json: str, abstract: bool = False):

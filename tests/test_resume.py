@@ -343,3 +343,32 @@ def test_a_portable_resume_redraws_its_envs_where_the_ramp_stands(reference_ppo,
     assert float(np.abs(np.asarray(redrawn.obs_noise)).max()) > 0.0
     jax.block_until_ready(resumed.train_iteration())
     assert resumed._train_iteration._cache_size() == 1
+
+
+def test_a_portable_bigrasp_resume_redraws_its_envs_where_the_ramp_stands(smoke_bigrasp_run, tmp_path):
+    """The same for Bi-GRASP, whose env states lie inside its SAC state."""
+    import tomllib
+
+    import jax
+    import numpy as np
+
+    from jax_kernels.api import CHECKPOINT_FILE, BigraspTrainer
+
+    run, _ = smoke_bigrasp_run
+    cfg = tomllib.loads((run / "config.toml").read_text())
+    cfg["randomization"].update(enabled=True, start_step=0, end_step=1)
+    config_json = json.dumps(cfg)
+    trainer = BigraspTrainer(config_json)
+    trainer.train_iteration()
+    trainer.save_checkpoint(str(tmp_path))
+    (tmp_path / CHECKPOINT_FILE).unlink()
+    resumed = BigraspTrainer(config_json)
+    fresh = resumed.state.sac.env_state
+    assert float(np.asarray(fresh.rand_beta).max()) == 0.0 == float(np.abs(np.asarray(fresh.obs_noise)).max())
+    resumed.load_checkpoint(str(tmp_path))
+    assert resumed.phase == "pretrain" and resumed.global_env_steps == trainer.global_env_steps
+    redrawn = resumed.state.sac.env_state
+    np.testing.assert_array_equal(np.asarray(redrawn.rand_beta), 1.0)
+    assert float(np.abs(np.asarray(redrawn.obs_noise)).max()) > 0.0
+    jax.block_until_ready(resumed.train_iteration())
+    assert resumed._step._cache_size() == 1
