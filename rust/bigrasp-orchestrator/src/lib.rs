@@ -1397,6 +1397,14 @@ mod tests {
     use super::*;
 
     #[test]
+    fn json_floats_read_back_exactly() {
+        // A wall time from a run's phases.json that the default parser read one ulp off.
+        let written = 7.587_907_450_999_999_5_f64;
+        let text = serde_json::to_string(&written).expect("a finite float serialises");
+        assert_eq!(serde_json::from_str::<f64>(&text).expect("it parses"), written, "{text}");
+    }
+
+    #[test]
     fn an_out_of_memory_kernel_error_says_what_to_lower() {
         // XLA's own line, as the CPU gave it for the adaptation phase's 26 GB buffer.
         let oom = KernelError::new("JaxRuntimeError: RESOURCE_EXHAUSTED: Out of memory allocating 26161578808 bytes.");
