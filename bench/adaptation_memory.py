@@ -68,7 +68,7 @@ def main() -> None:
                 rollout_steps=a.rollout_steps,
                 num_minibatches=a.num_minibatches,
                 use_depth=a.use_depth,
-                depth_cameras=bool(cfg["task"].get("depth_cameras", False)),
+                depth_rendered=trainer.env.depth is not None,
                 temp_bytes=int(memory.temp_size_in_bytes),
                 rollout_sample_bytes=int(per_env * a.num_envs * a.rollout_steps),
                 argument_bytes=int(memory.argument_size_in_bytes),

@@ -527,6 +527,11 @@ class AdaptTrainer(_DeploymentTrainer):
 
     def __init__(self, config_json: str, base_checkpoint_dir: str, abstract: bool = False):
         cfg = json.loads(config_json)
+        if cfg["adaptation"]["use_depth"] and not cfg["task"].get("depth_cameras"):
+            # The depth adapter's phases render the wrist cameras; the base phase, which never
+            # reads them, need not have paid for them. Its observations are the same either way.
+            cfg["task"]["depth_cameras"] = True
+            config_json = json.dumps(cfg)
         self._abstract = abstract
         # The frozen base policy's parameters, read without building its envs or buffer.
         base = make_trainer(config_json, abstract=True)

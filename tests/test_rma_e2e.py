@@ -355,7 +355,6 @@ def test_finetune_cut_after_its_checkpoint_resumes_to_the_uninterrupted_run(rma_
         (["adaptation.enabled=false"], "key `finetune.enabled` = true"),
         (["encoder.enabled=false"], "key `adaptation.enabled` = true"),
         (["task.history_length=10"], "key `task.history_length` = 10"),
-        (["adaptation.use_depth=true"], "key `adaptation.use_depth` = true"),
         (["adaptation.num_minibatches=3"], "key `adaptation.num_minibatches` = 3"),
     ],
 )
@@ -374,7 +373,9 @@ def test_base_from_trains_a_new_adapter_on_another_runs_base_policy(rma_run, tmp
     out, summary, _ = rma_run
     new = tmp_path / "new_adapter"
     args = ("--quiet", "--json", "run", "pipelines/smoke_rma.toml", "--base-from", str(out), "--out", str(new))
-    result = json.loads(cli(*args, "--set", "finetune.enabled=false").stdout.strip().splitlines()[-1])
+    # A depth adapter on a base phase that rendered no depth: its phase turns the cameras on.
+    depth = ("--set", "adaptation.use_depth=true")
+    result = json.loads(cli(*args, "--set", "finetune.enabled=false", *depth).stdout.strip().splitlines()[-1])
     source_phases = json.loads((out / "phases.json").read_text())
     phases = json.loads((new / "phases.json").read_text())
     assert phases["base"] == source_phases["base"] and phases["adaptation"]["iterations"] == 2
@@ -386,6 +387,13 @@ def test_base_from_trains_a_new_adapter_on_another_runs_base_policy(rma_run, tmp
     assert [r["iteration"] for r in _rows(new / "adaptation_metrics.arrow")] == [1, 2]
     assert (new / "checkpoints" / "adapter_latest" / "manifest.json").is_file()
     assert "base phase taken from another run" in (new / "run.log").read_text()
+    from jax_kernels.api import AdaptTrainer
+
+    config = tomllib.loads((new / "config.toml").read_text())
+    assert config["adaptation"]["use_depth"] and not config["task"]["depth_cameras"]
+    adapter = AdaptTrainer(json.dumps(config), str(new / "checkpoints" / "best"), abstract=True)
+    adapter.load_parameters(str(new / "checkpoints" / "adapter_latest"))
+    assert adapter.env.depth is not None and "depth" in adapter.state.adapter_vars["params"]
 
 
 def test_base_from_refuses_a_mismatched_or_unfinished_base_and_leaves_nothing(rma_run, tmp_path):

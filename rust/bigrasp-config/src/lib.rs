@@ -188,7 +188,8 @@ pub struct AdaptationConfig {
     pub learning_rate: f64,
     pub num_minibatches: u32,
     pub update_epochs: u32,
-    /// Feed both wrist depth images to the adapter (needs task.depth_cameras).
+    /// Feed both wrist depth images to the adapter. The adaptation and fine-tuning phases
+    /// render them even where `task.depth_cameras` is false (the base phase then renders none).
     pub use_depth: bool,
     /// Steps between z_hat refreshes in the asynchronous deployment evaluation (report 4.1.5).
     pub refresh_every: u32,
@@ -918,9 +919,6 @@ impl PipelineConfig {
                     self.task.history_length.to_string(),
                     "at least 45 when adaptation.enabled = true (the report uses 50)",
                 ));
-            }
-            if a.use_depth && !self.task.depth_cameras {
-                return Err(range("adaptation.use_depth", "true".into(), "true only with task.depth_cameras = true"));
             }
             let batch = u64::from(self.task.num_envs) * u64::from(a.rollout_steps);
             if batch % u64::from(a.num_minibatches) != 0 {
