@@ -374,7 +374,8 @@ def test_base_from_trains_a_new_adapter_on_another_runs_base_policy(rma_run, tmp
     new = tmp_path / "new_adapter"
     args = ("--quiet", "--json", "run", "pipelines/smoke_rma.toml", "--base-from", str(out), "--out", str(new))
     # A depth adapter on a base phase that rendered no depth: its phase turns the cameras on.
-    depth = ("--set", "adaptation.use_depth=true")
+    # 8 x 8 images: the 32 x 32 ray caster alone took this test to 200 s of a CI run.
+    depth = ("--set", "adaptation.use_depth=true", "--set", "task.depth_size=8")
     result = json.loads(cli(*args, "--set", "finetune.enabled=false", *depth).stdout.strip().splitlines()[-1])
     source_phases = json.loads((out / "phases.json").read_text())
     phases = json.loads((new / "phases.json").read_text())
