@@ -313,62 +313,57 @@ def test_disk_full_stops_with_a_clear_error_and_keeps_the_last_checkpoint(tmp_pa
     assert json.loads(proc.stdout.strip().splitlines()[-1])["iterations"] == ITERATIONS
 
 
+def _resume_portably_at_full_ramp(trainer_class, run_dir, tmp_path, program: str):
+    """One iteration of `trainer_class` on `run_dir`'s config with a ramp over its first
+    iteration's env steps (full from iteration 1 on), saved as a portable checkpoint only and
+    loaded into a fresh trainer. Checks the fresh env states (at beta 0, no noise drawn) and,
+    after the load, that they were drawn again at beta 1 and that one more iteration runs the
+    program (`program`, the trainer's jitted iteration) it compiled. Returns (trainer, resumed)."""
+    import tomllib
+
+    import jax
+    import numpy as np
+
+    from jax_kernels.api import CHECKPOINT_FILE
+
+    cfg = tomllib.loads((run_dir / "config.toml").read_text())
+    cfg["randomization"].update(enabled=True, start_step=0, end_step=1)
+    config_json = json.dumps(cfg)
+    trainer = trainer_class(config_json)
+    trainer.train_iteration()
+    trainer.save_checkpoint(str(tmp_path))
+    (tmp_path / CHECKPOINT_FILE).unlink()
+    resumed = trainer_class(config_json)
+    fresh = resumed._env_states()
+    assert float(np.asarray(fresh.rand_beta).max()) == 0.0 == float(np.abs(np.asarray(fresh.obs_noise)).max())
+    resumed.load_checkpoint(str(tmp_path))
+    redrawn = resumed._env_states()
+    np.testing.assert_array_equal(np.asarray(redrawn.rand_beta), 1.0)
+    # Drawn at that factor, not only labelled: the per-episode observation noise is on.
+    assert float(np.abs(np.asarray(redrawn.obs_noise)).max()) > 0.0
+    jax.block_until_ready(resumed.train_iteration())
+    assert getattr(resumed, program)._cache_size() == 1
+    return trainer, resumed
+
+
 def test_a_portable_resume_redraws_its_envs_where_the_ramp_stands(reference_ppo, tmp_path):
     """A portable checkpoint holds no env states. The resumed trainer's fresh ones were drawn
     at the ramp's start (beta 0), so one rollout of a late run ran on unrandomised envs;
     they are drawn again at the checkpoint's ramp factor, placed so that the training
     iteration runs the program it compiled."""
-    import tomllib
+    from jax_kernels.api import PpoTrainer
 
-    import jax
-    import numpy as np
-
-    from jax_kernels.api import CHECKPOINT_FILE, PpoTrainer
-
-    cfg = tomllib.loads((reference_ppo / "config.toml").read_text())
-    # A ramp over the first iteration's env steps: full from iteration 1 on.
-    cfg["randomization"].update(enabled=True, start_step=0, end_step=1)
-    config_json = json.dumps(cfg)
-    trainer = PpoTrainer(config_json)
-    trainer.train_iteration()
-    trainer.save_checkpoint(str(tmp_path))
-    (tmp_path / CHECKPOINT_FILE).unlink()
-    resumed = PpoTrainer(config_json)
-    fresh = resumed.state.env_state
-    assert float(np.asarray(fresh.rand_beta).max()) == 0.0 == float(np.abs(np.asarray(fresh.obs_noise)).max())
-    resumed.load_checkpoint(str(tmp_path))
-    redrawn = resumed.state.env_state
-    np.testing.assert_array_equal(np.asarray(redrawn.rand_beta), 1.0)
-    # Drawn at that factor, not only labelled: the per-episode observation noise is on.
-    assert float(np.abs(np.asarray(redrawn.obs_noise)).max()) > 0.0
-    jax.block_until_ready(resumed.train_iteration())
-    assert resumed._train_iteration._cache_size() == 1
+    _, resumed = _resume_portably_at_full_ramp(PpoTrainer, reference_ppo, tmp_path, "_train_iteration")
+    assert resumed._env_states() is resumed.state.env_state
 
 
 def test_a_portable_bigrasp_resume_redraws_its_envs_where_the_ramp_stands(smoke_bigrasp_run, tmp_path):
     """The same for Bi-GRASP, whose env states lie inside its SAC state."""
-    import tomllib
-
-    import jax
-    import numpy as np
-
-    from jax_kernels.api import CHECKPOINT_FILE, BigraspTrainer
+    from jax_kernels.api import BigraspTrainer
 
     run, _ = smoke_bigrasp_run
-    cfg = tomllib.loads((run / "config.toml").read_text())
-    cfg["randomization"].update(enabled=True, start_step=0, end_step=1)
-    config_json = json.dumps(cfg)
-    trainer = BigraspTrainer(config_json)
-    trainer.train_iteration()
-    trainer.save_checkpoint(str(tmp_path))
-    (tmp_path / CHECKPOINT_FILE).unlink()
-    resumed = BigraspTrainer(config_json)
-    fresh = resumed.state.sac.env_state
-    assert float(np.asarray(fresh.rand_beta).max()) == 0.0 == float(np.abs(np.asarray(fresh.obs_noise)).max())
-    resumed.load_checkpoint(str(tmp_path))
-    assert resumed.phase == "pretrain" and resumed.global_env_steps == trainer.global_env_steps
-    redrawn = resumed.state.sac.env_state
-    np.testing.assert_array_equal(np.asarray(redrawn.rand_beta), 1.0)
-    assert float(np.abs(np.asarray(redrawn.obs_noise)).max()) > 0.0
-    jax.block_until_ready(resumed.train_iteration())
-    assert resumed._step._cache_size() == 1
+    trainer, resumed = _resume_portably_at_full_ramp(BigraspTrainer, run, tmp_path, "_step")
+    assert resumed._env_states() is resumed.state.sac.env_state
+    # The counters came back with the load: the redraw's ramp factor is the checkpoint's.
+    steps = trainer.global_env_steps + resumed.env_steps_per_iteration  # the helper trained one more
+    assert resumed.phase == "pretrain" and resumed.global_env_steps == steps
