@@ -40,6 +40,26 @@ ARM_KV = (20.0, 20.0, 4.0, 4.0, 2.0, 2.0, 2.0)
 ARM_DAMPING = (40.0, 40.0, 40.0, 40.0, 2.0, 2.0, 2.0)
 ARM_FORCE_LIMIT = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 ARMATURE = 0.1
+
+
+@dataclass(frozen=True)
+class ArmGains:
+    """The 7 arm joints' position PD: actuator kp and kv, passive joint damping, force limit."""
+
+    kp: tuple[float, ...]
+    kv: tuple[float, ...]
+    damping: tuple[float, ...]
+    force_limit: tuple[float, ...]
+
+
+# mjx_panda's (FACTS section 3): the default of every task.
+MJX_PANDA_GAINS = ArmGains(ARM_KP, ARM_KV, ARM_DAMPING, ARM_FORCE_LIMIT)
+# ManiSkill's pd_joint_delta_pos (FACTS section 1): stiffness 1e3 and damping 1e2 on every joint,
+# force limit 100, here all in the actuator (the integrator is implicit in its kv). One full
+# +1 action then moves every joint 0.3-0.5 of its 0.1 rad delta within a 50 ms control step;
+# mjx_panda's wrist (kp 300, damping 4) moves 0.9-1.0 of it, so exploration noise on the wrist
+# moves the hand 2-3 times as far as in ManiSkill (bench/arm_pd_response.py).
+MANISKILL_GAINS = ArmGains((1000.0,) * 7, (100.0,) * 7, (0.0,) * 7, (100.0,) * 7)
 # Gripper PD as ManiSkill's (stiffness 1e3, damping 1e2, force limit 100; FACTS section 1):
 # a full close command moves each finger at up to 0.5 m/s, 2.5 mm per physics step (a pad
 # cannot tunnel through a 4 cm object), and 2 cm within one control step, so a single
@@ -168,6 +188,7 @@ def arm_body_xml(
     base_yaw: float,
     rgba: str = "0.9 0.9 0.92 1",
     end_effector: Callable[[str, str], str] = panda_hand_xml,
+    gains: ArmGains = MJX_PANDA_GAINS,
 ) -> str:
     """MJCF `<body>` tree of one Panda at `base_pos` rotated `base_yaw` about z.
 
@@ -192,7 +213,7 @@ def arm_body_xml(
         lo, hi = ARM_JOINT_RANGES[j]
         parts.append(f'<body name="{prefix}link{j + 1}" pos="{_fmt(pos)}" quat="{_quat(quat)}" gravcomp="1">')
         parts.append(
-            f'<joint name="{names.arm_joints[j]}" range="{lo} {hi}" damping="{ARM_DAMPING[j]}" '
+            f'<joint name="{names.arm_joints[j]}" range="{lo} {hi}" damping="{gains.damping[j]}" '
             f'armature="{ARMATURE}"/>'
         )
         parts.append(link_geom(j + 1))
@@ -205,7 +226,7 @@ def arm_body_xml(
     return "\n".join(parts)
 
 
-def arm_actuator_xml(prefix: str, fingers: bool = True) -> str:
+def arm_actuator_xml(prefix: str, fingers: bool = True, gains: ArmGains = MJX_PANDA_GAINS) -> str:
     """Position actuators: 7 arm joints, then (if `fingers`) both fingers, driven to one shared target.
 
     `fingers=False` gives the Panda Stick's actuators (no gripper), same arm gains.
@@ -214,10 +235,10 @@ def arm_actuator_xml(prefix: str, fingers: bool = True) -> str:
     lines = []
     for j in range(7):
         lo, hi = ARM_JOINT_RANGES[j]
-        f = ARM_FORCE_LIMIT[j]
+        f = gains.force_limit[j]
         lines.append(
-            f'<position name="{names.arm_actuators[j]}" joint="{names.arm_joints[j]}" kp="{ARM_KP[j]}" '
-            f'kv="{ARM_KV[j]}" ctrlrange="{lo} {hi}" forcerange="{-f} {f}"/>'
+            f'<position name="{names.arm_actuators[j]}" joint="{names.arm_joints[j]}" kp="{gains.kp[j]}" '
+            f'kv="{gains.kv[j]}" ctrlrange="{lo} {hi}" forcerange="{-f} {f}"/>'
         )
     for k, joint in enumerate(names.finger_joints if fingers else ()):
         lines.append(

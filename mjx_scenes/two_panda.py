@@ -21,7 +21,7 @@ import math
 from dataclasses import dataclass, field
 
 from mjx_scenes.mjcf import PAIR_SOLIMP, PAIR_SOLREF, scene_header_xml
-from mjx_scenes.panda import ArmNames, arm_actuator_xml, arm_body_xml
+from mjx_scenes.panda import MJX_PANDA_GAINS, ArmGains, ArmNames, arm_actuator_xml, arm_body_xml
 
 PHYSICS_DT = 0.005
 CONTROL_SUBSTEPS = 10
@@ -58,11 +58,11 @@ def _pair(g1: str, g2: str, condim: int) -> str:
     return f'<pair geom1="{g1}" geom2="{g2}" condim="{condim}" solref="{PAIR_SOLREF}" solimp="{PAIR_SOLIMP}"/>'
 
 
-def build_scene_xml(spec: SceneSpec) -> str:
-    """Full MJCF for two Pandas, the table, the spec's objects and sites."""
+def build_scene_xml(spec: SceneSpec, arm_gains: ArmGains = MJX_PANDA_GAINS) -> str:
+    """Full MJCF for two Pandas (both arms with `arm_gains`), the table, the spec's objects and sites."""
     bodies = [
-        arm_body_xml(LEFT.prefix, LEFT_BASE, math.pi / 2),
-        arm_body_xml(RIGHT.prefix, RIGHT_BASE, -math.pi / 2),
+        arm_body_xml(LEFT.prefix, LEFT_BASE, math.pi / 2, gains=arm_gains),
+        arm_body_xml(RIGHT.prefix, RIGHT_BASE, -math.pi / 2, gains=arm_gains),
     ]
     for obj in spec.objects:
         bodies.append(
@@ -99,8 +99,8 @@ def build_scene_xml(spec: SceneSpec) -> str:
     {chr(10).join("    " + p for p in pairs)}
   </contact>
   <actuator>
-    {arm_actuator_xml(LEFT.prefix)}
-    {arm_actuator_xml(RIGHT.prefix)}
+    {arm_actuator_xml(LEFT.prefix, gains=arm_gains)}
+    {arm_actuator_xml(RIGHT.prefix, gains=arm_gains)}
   </actuator>
 </mujoco>
 """

@@ -119,6 +119,47 @@ def test_tcp_orientation_obs_appends_both_hands_quaternions(pick_cube_env):
     assert not np.allclose(obs[61:65], obs[65:69], atol=1e-2)
 
 
+def test_maniskill_arm_gains_slow_the_wrist_to_maniskills_response_and_still_hold_a_cube(pick_cube_env):
+    """`task.maniskill_arm_gains`: every arm joint of both arms gets ManiSkill's PD (kp 1e3,
+    kv 1e2, no joint damping, force limit 100). One full action then moves every joint
+    0.25-0.55 of its delta within a control step, where mjx_panda's wrist moves about all of
+    it. A cube held in the closed right hand stays held while the arm lifts it."""
+    from jax_kernels.envs import make_env
+    from jax_kernels.envs.two_panda import joint_step_response
+
+    env = make_env("two_robot_pick_cube", episode_length=6, maniskill_arm_gains=True, held_start_fraction=1.0)
+    m = env.model.mj_model
+    for arm in env.model.arms:
+        acts, dofs = np.asarray(arm.ctrl[:7]), np.asarray(arm.qvel[:7])
+        np.testing.assert_array_equal(m.actuator_gainprm[acts, 0], 1000.0)
+        np.testing.assert_array_equal(m.actuator_biasprm[acts, 1:3], [[-1000.0, -100.0]] * 7)
+        np.testing.assert_array_equal(m.actuator_forcerange[acts], [[-100.0, 100.0]] * 7)
+        np.testing.assert_array_equal(m.dof_damping[dofs], 0.0)
+    # The config's key reaches the env; the default keeps mjx_panda's gains.
+    from jax_kernels.api import _make_task
+
+    configured = _make_task({"task": {"name": "two_robot_pick_cube", "maniskill_arm_gains": True}}).model.mj_model
+    np.testing.assert_array_equal(configured.actuator_biasprm[np.asarray(env.right.ctrl[:7]), 2], -100.0)
+    default = pick_cube_env.model.mj_model
+    right_arm = np.asarray(env.right.ctrl[:7])
+    np.testing.assert_array_equal(default.actuator_gainprm[right_arm, 0], [1e3, 1e3, 750, 750, 300, 300, 300])
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    qpos = np.asarray(state.data.qpos)
+    maniskill = [joint_step_response(env.model, 1, qpos, j) for j in range(7)]
+    mjx_panda = [joint_step_response(pick_cube_env.model, 1, qpos, j) for j in range(7)]
+    assert all(0.25 <= r <= 0.55 for r in maniskill), maniskill
+    assert all(r >= 0.85 for r in mjx_panda[4:]), mjx_panda
+    # From held starts, lift with joint 2 for 8 control steps, the right gripper shut (MJX).
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), 2))
+    start_z = np.asarray(states.data.qpos[:, env.cube_qpos + 2])
+    lift = jnp.zeros((2, 16)).at[:, 9].set(-1.0).at[:, 15].set(-1.0)
+    step = jax.jit(jax.vmap(env.step))
+    for _ in range(8):
+        states = step(states.replace(step_count=jnp.zeros(2, jnp.int32)), lift)
+    assert np.asarray(jax.vmap(env.right_grasping)(states.data)).all()
+    assert np.all(np.asarray(states.data.qpos[:, env.cube_qpos + 2]) > start_z + 0.1)
+
+
 def _set_cube(state, i, pos):
     env_qpos = state.data.qpos
     c = 18  # cube free joint follows the two arms' 9 + 9 joints

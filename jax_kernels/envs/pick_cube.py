@@ -41,6 +41,7 @@ from jax_kernels.envs.two_panda import (
     quat_from_yaw,
     tcp_down_ik_step,
 )
+from mjx_scenes.panda import MANISKILL_GAINS, MJX_PANDA_GAINS
 from mjx_scenes.two_panda import CONTROL_DT, PHYSICS_DT, build_scene_xml, pick_cube_spec
 
 CUBE_HALF = 0.02
@@ -197,6 +198,7 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         reach_start_fraction: float = 0.0,
         pushed_start_y: tuple[float, float] = PUSHED_START_Y,
         tcp_orientation_obs: bool = False,
+        maniskill_arm_gains: bool = False,
     ):
         self.episode_length = episode_length
         self.grasp_shaping = grasp_shaping
@@ -210,7 +212,9 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
             raise ValueError(f"pushed_start_y must be (low, high) with 0 <= low < high <= 0.2, got {pushed_start_y}")
         self.pushed_start_y = (low, high)
         self.rand = Randomization.from_config(randomization)
-        self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF)))
+        # ManiSkill's arm PD (mjx_scenes/panda.py) instead of mjx_panda's: slower, overdamped joints.
+        gains = MANISKILL_GAINS if maniskill_arm_gains else MJX_PANDA_GAINS
+        self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF), arm_gains=gains))
         self._setup_sensors(depth_size, history_length)
         self.left, self.right = self.model.arms
         self.cube_body = self.model.body_id("cube")

@@ -97,6 +97,25 @@ def tcp_down_ik_step(m: mujoco.MjModel, d: mujoco.MjData, site: int, cols, targe
     return J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
 
 
+def joint_step_response(model: "TwoPandaModel", arm_index: int, qpos: np.ndarray, joint: int, steps: int = 1) -> float:
+    """The share of the commanded joint delta that joint `joint` of arm `arm_index` moves, in
+    CPU MuJoCo, when a full +1 action on it alone is repeated for `steps` control steps from
+    rest at `qpos` (every other joint held where it is, both grippers open)."""
+    arm = model.arms[arm_index]
+    m = model.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos
+    action = np.zeros(ACTION_SIZE)
+    action[list(GRIPPER_ACTIONS)] = 1.0
+    action[ACTION_PER_ARM * arm_index + joint] = 1.0
+    start = d.qpos[arm.qpos[joint]]
+    for _ in range(steps):
+        d.ctrl[:] = np.asarray(action_to_ctrl(model, jnp.asarray(d.qpos), jnp.asarray(action)))
+        for _ in range(CONTROL_SUBSTEPS):
+            mujoco.mj_step(m, d)
+    return float((d.qpos[arm.qpos[joint]] - start) / (JOINT_DELTA * steps))
+
+
 def physics_step(mjx_model: mjx.Model, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
     """Advance one control step (CONTROL_SUBSTEPS physics steps) with fixed ctrl.
 

@@ -317,6 +317,12 @@ pub struct TaskConfig {
     /// observation of the runs up to the forty-third session.
     #[serde(default)]
     pub tcp_orientation_obs: bool,
+    /// Pick Cube: both arms' joints with ManiSkill's PD (stiffness 1e3, damping 1e2, force
+    /// limit 100 on every joint; FACTS section 1) instead of mjx_panda's gains, whose wrist
+    /// moves 2-3 times as far per action (`mjx_scenes/panda.py`). false: the physics of every
+    /// Pick Cube run up to the forty-fourth session.
+    #[serde(default)]
+    pub maniskill_arm_gains: bool,
     /// Pick Cube and Pick YCB with PPO, training envs only: the fraction of resets that
     /// start with the object already pushed across the midline (stage 2), so the right arm
     /// practises grasps on an object at rest. Evaluation always spawns as FACTS section 1
@@ -362,6 +368,9 @@ pub const GRASP_SHAPING_TASKS: [&str; 1] = ["two_robot_pick_cube"];
 /// Tasks whose observation can add the hands' orientations (`task.tcp_orientation_obs`);
 /// Pick YCB (and the Lift tasks built on it) and Stack Cube observe them always.
 pub const TCP_ORIENTATION_TASKS: [&str; 1] = ["two_robot_pick_cube"];
+
+/// Tasks whose arms can take ManiSkill's joint PD gains (`task.maniskill_arm_gains`).
+pub const MANISKILL_ARM_GAINS_TASKS: [&str; 1] = ["two_robot_pick_cube"];
 
 /// The handover tasks whose training envs can start with the object pushed across
 /// (`task.pushed_start_fraction`).
@@ -713,6 +722,13 @@ impl PipelineConfig {
             &TCP_ORIENTATION_TASKS,
             "the optional hand orientations exist in",
         )?;
+        task_switch(
+            "task.maniskill_arm_gains",
+            self.task.maniskill_arm_gains,
+            false,
+            &MANISKILL_ARM_GAINS_TASKS,
+            "the arm gains can be switched in",
+        )?;
         // A training-start curriculum: a share in [0, 1], above 0 only for some tasks' PPO.
         let start_curriculum = |key: &str, value: f64, tasks: &[&str]| {
             if !(0.0..=1.0).contains(&value) {
@@ -1039,6 +1055,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
             approach_reward: default_approach_reward(),
             grasp_shaping: false,
             tcp_orientation_obs: false,
+            maniskill_arm_gains: false,
             pushed_start_fraction: 0.0,
             pregrasp_start_fraction: 0.0,
             held_start_fraction: 0.0,
@@ -1249,6 +1266,14 @@ mod tests {
             .to_string();
         assert!(err.contains("key `task.tcp_orientation_obs` = true") && err.contains("two_robot_pick_cube"), "{err}");
         assert!(parse_str(MINIMAL, &["task.tcp_orientation_obs=true"]).unwrap().task.tcp_orientation_obs);
+        // ManiSkill's arm gains: Pick Cube only.
+        let err = parse_str(MINIMAL, &["task.name=\"two_robot_lift_ycb\"", "task.maniskill_arm_gains=true"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("key `task.maniskill_arm_gains` = true") && err.contains("two_robot_pick_cube"), "{err}");
+        assert!(parse_str(MINIMAL, &["task.maniskill_arm_gains=true"]).unwrap().task.maniskill_arm_gains);
+        let err = parse_str(MINIMAL, &["task.maniskill_arm_gains=1"]).unwrap_err().to_string();
+        assert!(err.contains("maniskill_arm_gains"), "{err}");
         // The pushed-start curriculum: a share, Pick Cube's PPO training only.
         let err = parse_str(MINIMAL, &["task.pushed_start_fraction=1.5"]).unwrap_err().to_string();
         assert!(err.contains("key `task.pushed_start_fraction` = 1.5") && err.contains("0 to 1"), "{err}");
