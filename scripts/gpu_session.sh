@@ -16,6 +16,7 @@
 # RUNS_DIR (default $OUT/runs) keeps them elsewhere: a run directory there that holds a
 # checkpoint is resumed (`run --resume`), so a second call on the still-warm machine
 # with RUNS_DIR=runs (git-ignored, kept between calls) goes on where the first stopped.
+# A relative RUNS_DIR outside a git-ignored folder is refused: the next call would not find it.
 # On a fresh machine, carry the run instead: save the runs.tgz a call returned (or its
 # .00, .01 parts) as runs/carry.tgz here, carry `runs/carry.tgz` and `.device`, and set
 # CARRY_RUNS=runs/carry.tgz with the same RUNS_DIR (scripts/unpack_runs.sh: a warm machine's
@@ -29,6 +30,15 @@
 # the GPU.
 set -uo pipefail
 learn=${1:?LEARN_SECONDS}; bench=${2:?BENCH_SECONDS}; shift 2
+out=${RUNS_DIR:-${OUT:-/tmp/out}/runs}
+# The device copies the working tree afresh at every call and removes untracked paths that
+# git does not ignore: a RUNS_DIR inside the repo survives to the next call only under an
+# ignored folder (runs/). The forty-fifth session resumed `lift/runs` so and started afresh.
+top=${out%%/*}
+if [[ "$out" != /* ]] && ! grep -qxE "/?${top//./\\.}/?" .gitignore; then
+  echo "gpu_session.sh: RUNS_DIR=$out is not under a git-ignored folder (runs/ is), so the next call cannot resume from it; use RUNS_DIR=runs" >&2
+  exit 2
+fi
 # Installed here once, before any child process sources it too.
 source .device/setup.sh || exit 1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader || true
@@ -46,7 +56,6 @@ if [ "$bench" -gt 0 ]; then
   compile_pid=$!
 fi
 frac=${SESSION_MEM_FRACTION:-$(python3 -c "print(round($share / max($n, 1), 2))")}
-out=${RUNS_DIR:-${OUT:-/tmp/out}/runs}
 mkdir -p "$out"
 if [ -n "${CARRY_RUNS:-}" ]; then
   # The runs.tgz of an earlier call with the same RUNS_DIR, carried: a fresh machine

@@ -172,3 +172,25 @@ def test_unpack_runs_restores_packed_runs_on_a_fresh_machine_and_leaves_a_warm_m
 
     out = unpack(tmp_path / "missing.tgz", tmp_path / "none")
     assert out.returncode != 0 and "no archive" in out.stderr and "missing.tgz" in out.stderr
+
+
+def test_gpu_session_refuses_a_runs_dir_the_next_call_would_not_find(tmp_path):
+    """The device copies the working tree afresh at each call and drops untracked paths git
+    does not ignore, so a RUNS_DIR outside an ignored folder cannot be resumed: the script
+    refuses it before it installs or starts anything. runs/ and absolute paths pass that check
+    (and then stop at the missing .device bundle here)."""
+    import os
+
+    def session(runs_dir: str):
+        env = {**os.environ, "RUNS_DIR": runs_dir, "OUT": str(tmp_path / "out")}
+        return subprocess.run(
+            ["bash", str(ROOT / "scripts/gpu_session.sh"), "0", "0"], cwd=tmp_path, env=env, capture_output=True, text=True
+        )
+
+    (tmp_path / ".gitignore").write_text((ROOT / ".gitignore").read_text())
+    refused = session("lift/runs")
+    assert refused.returncode == 2 and "RUNS_DIR=lift/runs is not under a git-ignored folder" in refused.stderr
+    assert not (tmp_path / "lift").exists()
+    for accepted in ("runs", "runs/session45", str(tmp_path / "elsewhere")):
+        out = session(accepted)
+        assert out.returncode == 1 and "git-ignored" not in out.stderr and ".device/setup.sh" in out.stderr, out.stderr
