@@ -104,7 +104,7 @@ def _make_task(cfg: dict, training: bool = False):
         kwargs["grasp_shaping"] = True
     if task.get("tcp_orientation_obs"):  # the config allows true for Pick Cube only
         kwargs["tcp_orientation_obs"] = True
-    if task.get("maniskill_arm_gains"):  # the config allows true for Pick Cube only
+    if task.get("maniskill_arm_gains"):  # the config allows true for the gripper tasks only
         kwargs["maniskill_arm_gains"] = True
     if training:  # the config allows the curricula for some tasks' PPO only
         kwargs.update({key: float(task[key]) for key in START_CURRICULA if task.get(key)})

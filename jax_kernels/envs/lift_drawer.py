@@ -62,7 +62,7 @@ from jax_kernels.envs.lift_ycb import (
 from jax_kernels.envs.objects import ObjectTable
 from jax_kernels.envs.pick_ycb import OBS_SIZE, PRIVILEGED_SIZE, PickYcbTask
 from jax_kernels.envs.randomization import Randomization
-from jax_kernels.envs.two_panda import TwoPandaModel
+from jax_kernels.envs.two_panda import TwoPandaModel, arm_gains
 from mjx_scenes.drawer import BY_COLOUR, TARGET_COLOUR, lift_drawer_spec
 from mjx_scenes.two_panda import build_scene_xml
 from mjx_scenes.ycb import CATALOG, ROUND_OBJECT_IDS
@@ -115,6 +115,7 @@ class LiftDrawerEnv(LiftYcbEnv):
         depth_size: int = 0,
         history_length: int = 0,
         approach_reward: bool = True,
+        maniskill_arm_gains: bool = False,
     ):
         not_round = [CATALOG[i].name for i in object_ids if CATALOG[i].primitive != "sphere"]
         if not_round:
@@ -123,7 +124,7 @@ class LiftDrawerEnv(LiftYcbEnv):
         self.episode_length = episode_length
         self.approach_reward = approach_reward
         self.rand = Randomization.from_config(randomization)
-        self.model = TwoPandaModel(build_scene_xml(lift_drawer_spec()))
+        self.model = TwoPandaModel(build_scene_xml(lift_drawer_spec(), arm_gains=arm_gains(maniskill_arm_gains)))
         self._setup_sensors(depth_size, history_length)
         self.left, self.right = self.model.arms
         self.cube_qpos = self.model.free_joint_qpos("object")

@@ -94,6 +94,7 @@ class LiftYcbEnv(PickYcbEnv):
         depth_size: int = 0,
         history_length: int = 0,
         approach_reward: bool = True,
+        maniskill_arm_gains: bool = False,
     ):
         self.approach_reward = approach_reward
         super().__init__(
@@ -102,6 +103,7 @@ class LiftYcbEnv(PickYcbEnv):
             randomization=randomization,
             depth_size=depth_size,
             history_length=history_length,
+            maniskill_arm_gains=maniskill_arm_gains,
         )
         base_scale = [LIFT_DIAMETER / (2 * CATALOG[i].size[0]) for i in object_ids]
         self.objects = ObjectTable(self.model, list(object_ids), base_scale=base_scale, **self._object_ranges())

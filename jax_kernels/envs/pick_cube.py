@@ -36,12 +36,12 @@ from jax_kernels.envs.two_panda import (
     HOME_QPOS,
     TwoPandaModel,
     action_to_ctrl,
+    arm_gains,
     contact_touching,
     physics_step,
     quat_from_yaw,
     tcp_down_ik_step,
 )
-from mjx_scenes.panda import MANISKILL_GAINS, MJX_PANDA_GAINS
 from mjx_scenes.two_panda import CONTROL_DT, PHYSICS_DT, build_scene_xml, pick_cube_spec
 
 CUBE_HALF = 0.02
@@ -212,9 +212,7 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
             raise ValueError(f"pushed_start_y must be (low, high) with 0 <= low < high <= 0.2, got {pushed_start_y}")
         self.pushed_start_y = (low, high)
         self.rand = Randomization.from_config(randomization)
-        # ManiSkill's arm PD (mjx_scenes/panda.py) instead of mjx_panda's: slower, overdamped joints.
-        gains = MANISKILL_GAINS if maniskill_arm_gains else MJX_PANDA_GAINS
-        self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF), arm_gains=gains))
+        self.model = TwoPandaModel(build_scene_xml(pick_cube_spec(CUBE_HALF), arm_gains=arm_gains(maniskill_arm_gains)))
         self._setup_sensors(depth_size, history_length)
         self.left, self.right = self.model.arms
         self.cube_body = self.model.body_id("cube")

@@ -32,7 +32,7 @@ from jax_kernels.envs.pick_cube import (
     PickCubeEnv,
     pick_cube_reward,
 )
-from jax_kernels.envs.two_panda import TwoPandaModel, contact_impulse, contact_touching, quat_from_yaw
+from jax_kernels.envs.two_panda import TwoPandaModel, arm_gains, contact_impulse, contact_touching, quat_from_yaw
 from mjx_scenes.two_panda import PHYSICS_DT, build_scene_xml, ycb_object_spec
 from mjx_scenes.ycb import CATALOG
 
@@ -73,11 +73,12 @@ class PickYcbEnv(PickCubeEnv):
         depth_size: int = 0,
         history_length: int = 0,
         pushed_start_fraction: float = 0.0,
+        maniskill_arm_gains: bool = False,
     ):
         self.episode_length = episode_length
         self._set_pushed_start_fraction(pushed_start_fraction)
         self.rand = Randomization.from_config(randomization)
-        self.model = TwoPandaModel(build_scene_xml(ycb_object_spec()))
+        self.model = TwoPandaModel(build_scene_xml(ycb_object_spec(), arm_gains=arm_gains(maniskill_arm_gains)))
         self._setup_sensors(depth_size, history_length)
         self.left, self.right = self.model.arms
         self.cube_qpos = self.model.free_joint_qpos("object")

@@ -34,7 +34,7 @@ from mujoco import mjx
 from jax_kernels.envs.objects import ramp
 from jax_kernels.envs.pick_cube import PickCubeEnv, reach
 from jax_kernels.envs.randomization import Randomization
-from jax_kernels.envs.two_panda import TwoPandaModel, contact_impulse, contact_touching, quat_from_yaw
+from jax_kernels.envs.two_panda import TwoPandaModel, arm_gains, contact_impulse, contact_touching, quat_from_yaw
 from mjx_scenes.two_panda import PHYSICS_DT, build_scene_xml, stack_cube_spec
 
 HALF = 0.02
@@ -93,10 +93,17 @@ class StackCubeEnv(PickCubeEnv):
     name = "two_robot_stack_cube"
     noisy_objects = 2
 
-    def __init__(self, episode_length: int = 100, randomization: dict | None = None, depth_size: int = 0, history_length: int = 0):
+    def __init__(
+        self,
+        episode_length: int = 100,
+        randomization: dict | None = None,
+        depth_size: int = 0,
+        history_length: int = 0,
+        maniskill_arm_gains: bool = False,
+    ):
         self.episode_length = episode_length
         self.rand = Randomization.from_config(randomization)
-        self.model = TwoPandaModel(build_scene_xml(stack_cube_spec(HALF)))
+        self.model = TwoPandaModel(build_scene_xml(stack_cube_spec(HALF), arm_gains=arm_gains(maniskill_arm_gains)))
         self._setup_sensors(depth_size, history_length)
         self.left, self.right = self.model.arms
         # Cube A is "the object" of the shared machinery (noise, disturbance).

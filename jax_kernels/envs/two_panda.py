@@ -15,7 +15,7 @@ import numpy as np
 from mujoco import mjx
 
 from jax_kernels.runtime import local_device
-from mjx_scenes.panda import ARM_HOME, ARM_JOINT_RANGES
+from mjx_scenes.panda import ARM_HOME, ARM_JOINT_RANGES, MANISKILL_GAINS, MJX_PANDA_GAINS, ArmGains
 from mjx_scenes.two_panda import ARMS, CONTROL_SUBSTEPS
 
 ARM_DOF = 9  # 7 arm joints + 2 fingers
@@ -95,6 +95,12 @@ def tcp_down_ik_step(m: mujoco.MjModel, d: mujoco.MjData, site: int, cols, targe
     z_axis = d.site_xmat[site].reshape(3, 3)[:, 2]
     err = np.concatenate([target - d.site_xpos[site], rot_gain * np.cross(z_axis, [0.0, 0.0, -1.0])])
     return J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
+
+
+def arm_gains(maniskill: bool) -> ArmGains:
+    """The arms' joint PD of a two-Panda scene: ManiSkill's (`task.maniskill_arm_gains`; slower,
+    overdamped joints) or mjx_panda's, every task's default (mjx_scenes/panda.py)."""
+    return MANISKILL_GAINS if maniskill else MJX_PANDA_GAINS
 
 
 def joint_step_response(model: "TwoPandaModel", arm_index: int, qpos: np.ndarray, joint: int, steps: int = 1) -> float:

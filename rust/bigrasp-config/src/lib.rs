@@ -317,10 +317,10 @@ pub struct TaskConfig {
     /// observation of the runs up to the forty-third session.
     #[serde(default)]
     pub tcp_orientation_obs: bool,
-    /// Pick Cube: both arms' joints with ManiSkill's PD (stiffness 1e3, damping 1e2, force
-    /// limit 100 on every joint; FACTS section 1) instead of mjx_panda's gains, whose wrist
-    /// moves 2-3 times as far per action (`mjx_scenes/panda.py`). false: the physics of every
-    /// Pick Cube run up to the forty-fourth session.
+    /// The two-Panda gripper tasks: both arms' joints with ManiSkill's PD (stiffness 1e3,
+    /// damping 1e2, force limit 100 on every joint; FACTS section 1) instead of mjx_panda's
+    /// gains, whose wrist moves 2-3 times as far per action (`mjx_scenes/panda.py`). false:
+    /// the physics of every run up to the forty-fourth session.
     #[serde(default)]
     pub maniskill_arm_gains: bool,
     /// Pick Cube and Pick YCB with PPO, training envs only: the fraction of resets that
@@ -369,8 +369,15 @@ pub const GRASP_SHAPING_TASKS: [&str; 1] = ["two_robot_pick_cube"];
 /// Pick YCB (and the Lift tasks built on it) and Stack Cube observe them always.
 pub const TCP_ORIENTATION_TASKS: [&str; 1] = ["two_robot_pick_cube"];
 
-/// Tasks whose arms can take ManiSkill's joint PD gains (`task.maniskill_arm_gains`).
-pub const MANISKILL_ARM_GAINS_TASKS: [&str; 1] = ["two_robot_pick_cube"];
+/// Tasks whose arms can take ManiSkill's joint PD gains (`task.maniskill_arm_gains`): every
+/// two-Panda task with grippers (the Push Box sticks move by end-effector deltas).
+pub const MANISKILL_ARM_GAINS_TASKS: [&str; 5] = [
+    "two_robot_pick_cube",
+    "two_robot_pick_ycb",
+    "two_robot_lift_ycb",
+    "two_robot_stack_cube",
+    "two_robot_lift_ycb_drawer",
+];
 
 /// The handover tasks whose training envs can start with the object pushed across
 /// (`task.pushed_start_fraction`).
@@ -727,7 +734,7 @@ impl PipelineConfig {
             self.task.maniskill_arm_gains,
             false,
             &MANISKILL_ARM_GAINS_TASKS,
-            "the arm gains can be switched in",
+            "ManiSkill's arm PD exists in",
         )?;
         // A training-start curriculum: a share in [0, 1], above 0 only for some tasks' PPO.
         let start_curriculum = |key: &str, value: f64, tasks: &[&str]| {
@@ -1266,12 +1273,14 @@ mod tests {
             .to_string();
         assert!(err.contains("key `task.tcp_orientation_obs` = true") && err.contains("two_robot_pick_cube"), "{err}");
         assert!(parse_str(MINIMAL, &["task.tcp_orientation_obs=true"]).unwrap().task.tcp_orientation_obs);
-        // ManiSkill's arm gains: Pick Cube only.
-        let err = parse_str(MINIMAL, &["task.name=\"two_robot_lift_ycb\"", "task.maniskill_arm_gains=true"])
+        // ManiSkill's arm gains: the gripper tasks, not Push Box's sticks.
+        let err = parse_str(MINIMAL, &["task.name=\"two_robot_push_box\"", "task.maniskill_arm_gains=true"])
             .unwrap_err()
             .to_string();
-        assert!(err.contains("key `task.maniskill_arm_gains` = true") && err.contains("two_robot_pick_cube"), "{err}");
+        assert!(err.contains("key `task.maniskill_arm_gains` = true") && err.contains("two_robot_lift_ycb"), "{err}");
         assert!(parse_str(MINIMAL, &["task.maniskill_arm_gains=true"]).unwrap().task.maniskill_arm_gains);
+        let lift = parse_str(MINIMAL, &["task.name=\"two_robot_lift_ycb\"", "task.maniskill_arm_gains=true"]);
+        assert!(lift.unwrap().task.maniskill_arm_gains);
         let err = parse_str(MINIMAL, &["task.maniskill_arm_gains=1"]).unwrap_err().to_string();
         assert!(err.contains("maniskill_arm_gains"), "{err}");
         // The pushed-start curriculum: a share, Pick Cube's PPO training only.
