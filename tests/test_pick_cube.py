@@ -125,27 +125,26 @@ def test_maniskill_arm_gains_slow_the_wrist_to_maniskills_response_and_still_hol
     0.25-0.55 of its delta within a control step, where mjx_panda's wrist moves about all of
     it. A cube held in the closed right hand stays held while the arm lifts it. The other
     gripper tasks take the same key."""
+    from jax_kernels.api import _make_task
     from jax_kernels.envs import make_env
     from jax_kernels.envs.two_panda import joint_step_response
 
     env = make_env("two_robot_pick_cube", episode_length=6, maniskill_arm_gains=True, held_start_fraction=1.0)
-    m = env.model.mj_model
-    for arm in env.model.arms:
-        acts, dofs = np.asarray(arm.ctrl[:7]), np.asarray(arm.qvel[:7])
-        np.testing.assert_array_equal(m.actuator_gainprm[acts, 0], 1000.0)
-        np.testing.assert_array_equal(m.actuator_biasprm[acts, 1:3], [[-1000.0, -100.0]] * 7)
-        np.testing.assert_array_equal(m.actuator_forcerange[acts], [[-100.0, 100.0]] * 7)
-        np.testing.assert_array_equal(m.dof_damping[dofs], 0.0)
-    # The config's key reaches the env of every gripper task; the default keeps mjx_panda's gains.
-    from jax_kernels.api import _make_task
-
-    for name in ("two_robot_pick_cube", "two_robot_pick_ycb", "two_robot_lift_ycb", "two_robot_stack_cube",
-                 "two_robot_lift_ycb_drawer"):
-        configured = _make_task({"task": {"name": name, "maniskill_arm_gains": True}}).model
-        for arm in configured.arms:
+    # The same gains on this env and, through the config's key, on every gripper task's env.
+    gripper_tasks = ("two_robot_pick_cube", "two_robot_pick_ycb", "two_robot_lift_ycb", "two_robot_stack_cube",
+                     "two_robot_lift_ycb_drawer")
+    models = {"held starts": env.model}
+    for name in gripper_tasks:
+        models[name] = _make_task({"task": {"name": name, "maniskill_arm_gains": True}}).model
+    for name, model in models.items():
+        m = model.mj_model
+        for arm in model.arms:
             acts, dofs = np.asarray(arm.ctrl[:7]), np.asarray(arm.qvel[:7])
-            np.testing.assert_array_equal(configured.mj_model.actuator_biasprm[acts, 1:3], [[-1000.0, -100.0]] * 7)
-            np.testing.assert_array_equal(configured.mj_model.dof_damping[dofs], 0.0, err_msg=name)
+            np.testing.assert_array_equal(m.actuator_gainprm[acts, 0], 1000.0, err_msg=name)
+            np.testing.assert_array_equal(m.actuator_biasprm[acts, 1:3], [[-1000.0, -100.0]] * 7, err_msg=name)
+            np.testing.assert_array_equal(m.actuator_forcerange[acts], [[-100.0, 100.0]] * 7, err_msg=name)
+            np.testing.assert_array_equal(m.dof_damping[dofs], 0.0, err_msg=name)
+    # The default keeps mjx_panda's gains.
     default = pick_cube_env.model.mj_model
     right_arm = np.asarray(env.right.ctrl[:7])
     np.testing.assert_array_equal(default.actuator_gainprm[right_arm, 0], [1e3, 1e3, 750, 750, 300, 300, 300])
