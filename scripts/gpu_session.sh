@@ -8,9 +8,11 @@
 # BENCH_DEPTH=1: with depth too) until BENCH_SECONDS more have passed (nothing else on the
 # GPU by then, so the numbers are clean). The benchmark's compile pass, which is CPU-bound
 # and fills JAX's compilation cache (bench/gpu_tasks.sh), runs beside the learning runs, so
-# the GPU idles only for the measured pass. LEARN_SECONDS 0:
-# no time limit; BENCH_SECONDS 0: no benchmark. Exit status: the first failed run's (a run
-# stopped by LEARN_SECONDS at a checkpoint has not failed).
+# the GPU idles only for the measured pass. LEARN_SECONDS counts from this script's start,
+# so the install on a fresh machine (a minute) comes out of it: a call's LEARN_SECONDS plus
+# the packing (seconds) must fit the device's per-call limit. LEARN_SECONDS 0: no time
+# limit; BENCH_SECONDS 0: no benchmark. Exit status: the first failed run's (a run stopped
+# by LEARN_SECONDS at a checkpoint has not failed); 3 if the set-up left no time to learn.
 # The run directories come back as $OUT/runs.tgz with portable checkpoints only
 # (scripts/pack_runs.sh): the device returns only a few files per call, of 16 MiB each.
 # RUNS_DIR (default $OUT/runs) keeps them elsewhere: a run directory there that holds a
@@ -29,6 +31,7 @@
 # 0.75 / number of runs beside a benchmark's compile pass), less when another script shares
 # the GPU.
 set -uo pipefail
+started=$SECONDS
 learn=${1:?LEARN_SECONDS}; bench=${2:?BENCH_SECONDS}; shift 2
 out=${RUNS_DIR:-${OUT:-/tmp/out}/runs}
 # The device copies the working tree afresh at every call and removes untracked paths that
@@ -62,6 +65,18 @@ if [ -n "${CARRY_RUNS:-}" ]; then
   # unpacks its runs (and resumes them below); a warm one keeps its own, env states too.
   bash scripts/unpack_runs.sh "$CARRY_RUNS" "$(dirname "$out")" || exit 1
 fi
+limit=()
+if [ "$learn" -gt 0 ]; then
+  # The forty-sixth session's first call gave its runs 540 s after a fresh machine's
+  # install: the device's 600-s limit stopped the call before it packed, and nothing came back.
+  setup=$((SECONDS - started)); left=$((learn - setup))
+  if [ "$left" -lt 1 ]; then
+    echo "gpu_session.sh: set-up took ${setup} s of LEARN_SECONDS=$learn; no time is left to learn" >&2
+    exit 3
+  fi
+  echo "gpu_session.sh: ${left} s of LEARN_SECONDS=$learn left to learn after ${setup} s of set-up" >&2
+  limit=(timeout --preserve-status --signal=TERM --kill-after=120 "$left")
+fi
 pids=()
 i=0
 for spec in "$@"; do
@@ -73,7 +88,6 @@ for spec in "$@"; do
   # not SIGINT: `timeout` signals its child and then its own process group, and a second
   # SIGINT aborts a run without its checkpoint (the forty-third session lost an iteration
   # of two runs so); a second SIGTERM changes nothing.
-  limit=(); [ "$learn" -gt 0 ] && limit=(timeout --preserve-status --signal=TERM --kill-after=120 "$learn")
   dir="$out/$(basename "$cfg" .toml)-$i"
   # Any phase's checkpoint: a run cut in pretraining holds only `pretrain_latest`, one
   # carried from adaptation may hold no base `latest` (scripts/pack_runs.sh).

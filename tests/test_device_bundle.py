@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 from pathlib import Path
 
@@ -194,3 +195,39 @@ def test_gpu_session_refuses_a_runs_dir_the_next_call_would_not_find(tmp_path):
     for accepted in ("runs", "runs/session45", str(tmp_path / "elsewhere")):
         out = session(accepted)
         assert out.returncode == 1 and "git-ignored" not in out.stderr and ".device/setup.sh" in out.stderr, out.stderr
+
+
+def test_gpu_session_takes_the_set_up_out_of_learn_seconds(tmp_path):
+    """LEARN_SECONDS counts from the script's start: a run gets what the install left of it,
+    so LEARN_SECONDS plus the packing fits the device's per-call limit on a fresh machine
+    too. A set-up that takes it all starts no run and says so."""
+    import os
+
+    (tmp_path / ".gitignore").write_text("runs/\n")
+    (tmp_path / ".device").mkdir()
+    (tmp_path / ".device/setup.sh").write_text("sleep 2\n")  # a fresh machine's install, shortened
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    started = tmp_path / "started.txt"
+    fake = bin_dir / "bigrasp-pipeline"
+    fake.write_text(f'#!/usr/bin/env bash\necho "$@" >> {started}\n')
+    fake.chmod(0o755)
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "OUT": str(tmp_path / "out")}
+
+    def session(learn: str):
+        return subprocess.run(
+            ["bash", str(ROOT / "scripts/gpu_session.sh"), learn, "0", "cfg.toml::--set a=1"],
+            cwd=tmp_path, env=env, capture_output=True, text=True,
+        )
+
+    ran = session("30")
+    assert ran.returncode == 0, ran.stderr
+    left = re.search(r"(\d+) s of LEARN_SECONDS=30 left to learn after (\d+) s of set-up", ran.stderr)
+    assert left, ran.stderr
+    assert int(left.group(2)) >= 2 and int(left.group(1)) == 30 - int(left.group(2))
+    assert started.read_text().split() == ["--quiet", "run", "cfg.toml", "--out", f"{tmp_path}/out/runs/cfg-0", "--set", "a=1"]
+
+    started.unlink()
+    out_of_time = session("1")
+    assert out_of_time.returncode == 3 and "no time is left to learn" in out_of_time.stderr, out_of_time.stderr
+    assert not started.exists()
