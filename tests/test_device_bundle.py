@@ -225,7 +225,8 @@ def test_gpu_session_takes_the_set_up_out_of_learn_seconds(tmp_path):
     left = re.search(r"(\d+) s of LEARN_SECONDS=30 left to learn after (\d+) s of set-up", ran.stderr)
     assert left, ran.stderr
     assert int(left.group(2)) >= 2 and int(left.group(1)) == 30 - int(left.group(2))
-    assert started.read_text().split() == ["--quiet", "run", "cfg.toml", "--out", f"{tmp_path}/out/runs/cfg-0", "--set", "a=1"]
+    run_dir = f"{tmp_path}/out/runs/cfg-0"
+    assert started.read_text().split() == ["--quiet", "run", "cfg.toml", "--out", run_dir, "--set", "a=1"]
 
     started.unlink()
     out_of_time = session("1")
