@@ -61,27 +61,59 @@ def ycb_batched(pick_ycb_env):
     return jax.jit(jax.vmap(pick_ycb_env.reset)), jax.jit(jax.vmap(pick_ycb_env.step))
 
 
-@pytest.fixture(scope="session")
-def smoke_bigrasp_run(tmp_path_factory):
-    """One finished `pipelines/smoke_bigrasp.toml` run (pretraining, base, preferences,
-    adaptation) shared by every test that reads a run directory: made once per test
-    session, across xdist workers (an flock on their common temp root)."""
+def _shared_root(tmp_path_factory) -> pathlib.Path:
+    """The temp folder every xdist worker of this session shares (one worker's parent)."""
+    root = tmp_path_factory.getbasetemp()
+    return root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root
+
+
+def _make_smoke_bigrasp_run(root: pathlib.Path) -> None:
+    """Runs `pipelines/smoke_bigrasp.toml` into root/smoke_bigrasp_run unless a finished
+    run is there, under an flock that the other workers (and this one's fixture) wait on."""
     import fcntl
-    import json
 
     from test_cli_e2e import cli
 
-    root = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        root = root.parent
     out = root / "smoke_bigrasp_run"
     with open(root / "smoke_bigrasp_run.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not (out / "summary.json").is_file():
             proc = cli("--quiet", "--json", "run", "pipelines/smoke_bigrasp.toml", "--out", str(out))
             (root / "smoke_bigrasp_run.stdout").write_text(proc.stdout)
+
+
+def pytest_collection_finish(session):
+    """Starts the shared smoke Bi-GRASP run at once, in a thread of the first worker to get
+    here, when a collected test needs it. Made on first use instead, it kept the other
+    worker idle on its lock for about 90 s of the suite (forty-sixth session)."""
+    if not any("smoke_bigrasp_run" in getattr(item, "fixturenames", ()) for item in session.items):
+        return
+    import threading
+
+    root = _shared_root(session.config._tmp_path_factory)  # what the `tmp_path_factory` fixture returns
+    try:  # only the first worker to create the marker starts the run
+        os.close(os.open(root / "smoke_bigrasp_run.started", os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return
+
+    def run():
+        try:
+            _make_smoke_bigrasp_run(root)
+        except Exception:  # the fixture runs it again and reports the failure on its test
+            pass
+
+    threading.Thread(target=run, name="smoke_bigrasp_run", daemon=True).start()
+
+
+@pytest.fixture(scope="session")
+def smoke_bigrasp_run(tmp_path_factory):
+    """One finished `pipelines/smoke_bigrasp.toml` run (pretraining, base, preferences,
+    adaptation) shared by every test that reads a run directory: made once per test
+    session, across xdist workers, started as soon as the tests are collected."""
+    root = _shared_root(tmp_path_factory)
+    _make_smoke_bigrasp_run(root)
     summary = json.loads((root / "smoke_bigrasp_run.stdout").read_text().strip().splitlines()[-1])
-    return out, summary
+    return root / "smoke_bigrasp_run", summary
 
 
 @pytest.fixture(scope="session")
