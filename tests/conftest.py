@@ -86,6 +86,8 @@ def pytest_collection_finish(session):
     """Starts the shared smoke Bi-GRASP run at once, in a thread of the first worker to get
     here, when a collected test needs it. Made on first use instead, it kept the other
     worker idle on its lock for about 90 s of the suite (forty-sixth session)."""
+    if session.config.option.collectonly:
+        return
     if not any("smoke_bigrasp_run" in getattr(item, "fixturenames", ()) for item in session.items):
         return
     import threading
