@@ -39,7 +39,15 @@ _NOT_PORTABLE = (*_PER_ENV, "buffer")
 
 
 def task_infos() -> list[dict]:
-    """Registry listing for `bigrasp-pipeline tasks` and config validation."""
+    """Registry listing for `bigrasp-pipeline tasks` and config validation. Every task's
+    env is built for it (about 1.5 s on a 2-core CPU, at every CLI start), so the listing
+    is kept beside the traced programs, keyed by the sources and versions it follows from."""
+    from jax_kernels.programs import cached_json
+
+    return cached_json("task-infos", _build_task_infos)
+
+
+def _build_task_infos() -> list[dict]:
     out = []
     for name in task_names():
         spec = make_env(name).spec

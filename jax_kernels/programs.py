@@ -20,6 +20,7 @@ import contextlib
 import functools
 import hashlib
 import importlib.metadata
+import json
 import os
 import pathlib
 import pickle
@@ -189,10 +190,41 @@ class PersistentProgram:
         _remove_stale(path.parent)
 
 
+def cached_json(name: str, compute):
+    """`compute()` (a JSON value that follows from the sources and versions alone), kept
+    beside the programs under a key of those, so a later process reads it instead of
+    computing it. Computed afresh with the cache off or its file unreadable."""
+    directory = cache_directory()
+    if directory is None or os.environ.get(CACHE_ENV, "1") == "0":
+        return compute()
+    key = hashlib.sha256(f"{name}\n{_environment()}".encode()).hexdigest()[:32]
+    path = directory / f"{name}-{key}.json"
+    if path.is_file():
+        try:
+            value = json.loads(path.read_text())
+            os.utime(path)  # in use: not stale
+            return value
+        except (OSError, ValueError) as err:  # a torn or foreign file: compute and replace it
+            _warn_once(f"program cache: {path} unreadable ({type(err).__name__}: {err}); computing it again")
+    value = compute()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+        with os.fdopen(fd, "w") as f:
+            json.dump(value, f)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except OSError as err:
+        _warn_once(f"program cache: cannot write {path.parent} ({err}); {name} is computed in each process")
+        return value
+    _remove_stale(path.parent)
+    return value
+
+
 def _remove_stale(directory: pathlib.Path) -> None:
-    """Delete the program files of `directory` not used for STALE_AFTER_S."""
+    """Delete the program (and cached JSON) files of `directory` not used for STALE_AFTER_S."""
     cutoff = time.time() - STALE_AFTER_S
-    for old in directory.glob("*.program"):
+    for old in [*directory.glob("*.program"), *directory.glob("*.json")]:
         try:
             if old.stat().st_mtime < cutoff:
                 old.unlink()

@@ -3,6 +3,8 @@ process is what a later process with the same fingerprint calls, without tracing
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -123,3 +125,32 @@ def test_make_env_neither_shares_nor_persists_an_env_whose_arguments_json_cannot
     # JSON-native arguments still key one shared, persisted env.
     assert make_env("two_robot_pick_cube", episode_length=6) is pick_cube_env
     assert pick_cube_env.batched_step.fingerprint is not None
+
+
+def test_the_task_listing_is_built_once_and_then_read_from_the_cache(cache_dir, monkeypatch):
+    import jax_kernels.api as api
+
+    listing = api.task_infos()
+    stored = list(cache_dir.glob("task-infos-*.json"))
+    assert len(stored) == 1 and {t["name"] for t in listing} >= {"two_robot_pick_cube", "two_robot_lift_ycb"}
+    by_name = {t["name"]: t for t in listing}
+    assert by_name["two_robot_pick_cube"]["action_size"] == api.make_env("two_robot_pick_cube").spec.action_size
+
+    # A later process (here: the same one) reads the file and builds no env.
+    def no_build():
+        raise AssertionError("the listing was built again")
+
+    monkeypatch.setattr(api, "_build_task_infos", no_build)
+    assert api.task_infos() == listing
+    # A torn file is built again (with a warning) and replaced.
+    stored[0].write_text('[{"name": ')
+    monkeypatch.undo()
+    monkeypatch.setattr(programs, "cache_directory", lambda: cache_dir)
+    monkeypatch.setattr(programs, "_warned", set())
+    with pytest.warns(RuntimeWarning, match="unreadable"):
+        assert api.task_infos() == listing
+    assert json.loads(stored[0].read_text()) == listing
+    # With the cache off nothing is read or written.
+    stored[0].unlink()
+    monkeypatch.setenv(programs.CACHE_ENV, "0")
+    assert api.task_infos() == listing and not list(cache_dir.glob("*.json"))
