@@ -176,18 +176,28 @@ class PersistentProgram:
         except ImportError as err:  # jax.export serializes with flatbuffers
             _warn_once(f"program cache off: {err}")
             return
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            # Written whole, then renamed: a concurrent process reads the old file or the new.
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-            with os.fdopen(fd, "wb") as f:
-                f.write(blob)
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-        except OSError as err:
-            _warn_once(f"program cache: cannot write {path.parent} ({err}); programs are traced in each process")
-            return
-        _remove_stale(path.parent)
+        _write_whole(path, blob, "programs are traced in each process")
+
+
+def _write_whole(path: pathlib.Path, data: bytes, otherwise: str) -> None:
+    """`data` into `path` of the cache, then stale files removed. Written whole, then
+    renamed: a concurrent process reads the old file or the new. A failure is warned about
+    once (`otherwise`: what happens instead) and leaves no partial file."""
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except OSError as err:
+        _warn_once(f"program cache: cannot write {path.parent} ({err}); {otherwise}")
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        return
+    _remove_stale(path.parent)
 
 
 def cached_json(name: str, compute):
@@ -207,17 +217,7 @@ def cached_json(name: str, compute):
         except (OSError, ValueError) as err:  # a torn or foreign file: compute and replace it
             _warn_once(f"program cache: {path} unreadable ({type(err).__name__}: {err}); computing it again")
     value = compute()
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-        with os.fdopen(fd, "w") as f:
-            json.dump(value, f)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except OSError as err:
-        _warn_once(f"program cache: cannot write {path.parent} ({err}); {name} is computed in each process")
-        return value
-    _remove_stale(path.parent)
+    _write_whole(path, json.dumps(value).encode(), f"{name} is computed in each process")
     return value
 
 
