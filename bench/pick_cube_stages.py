@@ -1,4 +1,4 @@
-"""Where does a Pick Cube PPO policy get stuck? Stage occupancy of a checkpoint's rollouts.
+"""Where does a Pick Cube (or Pick YCB) PPO policy get stuck? Stage occupancy of a checkpoint's rollouts.
 
   python bench/pick_cube_stages.py RUN_DIR [--checkpoint best|latest] [--envs 512] [--sample]
                                     [--close-in-grasp-box] [--squeeze-when-grasped]
@@ -73,8 +73,8 @@ def rollout_stats(
     trainer, num_envs: int, sample: bool, key, close_in_grasp_box: bool = False, env=None, squeeze_when_grasped: bool = False
 ) -> dict:
     env = trainer.env if env is None else env
-    if env.spec.name != "two_robot_pick_cube":
-        raise SystemExit(f"this diagnostic is for two_robot_pick_cube, the run's task is {env.spec.name}")
+    if env.spec.name not in ("two_robot_pick_cube", "two_robot_pick_ycb"):
+        raise SystemExit(f"this diagnostic is for two_robot_pick_cube and two_robot_pick_ycb, the run's task is {env.spec.name}")
     encoder = bool(trainer.cfg["encoder"]["enabled"])
     params = trainer.policy_params
     beta = jnp.asarray(env.rand.beta(trainer.global_env_steps), jnp.float32)
@@ -82,6 +82,7 @@ def rollout_stats(
     table = env.model.geom_id("table")
     left_geoms = jnp.asarray([*env.left.pad_geoms, env.left.hand_geom])
     right_arm_qvel = env.right.qvel[:7]
+    obj_qvel = env.cube_qvel if hasattr(env, "cube_qvel") else env.model.free_joint_qvel("object")
 
     def one_step(state, k):
         mean, log_std = trainer.actor.apply(params, network_input(state, encoder))
@@ -97,10 +98,12 @@ def rollout_stats(
         if squeeze_when_grasped:
             action = action.at[-1].set(jnp.where(env.right_grasping(data), -1.0, action[-1]))
         pad_pos = data.geom_xpos[pads]
-        touching = [contact_touching(data, int(p), env.cube_geom) for p in pads]
+        # Pick YCB draws its object's geom per env; Pick Cube has the one cube.
+        obj_geom = state.task.obj.active_geom if hasattr(state.task, "obj") else env.cube_geom
+        touching = [contact_touching(data, int(p), obj_geom) for p in pads]
         # Normal force (N) of each right pad on the cube in the last physics step; the
         # grasp flag only asks for both pads within 5 mm.
-        pad_force = [contact_impulse(data, int(p), env.cube_geom, 1.0) for p in pads]
+        pad_force = [contact_impulse(data, int(p), obj_geom, 1.0) for p in pads]
         quat = data.qpos[env.cube_qpos + 3 : env.cube_qpos + 7]
         cube_yaw = jnp.arctan2(2 * (quat[0] * quat[3] + quat[1] * quat[2]), 1 - 2 * (quat[2] ** 2 + quat[3] ** 2))
         closing = pad_pos[1] - pad_pos[0]
@@ -114,7 +117,7 @@ def rollout_stats(
             left_tcp_distance=jnp.linalg.norm(cube - data.site_xpos[env.left.tcp_site]),
             cube_y=cube[1],
             cube_z=cube[2],
-            cube_speed=jnp.linalg.norm(data.qvel[env.cube_qvel : env.cube_qvel + 3]),
+            cube_speed=jnp.linalg.norm(data.qvel[obj_qvel : obj_qvel + 3]),
             yaw_misalign_deg=jnp.degrees(misalign),
             closing_axis_tilt_deg=jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(closing[2]) / (jnp.linalg.norm(closing) + 1e-9), 0, 1))),
             tcp_height=tcp[2] - cube[2],
@@ -126,8 +129,8 @@ def rollout_stats(
             in_grasp_box=in_box,
             pads_touching=touching[0].astype(jnp.int32) + touching[1].astype(jnp.int32),
             min_pad_force=jnp.minimum(pad_force[0], pad_force[1]),
-            cube_on_table=contact_touching(data, env.cube_geom, table),
-            cube_touching_left=contact_touching(data, env.cube_geom, left_geoms),
+            cube_on_table=contact_touching(data, obj_geom, table),
+            cube_touching_left=contact_touching(data, obj_geom, left_geoms),
             right_arm_speed=jnp.linalg.norm(data.qvel[right_arm_qvel]),
         )
         return env.step(state, action), facts
