@@ -7,11 +7,14 @@ returns a dict of numpy arrays (0-d for scalars, 1-d per env for evaluations).
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import json
 import math
 import os
+import threading
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -284,13 +287,79 @@ def _data_parallel(init, key, num_envs: int):
     return layout.replace(**per_env), replicated
 
 
+# Set to 1 to compile a trainer's evaluation beside its first training iteration on every
+# backend, 0 never; unset: on every backend but the CPU (see `_Trainer._start_evaluation_compile`).
+BACKGROUND_COMPILE_ENV = "BIGRASP_BACKGROUND_COMPILE"
+
+
+def background_compile_enabled() -> bool:
+    """Whether trainers compile their evaluation beside their first training iteration."""
+    setting = os.environ.get(BACKGROUND_COMPILE_ENV, "")
+    if setting in ("0", "1"):
+        return setting == "1"
+    if setting:
+        raise ValueError(f"{BACKGROUND_COMPILE_ENV}={setting!r}: allowed values are 0 and 1 (unset: on except on the CPU)")
+    # On the CPU the compile would take cores from the iteration it runs beside.
+    return jax.default_backend() != "cpu"
+
+
 class _Trainer:
     """What every trainer shares: `state`, a jitted `_train_iteration`, `.npz` checkpoints
-    of the whole state, and one fresh evaluation key per evaluation."""
+    of the whole state, and one fresh evaluation key per evaluation. A subclass's
+    `_evaluation_calls(key)` lists the argument tuples of its jitted `_evaluate` that one
+    evaluation makes."""
+
+    # The thread compiling the evaluation beside the first training iteration; False once
+    # there is none to wait for.
+    _evaluation_compile: threading.Thread | None | bool = None
 
     def train_iteration(self) -> dict[str, np.ndarray]:
+        if self._evaluation_compile is None:
+            self._start_evaluation_compile()
         self.state, metrics = self._train_iteration(self.state)
         return _to_numpy(metrics)
+
+    def _start_evaluation_compile(self) -> None:
+        """Compiles the evaluation in a thread while the first training iteration compiles
+        and runs, so that the first evaluation does not stop training to compile: on a GPU
+        host each took 70-100 s (docs/benchmarks.md, forty-eighth session). The program is
+        lowered here from the very arguments of the next evaluation (same shapes, shardings
+        and weak types, so the evaluation finds the executable in jit's cache); only XLA's
+        compile, which releases the GIL, runs in the thread. Off for several processes (they
+        compile in step) and as `background_compile_enabled` says."""
+        self._evaluation_compile = False
+        if self._abstract or jax.process_count() > 1 or not background_compile_enabled():
+            return
+        key = jax.random.fold_in(self._eval_key, self.evaluations)
+        # The first call only: the deployment evaluation's three variants share its program
+        # (their refresh interval and privileged switch are traced, not static).
+        lowered = self._evaluate.lower(*self._evaluation_calls(key)[0])
+
+        def compile_all() -> None:
+            try:
+                lowered.compile()
+            except Exception as err:  # noqa: BLE001 - the evaluation compiles itself again and raises
+                warnings.warn(f"compiling the evaluation in the background failed ({err}); it compiles when first used")
+
+        thread = threading.Thread(target=compile_all, name="evaluation-compile", daemon=True)
+        thread.start()
+        # An exit during the first iteration waits for the compile rather than kill XLA in it.
+        atexit.register(thread.join)
+        self._evaluation_compile = thread
+
+    def _await_evaluation_compile(self) -> None:
+        """Before an evaluation: waits for the background compile; an evaluation that comes
+        first (`eval`, a resume at an evaluation) compiles the program itself, so none starts."""
+        if isinstance(self._evaluation_compile, threading.Thread):
+            self._evaluation_compile.join()
+        self._evaluation_compile = False
+
+    def evaluate(self) -> dict[str, np.ndarray]:
+        """One evaluation on `eval.num_envs` fresh envs with a fresh key (the base
+        policies' single call; `_DeploymentTrainer` makes three)."""
+        self._await_evaluation_compile()
+        (args,) = self._evaluation_calls(self._next_eval_key())
+        return _to_numpy(self._evaluate(*args))
 
     def _build_data_parallel(self, init, train_iteration, num_envs: int, *init_args) -> None:
         """`state` from `init(self._train_key, *init_args)` and a jitted `_train_iteration`,
@@ -433,10 +502,9 @@ class PpoTrainer(_Trainer):
     def env_steps_per_iteration(self) -> int:
         return self.ppo_cfg.batch_size
 
-    def evaluate(self) -> dict[str, np.ndarray]:
-        key = self._next_eval_key()
+    def _evaluation_calls(self, key) -> list[tuple]:
         beta = self.env.rand.beta(self.state.iteration * self.ppo_cfg.batch_size)
-        return _to_numpy(self._evaluate(self.state.actor_params, key, self.eval_envs, beta))
+        return [(self.state.actor_params, key, self.eval_envs, beta)]
 
 
 class SacTrainer(_Trainer):
@@ -461,10 +529,9 @@ class SacTrainer(_Trainer):
     def env_steps_per_iteration(self) -> int:
         return self.sac_cfg.num_envs * self.sac_cfg.steps_per_iteration
 
-    def evaluate(self) -> dict[str, np.ndarray]:
-        key = self._next_eval_key()
+    def _evaluation_calls(self, key) -> list[tuple]:
         beta = self.env.rand.beta(self.state.iteration * self.env_steps_per_iteration)
-        return _to_numpy(self._evaluate(self.state.actor_params, key, self.eval_envs, beta))
+        return [(self.state.actor_params, key, self.eval_envs, beta)]
 
 
 class BigraspTrainer(BigraspKernels, _Trainer):
@@ -505,23 +572,29 @@ class _DeploymentTrainer(_Trainer):
         """(the policy deployed on z_hat, the reference acting with the encoder's z)."""
         raise NotImplementedError
 
-    def evaluate(self) -> dict[str, np.ndarray]:
-        """The three variants on the same envs (same key and beta): the deployed policy on
-        z_hat refreshed every step and every `refresh_every` steps (`async_`), and the
-        reference on the encoder's privileged z (`base_`). All at the randomisation the
-        base policy finished with."""
-        key = self._next_eval_key()
+    def _evaluation_calls(self, key) -> list[tuple]:
+        """The three variants on the same envs (same key and beta), one program: the deployed
+        policy on z_hat refreshed every step and every `refresh_every` steps, and the
+        reference on the encoder's privileged z. All at the randomisation the base policy
+        finished with."""
         beta = self.env.rand.beta(self.base_env_steps)
         policy_params, reference_params = self._deployed_params()
         adapter_vars = self.state.adapter_vars
 
-        def run(params, refresh_every, privileged):
-            args = (adapter_vars, params, key, self.eval_envs, beta, refresh_every, privileged)
-            return _to_numpy(self._evaluate(*args))
+        def call(params, refresh_every, privileged):
+            return (adapter_vars, params, key, self.eval_envs, beta, refresh_every, privileged)
 
-        out = run(policy_params, 1, False)
-        out.update({f"async_{k}": v for k, v in run(policy_params, self.refresh_every, False).items()})
-        out.update({f"base_{k}": v for k, v in run(reference_params, 1, True).items()})
+        return [call(policy_params, 1, False), call(policy_params, self.refresh_every, False), call(reference_params, 1, True)]
+
+    def evaluate(self) -> dict[str, np.ndarray]:
+        """`_evaluation_calls`' variants: the deployed policy's columns, then `async_` and
+        `base_` ones."""
+        self._await_evaluation_compile()
+        calls = self._evaluation_calls(self._next_eval_key())
+        deployed, asynchronous, reference = (_to_numpy(self._evaluate(*args)) for args in calls)
+        out = dict(deployed)
+        out.update({f"async_{k}": v for k, v in asynchronous.items()})
+        out.update({f"base_{k}": v for k, v in reference.items()})
         return out
 
 

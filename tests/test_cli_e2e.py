@@ -233,13 +233,20 @@ def test_missing_run_dir_is_a_clear_error(tmp_path):
 # alone (no CLI) and prints their metrics and the device count; with argv[3] = "eval",
 # then evaluates once and prints the evaluation's means and how many times the task's
 # `advance` (its step without the reset) was traced before and after it (the Python
-# body runs once per trace).
+# body runs once per trace) and how many XLA compiles (or compilation-cache reads) the
+# evaluation itself made.
 _TRAIN_ITERATIONS = """
 import importlib, json, sys, tomllib
 from jax_kernels.runtime import configure
 configure("cpu")
 import jax
 import numpy as np
+from jax import monitoring
+compiles = []
+def on_duration(event, seconds, **kwargs):
+    if event in ("/jax/core/compile/backend_compile_duration", "/jax/compilation_cache/cache_retrieval_time_sec"):
+        compiles.append(event)
+monitoring.register_event_duration_secs_listener(on_duration)
 from jax_kernels.api import make_trainer
 from jax_kernels.envs import _REGISTRY
 with open(sys.argv[1], "rb") as f:
@@ -255,9 +262,10 @@ trainer = make_trainer(json.dumps(cfg))
 rows = [{k: float(v) for k, v in trainer.train_iteration().items()} for _ in range(int(sys.argv[2]))]
 out = dict(devices=jax.device_count(), rows=rows)
 if sys.argv[3:] == ["eval"]:
-    before = len(traces)
+    before, compiled_before = len(traces), len(compiles)
     out["eval"] = {k: float(np.mean(v)) for k, v in trainer.evaluate().items()}
     out["step_traces"] = [before, len(traces)]
+    out["evaluation_compiles"] = len(compiles) - compiled_before
 print(json.dumps(out))
 """
 
@@ -280,10 +288,14 @@ def run_on_devices(devices: int, reference, iterations: int = 2, evaluate: bool 
     reductions change their summation order, so they agree to 1e-4 relative.
     `evaluate`: then evaluate once, split over the devices too, and assert it is the
     reference's first evaluation (made after `iterations`) and that it reused the
-    training iteration's trace of the env step."""
+    training iteration's trace of the env step. The evaluation is compiled in the
+    background beside the first iteration (`BIGRASP_BACKGROUND_COMPILE=1`, off on the
+    CPU by default, so the reference's was not): it must compile nothing when it runs."""
     import os
 
     env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}")
+    if evaluate:
+        env["BIGRASP_BACKGROUND_COMPILE"] = "1"
     proc = subprocess.run(
         [sys.executable, "-c", _TRAIN_ITERATIONS, str(reference / "config.toml"), str(iterations), *(["eval"] if evaluate else [])],
         cwd=ROOT, capture_output=True, text=True, timeout=900, env=env,
@@ -301,6 +313,7 @@ def run_on_devices(devices: int, reference, iterations: int = 2, evaluate: bool 
             assert result["eval"][k] == pytest.approx(first[k], rel=1e-4, abs=1e-6), (k, result["eval"][k], first[k])
         traced_in_training, after_eval = result["step_traces"]
         assert traced_in_training >= 1 and after_eval == traced_in_training, result["step_traces"]
+        assert result["evaluation_compiles"] == 0, "the evaluation compiled again after its background compile"
 
 
 # The same across processes (multi-host, issue 9): BIGRASP_COORDINATOR & co. join this

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import pathlib
 import shutil
 import subprocess
@@ -36,7 +37,10 @@ def _rows(path):
 @pytest.fixture(scope="module")
 def rma_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("rma") / "rma"
-    proc = cli("--quiet", "--json", "run", "pipelines/smoke_rma.toml", "--out", str(out))
+    # Every phase's evaluation compiled beside its first iteration, as on a GPU (off on the
+    # CPU by default), so the phases' evaluations below are also its test.
+    env = dict(os.environ, BIGRASP_BACKGROUND_COMPILE="1")
+    proc = cli("--quiet", "--json", "run", "pipelines/smoke_rma.toml", "--out", str(out), env=env)
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     config_json = json.dumps(tomllib.loads((out / "config.toml").read_text()))
     return out, summary, config_json
