@@ -13,6 +13,9 @@ stage. Prints one JSON line:
     the cube and height above it, the right pad-centre gap, the right gripper action (+1 opens)
     and the share of steps with one or both right pads touching the cube.
 `stage34_grip_action` is the mean gripper action while the cube is grasped (stages 3-4);
+`stage4_goal_distance_m_10_50_90` the cube's distance to the goal in stage 4 (grasped, within
+0.25 m; placing asks for 0.025 m) and `grasped_closest_goal_distance_m_10_50_90` the closest
+each episode's grasped cube came to it;
 `grasp_losses_per_episode` counts steps from a grasped stage back to stage 1-2, and
 `grasp_losses_with_open_command` the share of those whose gripper action the step before
 was an opening one (> 0): a policy that lets go, against one whose grasp slips.
@@ -118,6 +121,7 @@ def rollout_stats(
             cube_y=cube[1],
             cube_z=cube[2],
             cube_speed=jnp.linalg.norm(data.qvel[obj_qvel : obj_qvel + 3]),
+            goal_distance=jnp.linalg.norm(state.task.goal - cube),
             yaw_misalign_deg=jnp.degrees(misalign),
             closing_axis_tilt_deg=jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(closing[2]) / (jnp.linalg.norm(closing) + 1e-9), 0, 1))),
             tcp_height=tcp[2] - cube[2],
@@ -186,6 +190,12 @@ def rollout_stats(
         grasp_losses_cube_speed_10_50_90=q3(at_loss("cube_speed")),
         stage34_right_arm_joint_speed_10_50_90=q3(np.asarray(f["right_arm_speed"])[grasped]),
         stage34_cube_speed_10_50_90=q3(speed[grasped]),
+        # How far from the goal a held object is: placing asks for 0.025 m, stage 4 for 0.25.
+        stage4_goal_distance_m_10_50_90=q3(np.asarray(f["goal_distance"])[stage == 4]),
+        # Per episode, the closest the object came to the goal while grasped.
+        grasped_closest_goal_distance_m_10_50_90=q3(
+            np.where(grasped, np.asarray(f["goal_distance"]), np.inf).min(axis=0)[grasped.any(axis=0)]
+        ),
         close_in_grasp_box=close_in_grasp_box,
         squeeze_when_grasped=squeeze_when_grasped,
         stage2_in_grasp_box=mean2(f["in_grasp_box"]),
