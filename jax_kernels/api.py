@@ -28,7 +28,7 @@ from jax_kernels.rma.adaptation import AdaptConfig, make_adaptation
 from jax_kernels.rma.finetune import make_finetune
 from jax_kernels.envs import batched_reset_at, batched_step, make_env, task_names
 from jax_kernels.envs.pick_cube import PUSHED_START_Y
-from jax_kernels.runtime import device_description
+from jax_kernels.runtime import background_compile_enabled, device_description
 
 CHECKPOINT_FILE = "state.npz"
 # The same checkpoint without per-env simulator states and the replay buffer: a few MB
@@ -285,22 +285,6 @@ def _data_parallel(init, key, num_envs: int):
     layout = jax.tree.map(lambda _: replicated, shapes)
     per_env = {name: env_batch_shardings(getattr(shapes, name)) for name in _PER_ENV if hasattr(shapes, name)}
     return layout.replace(**per_env), replicated
-
-
-# Set to 1 to compile a trainer's evaluation beside its first training iteration on every
-# backend, 0 never; unset: on every backend but the CPU (see `_Trainer._start_evaluation_compile`).
-BACKGROUND_COMPILE_ENV = "BIGRASP_BACKGROUND_COMPILE"
-
-
-def background_compile_enabled() -> bool:
-    """Whether trainers compile their evaluation beside their first training iteration."""
-    setting = os.environ.get(BACKGROUND_COMPILE_ENV, "")
-    if setting in ("0", "1"):
-        return setting == "1"
-    if setting:
-        raise ValueError(f"{BACKGROUND_COMPILE_ENV}={setting!r}: allowed values are 0 and 1 (unset: on except on the CPU)")
-    # On the CPU the compile would take cores from the iteration it runs beside.
-    return jax.default_backend() != "cpu"
 
 
 class _Trainer:

@@ -12,6 +12,9 @@ import os
 # Overrides the config's `run.platform` for every command, e.g. BIGRASP_PLATFORM=cpu to
 # evaluate, report or export a GPU run on a laptop.
 PLATFORM_ENV = "BIGRASP_PLATFORM"
+# 1: trainers compile their evaluation beside their first training iteration on every
+# backend; 0: never; unset: on every backend but the CPU (`jax_kernels.api._Trainer`).
+BACKGROUND_COMPILE_ENV = "BIGRASP_BACKGROUND_COMPILE"
 
 _configured = False
 _stop_requested = False
@@ -81,6 +84,7 @@ def configure(platform: str = "auto", compilation_cache_dir: str | None = None) 
     platform = os.environ.get(PLATFORM_ENV) or platform
     if platform not in ("auto", "cpu", "gpu"):
         raise ValueError(f'{PLATFORM_ENV}={platform!r}: expected "auto", "cpu" or "gpu"')
+    _background_compile_setting()  # a bad value stops the command before it writes anything
     if platform != "auto":
         jax.config.update("jax_platforms", "cuda" if platform == "gpu" else platform)
     _initialize_distributed(jax, platform)
@@ -95,6 +99,26 @@ def configure(platform: str = "auto", compilation_cache_dir: str | None = None) 
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     _configured = True
+
+
+def _background_compile_setting() -> bool | None:
+    """`BACKGROUND_COMPILE_ENV` as set: True, False, or None where unset."""
+    setting = os.environ.get(BACKGROUND_COMPILE_ENV, "")
+    if setting not in ("", "0", "1"):
+        raise ValueError(f"{BACKGROUND_COMPILE_ENV}={setting!r}: expected 0 or 1 (unset: on except on the CPU)")
+    return None if setting == "" else setting == "1"
+
+
+def background_compile_enabled() -> bool:
+    """Whether trainers compile their evaluation beside their first training iteration:
+    as `BACKGROUND_COMPILE_ENV` says, else on every backend but the CPU, where the compile
+    would take cores from the iteration it runs beside."""
+    setting = _background_compile_setting()
+    if setting is not None:
+        return setting
+    import jax
+
+    return jax.default_backend() != "cpu"
 
 
 def _require_gpu(jax) -> None:

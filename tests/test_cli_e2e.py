@@ -221,6 +221,15 @@ def test_bad_config_exits_2_and_creates_nothing(tmp_path, override, message):
     assert not out.exists()
 
 
+def test_a_bad_background_compile_setting_stops_run_before_it_writes(tmp_path):
+    out = tmp_path / "never"
+    env = dict(os.environ, BIGRASP_BACKGROUND_COMPILE="yes")
+    proc = cli("run", "pipelines/smoke.toml", "--out", str(out), check=False, env=env)
+    assert proc.returncode != 0
+    assert "BIGRASP_BACKGROUND_COMPILE='yes': expected 0 or 1" in proc.stderr.splitlines()[0], proc.stderr
+    assert not out.exists()
+
+
 def test_missing_run_dir_is_a_clear_error(tmp_path):
     proc = cli("inspect", str(tmp_path / "nope"), check=False)
     assert proc.returncode == 2
