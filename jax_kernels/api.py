@@ -529,6 +529,17 @@ class BigraspTrainer(BigraspKernels, _Trainer):
         BigraspKernels.__init__(self, config_json, _make_task, abstract=abstract)
         self._training_env = self.env
 
+    def train_iteration(self) -> dict[str, np.ndarray]:
+        # The kernels' own iteration, with the base trainers' background compile of the
+        # evaluation before the first (`_Trainer._start_evaluation_compile`).
+        if self._evaluation_compile is None:
+            self._start_evaluation_compile()
+        return BigraspKernels.train_iteration(self)
+
+    def evaluate(self) -> dict[str, np.ndarray]:
+        self._await_evaluation_compile()
+        return BigraspKernels.evaluate(self)
+
     def _env_states(self):
         return self.state.sac.env_state
 

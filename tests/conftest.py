@@ -78,7 +78,10 @@ def _make_smoke_bigrasp_run(root: pathlib.Path) -> None:
     with open(root / "smoke_bigrasp_run.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not (out / "summary.json").is_file():
-            proc = cli("--quiet", "--json", "run", "pipelines/smoke_bigrasp.toml", "--out", str(out))
+            # Its evaluations compiled beside the first iteration, as on a GPU (off on the CPU
+            # by default), so that the tests of this run test that too.
+            env = dict(os.environ, BIGRASP_BACKGROUND_COMPILE="1")
+            proc = cli("--quiet", "--json", "run", "pipelines/smoke_bigrasp.toml", "--out", str(out), env=env)
             (root / "smoke_bigrasp_run.stdout").write_text(proc.stdout)
 
 

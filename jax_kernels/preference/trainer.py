@@ -312,11 +312,16 @@ class BigraspTrainer:
             self.recent_episode_return = float(out["episode_return"])
         return out
 
+    def _evaluation_calls(self, key) -> list[tuple]:
+        """The argument tuples of `_evaluate` that one evaluation with `key` makes."""
+        beta = self.env.rand.beta(self.global_env_steps)
+        return [(self.state.sac.actor_params, key, self.eval_envs, beta)]
+
     def evaluate(self) -> dict[str, np.ndarray]:
         key = jax.random.fold_in(self._eval_key, self.evaluations)
         self.evaluations += 1
-        beta = self.env.rand.beta(self.global_env_steps)
-        out = self._evaluate(self.state.sac.actor_params, key, self.eval_envs, beta)
+        (args,) = self._evaluation_calls(key)
+        out = self._evaluate(*args)
         return {k: np.asarray(v) for k, v in jax.device_get(out).items()}
 
     # -- preferences ------------------------------------------------------------------------
