@@ -15,7 +15,9 @@ stage. Prints one JSON line:
 `stage34_grip_action` is the mean gripper action while the cube is grasped (stages 3-4);
 `stage4_goal_distance_m_10_50_90` the cube's distance to the goal in stage 4 (grasped, within
 0.25 m; placing asks for 0.025 m) and `grasped_closest_goal_distance_m_10_50_90` the closest
-each episode's grasped cube came to it;
+each episode's grasped cube came to it, `grasped_cube_minus_goal_m_median_xyz` where the held
+cube is against the goal per axis and `grasped_closest_goal_distance_m_median_by_goal_z` that
+closest approach by the goal's height;
 `grasp_losses_per_episode` counts steps from a grasped stage back to stage 1-2, and
 `grasp_losses_with_open_command` the share of those whose gripper action the step before
 was an opening one (> 0): a policy that lets go, against one whose grasp slips.
@@ -122,6 +124,8 @@ def rollout_stats(
             cube_z=cube[2],
             cube_speed=jnp.linalg.norm(data.qvel[obj_qvel : obj_qvel + 3]),
             goal_distance=jnp.linalg.norm(state.task.goal - cube),
+            cube_minus_goal=cube - state.task.goal,
+            goal_z=state.task.goal[2],
             yaw_misalign_deg=jnp.degrees(misalign),
             closing_axis_tilt_deg=jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(closing[2]) / (jnp.linalg.norm(closing) + 1e-9), 0, 1))),
             tcp_height=tcp[2] - cube[2],
@@ -166,6 +170,10 @@ def rollout_stats(
     # Grasp losses: a step in stage 3-4 (grasped) followed by one in stage 1-2. Whether the
     # gripper was commanded open (action > 0) on the step before tells an opening from a slip.
     grasped = (stage == 3) | (stage == 4)
+    held_once = grasped.any(axis=0)
+    closest = np.where(grasped, np.asarray(f["goal_distance"]), np.inf).min(axis=0)
+    minus_goal = np.asarray(f["cube_minus_goal"])
+    goal_z = np.asarray(f["goal_z"])[0]
     lost = grasped[:-1] & (stage[1:] <= 2)
     grip = np.asarray(f["grip_action"])
     grasped_force = np.asarray(f["min_pad_force"])[grasped]
@@ -193,9 +201,16 @@ def rollout_stats(
         # How far from the goal a held object is: placing asks for 0.025 m, stage 4 for 0.25.
         stage4_goal_distance_m_10_50_90=q3(np.asarray(f["goal_distance"])[stage == 4]),
         # Per episode, the closest the object came to the goal while grasped.
-        grasped_closest_goal_distance_m_10_50_90=q3(
-            np.where(grasped, np.asarray(f["goal_distance"]), np.inf).min(axis=0)[grasped.any(axis=0)]
-        ),
+        grasped_closest_goal_distance_m_10_50_90=q3(closest[held_once]),
+        # Where a held object is against the goal, per axis (a carry that does not lift
+        # shows a negative z), and the closest approach by the goal's height.
+        grasped_cube_minus_goal_m_median_xyz=[float(x) for x in np.median(minus_goal[grasped], axis=0)] if grasped.any() else [],
+        grasped_closest_goal_distance_m_median_by_goal_z={
+            f"{lo:.1f}-{hi:.1f}": dict(episodes=int(m.sum()), median=float(np.median(closest[m])))
+            for lo, hi in ((0.0, 0.1), (0.1, 0.2), (0.2, 0.3), (0.3, 1.0))
+            for m in [held_once & (goal_z >= lo) & (goal_z < hi)]
+            if m.any()
+        },
         close_in_grasp_box=close_in_grasp_box,
         squeeze_when_grasped=squeeze_when_grasped,
         stage2_in_grasp_box=mean2(f["in_grasp_box"]),
