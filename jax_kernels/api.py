@@ -298,19 +298,21 @@ class _Trainer:
     _evaluation_compile: threading.Thread | None | bool = None
 
     def train_iteration(self) -> dict[str, np.ndarray]:
-        if self._evaluation_compile is None:
-            self._start_evaluation_compile()
+        self._start_evaluation_compile()
         self.state, metrics = self._train_iteration(self.state)
         return _to_numpy(metrics)
 
     def _start_evaluation_compile(self) -> None:
-        """Compiles the evaluation in a thread while the first training iteration compiles
+        """Once, before the first training iteration (later calls return at once):
+        compiles the evaluation in a thread while the first training iteration compiles
         and runs, so that the first evaluation does not stop training to compile: on a GPU
         host each took 70-100 s (docs/benchmarks.md, forty-eighth session). The program is
         lowered here from the very arguments of the next evaluation (same shapes, shardings
         and weak types, so the evaluation finds the executable in jit's cache); only XLA's
         compile, which releases the GIL, runs in the thread. Off for several processes (they
         compile in step) and as `background_compile_enabled` says."""
+        if self._evaluation_compile is not None:
+            return
         self._evaluation_compile = False
         if self._abstract or jax.process_count() > 1 or not background_compile_enabled():
             return
@@ -337,6 +339,11 @@ class _Trainer:
         if isinstance(self._evaluation_compile, threading.Thread):
             self._evaluation_compile.join()
         self._evaluation_compile = False
+
+    def _evaluation_calls(self, key) -> list[tuple]:
+        """The base policies' one call (PPO, SAC): the actor at the ramp's current point."""
+        beta = self.env.rand.beta(self.state.iteration * self.env_steps_per_iteration)
+        return [(self.state.actor_params, key, self.eval_envs, beta)]
 
     def evaluate(self) -> dict[str, np.ndarray]:
         """One evaluation on `eval.num_envs` fresh envs with a fresh key (the base
@@ -486,10 +493,6 @@ class PpoTrainer(_Trainer):
     def env_steps_per_iteration(self) -> int:
         return self.ppo_cfg.batch_size
 
-    def _evaluation_calls(self, key) -> list[tuple]:
-        beta = self.env.rand.beta(self.state.iteration * self.ppo_cfg.batch_size)
-        return [(self.state.actor_params, key, self.eval_envs, beta)]
-
 
 class SacTrainer(_Trainer):
     """SAC on one task: jitted collect + updates per iteration over a device replay buffer."""
@@ -513,10 +516,6 @@ class SacTrainer(_Trainer):
     def env_steps_per_iteration(self) -> int:
         return self.sac_cfg.num_envs * self.sac_cfg.steps_per_iteration
 
-    def _evaluation_calls(self, key) -> list[tuple]:
-        beta = self.env.rand.beta(self.state.iteration * self.env_steps_per_iteration)
-        return [(self.state.actor_params, key, self.eval_envs, beta)]
-
 
 class BigraspTrainer(BigraspKernels, _Trainer):
     """Bi-GRASP (report Algorithm 4): SAC on PEBBLE's state entropy, then on a reward
@@ -532,8 +531,7 @@ class BigraspTrainer(BigraspKernels, _Trainer):
     def train_iteration(self) -> dict[str, np.ndarray]:
         # The kernels' own iteration, with the base trainers' background compile of the
         # evaluation before the first (`_Trainer._start_evaluation_compile`).
-        if self._evaluation_compile is None:
-            self._start_evaluation_compile()
+        self._start_evaluation_compile()
         return BigraspKernels.train_iteration(self)
 
     def evaluate(self) -> dict[str, np.ndarray]:
