@@ -1,7 +1,7 @@
 """Where does a Pick Cube (or Pick YCB) PPO policy get stuck? Stage occupancy of a checkpoint's rollouts.
 
   python bench/pick_cube_stages.py RUN_DIR [--checkpoint best|latest] [--envs 512] [--sample]
-                                    [--close-in-grasp-box] [--squeeze-when-grasped]
+                                    [--close-in-grasp-box] [--squeeze-when-grasped] [--lift-when-grasped]
                                     [--pushed-starts | --reach-starts | --pregrasp-starts | --held-starts]
 
 Loads the checkpoint into the trainer of the run's config and rolls out one episode per
@@ -41,6 +41,16 @@ of squeeze. The `grasp_losses_*` figures describe the step after each loss: the 
 cube on the table or touching the left arm's pads or hand (nothing else collides with it), its
 height and speed; `stage34_*_speed_10_50_90` the right arm's joint speed (rad/s) and the cube's
 speed while grasped.
+--lift-when-grasped is a third counterfactual: on every step where the right hand holds the
+object (stage 3-4), the right arm's joint actions are replaced by the damped least-squares
+joint delta that raises its TCP by LIFT_PER_STEP straight up, the gripper shut (-1); the left
+arm and the steps before the grasp follow the policy. `lift_*` then tells whether the grasp the
+policy made can lift the object at all: per episode with a grasp, how far the object and the
+TCP rose from the first grasped step to the highest point of the object while still grasped
+(`lift_object_rise_m_10_50_90`, `lift_tcp_rise_m_10_50_90`), the share whose object rose at
+least 5 cm, the share still grasped at the end, and the rise by object and by density factor
+(Pick YCB draws both per env). A policy that drags its object at table height although the grasp
+lifts it lacks the lift in its behaviour; one whose grasp slips out under a lift meets physics.
 --pregrasp-starts starts every episode where the pre-grasp curriculum (`task.pregrasp_start_fraction`)
 starts its share of training episodes: the open right hand around the pushed cube, so that
 closing alone reaches the grasp stage. It tells whether the policy closes there.
@@ -64,18 +74,29 @@ import pathlib
 import jax
 import jax.numpy as jnp
 import numpy as np
+from mujoco import mjx
 
 from _checkpoint import load_base_trainer
 from jax_kernels.api import _make_task
 from jax_kernels.envs.pick_cube import in_grasp_box
-from jax_kernels.envs.two_panda import contact_impulse, contact_touching
+from jax_kernels.envs.two_panda import ACTION_PER_ARM, JOINT_DELTA, contact_impulse, contact_touching
 from jax_kernels.rma.policy import network_input
 
 STAGES = 6
+# The TCP's rise per control step under --lift-when-grasped (m): the arm's joint PD moves
+# about a third of a commanded delta per step, so this asks for well under the 0.1 rad cap.
+LIFT_PER_STEP = 0.02
 
 
 def rollout_stats(
-    trainer, num_envs: int, sample: bool, key, close_in_grasp_box: bool = False, env=None, squeeze_when_grasped: bool = False
+    trainer,
+    num_envs: int,
+    sample: bool,
+    key,
+    close_in_grasp_box: bool = False,
+    env=None,
+    squeeze_when_grasped: bool = False,
+    lift_when_grasped: bool = False,
 ) -> dict:
     env = trainer.env if env is None else env
     if env.spec.name not in ("two_robot_pick_cube", "two_robot_pick_ycb"):
@@ -88,6 +109,17 @@ def rollout_stats(
     left_geoms = jnp.asarray([*env.left.pad_geoms, env.left.hand_geom])
     right_arm_qvel = env.right.qvel[:7]
     obj_qvel = env.cube_qvel if hasattr(env, "cube_qvel") else env.model.free_joint_qvel("object")
+    right_dofs = jnp.asarray(env.right.qvel[:7])
+    right_tcp_body = int(env.model.mj_model.site_bodyid[env.right.tcp_site])
+
+    def lift_action(state):
+        """The right arm's joint actions that raise its TCP by LIFT_PER_STEP (damped least squares)."""
+        data = state.data
+        jacp, _ = mjx.jac(env.mjx_model_for(state.task), data, data.site_xpos[env.right.tcp_site], right_tcp_body)
+        jac = jacp[right_dofs].T  # (3, 7)
+        rise = jnp.array([0.0, 0.0, LIFT_PER_STEP])
+        dq = jac.T @ jnp.linalg.solve(jac @ jac.T + 1e-4 * jnp.eye(3), rise)
+        return jnp.clip(dq / JOINT_DELTA, -1.0, 1.0)
 
     def one_step(state, k):
         mean, log_std = trainer.actor.apply(params, network_input(state, encoder))
@@ -102,6 +134,10 @@ def rollout_stats(
             action = action.at[-1].set(jnp.where(in_box, -1.0, action[-1]))
         if squeeze_when_grasped:
             action = action.at[-1].set(jnp.where(env.right_grasping(data), -1.0, action[-1]))
+        if lift_when_grasped:
+            held = (stage == 3) | (stage == 4)
+            lifted = action.at[ACTION_PER_ARM : ACTION_PER_ARM + 7].set(lift_action(state)).at[-1].set(-1.0)
+            action = jnp.where(held, lifted, action)
         pad_pos = data.geom_xpos[pads]
         # Pick YCB draws its object's geom per env; Pick Cube has the one cube.
         obj_geom = state.task.obj.active_geom if hasattr(state.task, "obj") else env.cube_geom
@@ -140,6 +176,9 @@ def rollout_stats(
             cube_on_table=contact_touching(data, obj_geom, table),
             cube_touching_left=contact_touching(data, obj_geom, left_geoms),
             right_arm_speed=jnp.linalg.norm(data.qvel[right_arm_qvel]),
+            tcp_z=tcp[2],
+            object_id=state.task.obj.object_id if hasattr(state.task, "obj") else jnp.int32(-1),
+            density=state.task.obj.density if hasattr(state.task, "obj") else jnp.float32(1.0),
         )
         return env.step(state, action), facts
 
@@ -162,11 +201,6 @@ def rollout_stats(
     stage_at_fastest = stage[fastest, np.arange(num_envs)]
     mean2 = lambda x: float(np.asarray(x)[in2].mean()) if in2.any() else float("nan")  # noqa: E731
 
-    def q3(v):
-        """10th, 50th and 90th percentile ([] for no values): a mean hides two postures."""
-        v = np.asarray(v)
-        return [float(q) for q in np.quantile(v, [0.1, 0.5, 0.9])] if v.size else []
-
     # Grasp losses: a step in stage 3-4 (grasped) followed by one in stage 1-2. Whether the
     # gripper was commanded open (action > 0) on the step before tells an opening from a slip.
     grasped = (stage == 3) | (stage == 4)
@@ -182,26 +216,29 @@ def rollout_stats(
     after = np.zeros_like(grasped)
     after[1:] = lost
     at_loss = lambda k: np.asarray(f[k])[after]  # noqa: E731
+    lift = lift_stats(f, grasped) if lift_when_grasped else {}
     return dict(
         num_envs=num_envs,
         sampled_actions=sample,
+        lift_when_grasped=lift_when_grasped,
+        **lift,
         stage34_grip_action=float(grip[grasped].mean()) if grasped.any() else float("nan"),
         grasp_losses_per_episode=float(lost.sum() / num_envs),
         # The weaker pad's normal force while the flag says grasped: ManiSkill's is_grasping
         # asks for at least 0.5 N on each finger.
-        stage34_min_pad_force_n_10_50_90=q3(grasped_force),
+        stage34_min_pad_force_n_10_50_90=quantiles(grasped_force),
         stage34_pad_force_below_half_newton=float((grasped_force < 0.5).mean()) if grasped_force.size else float("nan"),
         grasp_losses_with_open_command=float((grip[:-1][lost] > 0).mean()) if lost.any() else float("nan"),
         grasp_losses_cube_on_table=float(at_loss("cube_on_table").mean()) if lost.any() else float("nan"),
         grasp_losses_cube_touching_left_arm=float(at_loss("cube_touching_left").mean()) if lost.any() else float("nan"),
-        grasp_losses_cube_z_10_50_90=q3(at_loss("cube_z")),
-        grasp_losses_cube_speed_10_50_90=q3(at_loss("cube_speed")),
-        stage34_right_arm_joint_speed_10_50_90=q3(np.asarray(f["right_arm_speed"])[grasped]),
-        stage34_cube_speed_10_50_90=q3(speed[grasped]),
+        grasp_losses_cube_z_10_50_90=quantiles(at_loss("cube_z")),
+        grasp_losses_cube_speed_10_50_90=quantiles(at_loss("cube_speed")),
+        stage34_right_arm_joint_speed_10_50_90=quantiles(np.asarray(f["right_arm_speed"])[grasped]),
+        stage34_cube_speed_10_50_90=quantiles(speed[grasped]),
         # How far from the goal a held object is: placing asks for 0.025 m, stage 4 for 0.25.
-        stage4_goal_distance_m_10_50_90=q3(np.asarray(f["goal_distance"])[stage == 4]),
+        stage4_goal_distance_m_10_50_90=quantiles(np.asarray(f["goal_distance"])[stage == 4]),
         # Per episode, the closest the object came to the goal while grasped.
-        grasped_closest_goal_distance_m_10_50_90=q3(closest[held_once]),
+        grasped_closest_goal_distance_m_10_50_90=quantiles(closest[held_once]),
         # Where a held object is against the goal, per axis (a carry that does not lift
         # shows a negative z), and the closest approach by the goal's height.
         grasped_cube_minus_goal_m_median_xyz=[float(x) for x in np.median(minus_goal[grasped], axis=0)] if grasped.any() else [],
@@ -224,16 +261,16 @@ def rollout_stats(
         stage2_both_pads_touching=mean2(np.asarray(f["pads_touching"]) == 2),
         # The fastest the cube moved in each episode: a cube squeezed out of closing pads or
         # struck by a finger leaves at metres per second, a pushed one at centimetres.
-        episode_max_cube_speed_10_50_90=q3(speed.max(axis=0)),
+        episode_max_cube_speed_10_50_90=quantiles(speed.max(axis=0)),
         # When (step) and in which stage that happened: a left-arm strike in stage 1 early on,
         # or the right arm's approach in stage 2.
-        episode_max_cube_speed_step_10_50_90=q3(fastest),
+        episode_max_cube_speed_step_10_50_90=quantiles(fastest),
         episode_max_cube_speed_stage_share=[
             float(x) for x in np.bincount(stage_at_fastest, minlength=STAGES + 1)[1:] / num_envs
         ],
-        final_cube_y_10_50_90=q3(np.asarray(f["cube_y"])[-1]),
+        final_cube_y_10_50_90=quantiles(np.asarray(f["cube_y"])[-1]),
         stage2_quantiles_10_50_90={
-            k: q3(np.asarray(f[k])[in2])
+            k: quantiles(np.asarray(f[k])[in2])
             for k in (
                 "tcp_distance",
                 "tcp_xy_distance",
@@ -250,6 +287,50 @@ def rollout_stats(
                 "cube_z",
                 "cube_speed",
             )
+        },
+    )
+
+
+def quantiles(v) -> list[float]:
+    """10th, 50th and 90th percentile ([] for no values): a mean hides two postures."""
+    v = np.asarray(v)
+    return [float(q) for q in np.quantile(v, [0.1, 0.5, 0.9])] if v.size else []
+
+
+def lift_stats(f: dict, grasped: np.ndarray) -> dict:
+    """Per episode with a grasp under --lift-when-grasped: the object's and the TCP's rise
+    from the first grasped step to the object's highest grasped point, and whether it held."""
+    held_once = grasped.any(axis=0)
+    envs = np.flatnonzero(held_once)
+    if envs.size == 0:
+        return dict(lift_episodes=0)
+    first = grasped.argmax(axis=0)
+    cube_z, tcp_z = np.asarray(f["cube_z"]), np.asarray(f["tcp_z"])
+    object_rise, tcp_rise = [], []
+    for e in envs:
+        t0 = first[e]
+        z = np.where(grasped[t0:, e], cube_z[t0:, e], -np.inf)
+        top = t0 + int(z.argmax())
+        object_rise.append(cube_z[top, e] - cube_z[t0, e])
+        tcp_rise.append(tcp_z[top, e] - tcp_z[t0, e])
+    object_rise = np.asarray(object_rise)
+    object_id = np.asarray(f["object_id"])[0, envs]
+    density = np.asarray(f["density"])[0, envs]
+    return dict(
+        lift_episodes=int(envs.size),
+        lift_object_rise_m_10_50_90=quantiles(object_rise),
+        lift_tcp_rise_m_10_50_90=quantiles(tcp_rise),
+        lift_rose_5cm=float((object_rise >= 0.05).mean()),
+        lift_still_grasped_at_end=float(grasped[-1, envs].mean()),
+        lift_object_rise_m_median_by_object={
+            str(int(o)): dict(episodes=int((object_id == o).sum()), median=float(np.median(object_rise[object_id == o])))
+            for o in np.unique(object_id)
+        },
+        lift_object_rise_m_median_by_density={
+            f"{lo:g}-{hi:g}": dict(episodes=int(m.sum()), median=float(np.median(object_rise[m])))
+            for lo, hi in ((0.0, 1.0), (1.0, 2.0), (2.0, 3.5), (3.5, 10.0))
+            for m in [(density >= lo) & (density < hi)]
+            if m.any()
         },
     )
 
@@ -292,6 +373,11 @@ def main() -> None:
         action="store_true",
         help="counterfactual: close the gripper fully (-1) whenever the grasp flag is set",
     )
+    parser.add_argument(
+        "--lift-when-grasped",
+        action="store_true",
+        help="counterfactual: while the right hand holds the object, raise its TCP straight up with the gripper shut",
+    )
     args = parser.parse_args()
     cfg, trainer = load_base_trainer(args.run_dir, args.checkpoint)
     env = None
@@ -316,6 +402,7 @@ def main() -> None:
             args.close_in_grasp_box,
             env,
             args.squeeze_when_grasped,
+            args.lift_when_grasped,
         ),
     )
     print(json.dumps(line))

@@ -117,6 +117,10 @@ def _make_task(cfg: dict, training: bool = False):
         kwargs["tcp_orientation_obs"] = True
     if task.get("maniskill_arm_gains"):  # the config allows true for the gripper tasks only
         kwargs["maniskill_arm_gains"] = True
+    # Passed only off its default (the config allows that for Pick Cube and Pick YCB only), so
+    # that the default builds the env make_env already memoised.
+    if task.get("grasp_check", "force_direction") != "force_direction":
+        kwargs["grasp_check"] = task["grasp_check"]
     if training:  # the config allows the curricula for some tasks' PPO only
         kwargs.update({key: float(task[key]) for key in START_CURRICULA if task.get(key)})
         # Passed only when moved (the config allows that for Pick Cube only), so that the

@@ -23,8 +23,8 @@
 # .00, .01 parts) as runs/carry.tgz here, carry `runs/carry.tgz` and `.device`, and set
 # CARRY_RUNS=runs/carry.tgz with the same RUNS_DIR (scripts/unpack_runs.sh: a warm machine's
 # runs that hold a checkpoint stay as they are, so the same command fits either machine). The
-# carry limit (64 MiB) counts the tracked files (about 23 MiB, mostly docs/raw) and `.device`
-# (21 MiB): one portable checkpoint (17 MiB for Push Box) and its labels fit, a second does
+# carry limit (64 MiB) counts the tracked files (about 40 MiB after the forty-ninth session,
+# mostly docs/raw's run archives) and `.device` (21 MiB): one portable checkpoint (17 MiB for Push Box) and its labels fit, a second does
 # not; pack_runs.sh leaves `checkpoints/pretrain_latest` out of a run past pretraining (a
 # resume does not read it; the session-30 Push Box run packed to 11 MiB so).
 # SESSION_MEM_FRACTION: each run's share of GPU memory (default 0.9 / number of runs, or

@@ -540,8 +540,10 @@ def test_held_starts_put_the_lifted_cube_in_the_closed_right_hand_and_it_stays(b
     the air (reward stage 3 or 4): the carry is all that is left."""
     from jax_kernels.envs.pick_cube import CUBE_HALF, HELD_LIFT, PUSHED_START_Y, PickCubeEnv
 
+    from jax_kernels.envs import make_env
+
     _, step = batched
-    env = PickCubeEnv(episode_length=6, held_start_fraction=1.0)
+    env = make_env("two_robot_pick_cube", episode_length=6, held_start_fraction=1.0)
     state, cube, tcp = _four_starts(env)
     c, right = env.cube_qpos, env.right
     assert np.all((cube[:, 1] >= PUSHED_START_Y[0]) & (cube[:, 1] <= PUSHED_START_Y[1])), cube
@@ -559,6 +561,44 @@ def test_held_starts_put_the_lifted_cube_in_the_closed_right_hand_and_it_stays(b
     assert np.all((stages == 3) | (stages == 4)), stages
     with pytest.raises(ValueError, match="held_start_fraction"):
         PickCubeEnv(held_start_fraction=2.0)
+
+
+def test_closed_fingers_pressed_on_top_of_the_cube_are_no_grasp():
+    """`task.grasp_check`: the default flag asks that the cube push both pads apart. Closed
+    fingers pressed down on the cube's top face touch it with both pads (the old 5 mm flag,
+    "pads_touching", says grasped) and push on it, but straight down, so it is no grasp.
+    Contact forces from MJX's solver; the held-start test above shows the cube held between
+    the pads passing the same flag."""
+    from mujoco import mjx
+
+    from jax_kernels.api import _make_task
+    from jax_kernels.envs import make_env
+    from jax_kernels.envs.pick_cube import PickCubeEnv
+    from jax_kernels.envs.two_panda import contact_touching, pads_grasp
+
+    env = make_env("two_robot_pick_cube", episode_length=6, held_start_fraction=1.0)
+    assert env.grasp_check == "force_direction"
+    data = jax.jit(env.reset)(jax.random.PRNGKey(3)).data
+    pads, cube = env.right.pad_geoms, env.cube_geom
+    forward = jax.jit(lambda d: mjx.forward(env.model.mjx_model, d))
+
+    # The same hand with its fingers shut, the cube moved under the pads, 2 mm into them.
+    c, fingers = env.cube_qpos, env.right.qpos[7:]
+    qpos = data.qpos.at[fingers].set(0.0)
+    pad_pos = mjx.kinematics(env.model.mjx_model, data.replace(qpos=qpos)).geom_xpos[pads]
+    pad_radius = float(env.model.mj_model.geom_size[int(pads[0]), 0])
+    below = jnp.array([*pad_pos[:, :2].mean(axis=0), pad_pos[:, 2].min() - pad_radius - CUBE_HALF + 0.002])
+    pressed = forward(data.replace(qpos=qpos.at[c : c + 3].set(below)))
+    touching = [bool(contact_touching(pressed, int(p), cube)) for p in pads]
+    pushes = [float(contact_impulse(pressed, int(p), cube, 1.0)) for p in pads]
+    assert all(touching) and min(pushes) > 0.0, (touching, pushes)
+    assert not bool(pads_grasp(pressed, pads, cube, min_force=0.0))  # the direction, not the force
+    assert not bool(env.right_grasping(pressed))
+    # The old flag, as a config with `task.grasp_check = "pads_touching"` builds it, says grasped.
+    old = _make_task({"task": {"name": "two_robot_pick_cube", "episode_length": 6, "grasp_check": "pads_touching"}})
+    assert old.grasp_check == "pads_touching" and bool(old.right_grasping(pressed))
+    with pytest.raises(ValueError, match="grasp_check"):
+        PickCubeEnv(grasp_check="pads")
 
 
 def test_make_env_builds_each_task_once_per_set_of_arguments(pick_cube_env):

@@ -38,6 +38,7 @@ from jax_kernels.envs.two_panda import (
     action_to_ctrl,
     arm_gains,
     contact_touching,
+    pads_grasp,
     physics_step,
     quat_from_yaw,
     tcp_down_ik_step,
@@ -76,6 +77,12 @@ PREGRASP_POSES = 64
 # (pads on its faces, the gripper commanded shut), over the pushed-start box. The carry and
 # the placing are what is left. Their rows come from the same inverse kinematics.
 HELD_LIFT = (0.05, 0.25)
+# The grasp flag of the reward (`grasp_check`): "force_direction" asks that the object push
+# both pads apart (`pads_grasp`, ManiSkill's force check); "pads_touching" asks only for both
+# pads within 5 mm of the object, which closed fingers pressed on top of it also meet. Every
+# run up to the forty-ninth session used "pads_touching", and its Pick YCB policy dragged its
+# objects along the table under closed fingers for the stage-3/4 reward.
+GRASP_CHECKS = ("force_direction", "pads_touching")
 # Grasp shaping (`grasp_shaping`, a documented deviation from FACTS section 1): where the
 # right TCP is within this box of the cube centre (xy radius, |dz|), the pads straddle it.
 GRASP_BOX_XY = 0.015
@@ -199,8 +206,10 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         pushed_start_y: tuple[float, float] = PUSHED_START_Y,
         tcp_orientation_obs: bool = False,
         maniskill_arm_gains: bool = False,
+        grasp_check: str = "force_direction",
     ):
         self.episode_length = episode_length
+        self._set_grasp_check(grasp_check)
         self.grasp_shaping = grasp_shaping
         self.tcp_orientation_obs = tcp_orientation_obs
         self._set_pushed_start_fraction(pushed_start_fraction)
@@ -236,6 +245,20 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
     held_start_fraction: float = 0.0
     reach_start_fraction: float = 0.0
     pushed_start_y: tuple[float, float] = PUSHED_START_Y
+
+    grasp_check: str = "force_direction"
+
+    def _set_grasp_check(self, grasp_check: str) -> None:
+        if grasp_check not in GRASP_CHECKS:
+            raise ValueError(f"grasp_check must be one of {GRASP_CHECKS}, got {grasp_check!r}")
+        self.grasp_check = grasp_check
+
+    def pads_hold(self, data: mjx.Data, arm, geom) -> jax.Array:
+        """The reward's grasp flag for `arm` on object geom `geom` (see `grasp_check`)."""
+        pads = arm.pad_geoms
+        if self.grasp_check == "pads_touching":  # static
+            return contact_touching(data, int(pads[0]), geom) & contact_touching(data, int(pads[1]), geom)
+        return pads_grasp(data, pads, geom)
 
     def _set_pushed_start_fraction(self, fraction: float) -> None:
         # A training curriculum: this share of resets skips stage 1 (the left arm's push), so
@@ -426,11 +449,8 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         return jnp.concatenate(parts).astype(jnp.float32)
 
     def arm_grasping(self, data: mjx.Data, arm) -> jax.Array:
-        """Both finger pads of `arm` touch the cube."""
-        pads = arm.pad_geoms
-        return contact_touching(data, int(pads[0]), self.cube_geom) & contact_touching(
-            data, int(pads[1]), self.cube_geom
-        )
+        """`arm` holds the cube between its pads (`grasp_check`)."""
+        return self.pads_hold(data, arm, self.cube_geom)
 
     def finger_opening(self, data: mjx.Data, arm) -> jax.Array:
         """Distance (m) between `arm`'s two finger frames: the sum of the finger joints."""

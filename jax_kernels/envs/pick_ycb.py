@@ -32,7 +32,7 @@ from jax_kernels.envs.pick_cube import (
     PickCubeEnv,
     pick_cube_reward,
 )
-from jax_kernels.envs.two_panda import TwoPandaModel, arm_gains, contact_impulse, contact_touching, quat_from_yaw
+from jax_kernels.envs.two_panda import TwoPandaModel, arm_gains, contact_impulse, quat_from_yaw
 from mjx_scenes.two_panda import PHYSICS_DT, build_scene_xml, ycb_object_spec
 from mjx_scenes.ycb import CATALOG
 
@@ -74,8 +74,10 @@ class PickYcbEnv(PickCubeEnv):
         history_length: int = 0,
         pushed_start_fraction: float = 0.0,
         maniskill_arm_gains: bool = False,
+        grasp_check: str = "force_direction",
     ):
         self.episode_length = episode_length
+        self._set_grasp_check(grasp_check)
         self._set_pushed_start_fraction(pushed_start_fraction)
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(ycb_object_spec(), arm_gains=arm_gains(maniskill_arm_gains)))
@@ -142,9 +144,7 @@ class PickYcbEnv(PickCubeEnv):
         return jnp.concatenate(parts_x + rel + g).astype(jnp.float32)
 
     def grasping(self, data, task: PickYcbTask, arm) -> jax.Array:
-        pads = arm.pad_geoms
-        geom = task.obj.active_geom
-        return contact_touching(data, int(pads[0]), geom) & contact_touching(data, int(pads[1]), geom)
+        return self.pads_hold(data, arm, task.obj.active_geom)
 
     def privileged(self, data, task: PickYcbTask) -> jax.Array:
         o = task.obj

@@ -176,5 +176,45 @@ def contact_impulse(data: mjx.Data, geom_a, geom_b, dt: float) -> jax.Array:
     return dt * jnp.sum(jnp.where(hit, contact_normal_forces(data), 0.0))
 
 
+# A grasp as ManiSkill's `is_grasping` checks one (FACTS section 1's "right grasping"): each
+# finger pushed by the object with at least this force (N), at most this angle off the
+# direction that opens it. ManiSkill allows 85 deg, enough for its cubes, whose top face
+# pushes straight up. Round objects pinched on top push the pads outward at about 70 deg
+# (the forty-ninth session's Pick YCB policy), and beyond 45 deg a friction below 1 cannot
+# carry the weight, so 45 here.
+GRASP_MIN_FORCE = 0.5
+GRASP_MAX_ANGLE_DEG = 45.0
+
+
+def pads_grasp(
+    data: mjx.Data, pad_geoms, obj_geom, min_force: float = GRASP_MIN_FORCE, max_angle_deg: float = GRASP_MAX_ANGLE_DEG
+) -> jax.Array:
+    """True where the object pushes both pads apart: on each pad the summed contact force of
+    the object is at least `min_force` and within `max_angle_deg` of the direction from the
+    other pad to this one (ManiSkill's check, with the pads' line as the closing axis).
+
+    Both pads merely near the object is not a grasp: closed fingers pressed down on top of an
+    object touch it with both pads but push it down, at 90 deg to that axis, and cannot lift
+    it (the forty-ninth session found the Pick YCB policy dragging objects so).
+    """
+    contact = data._impl.contact
+    g1, g2 = contact.geom[:, 0], contact.geom[:, 1]
+    normal = contact.frame[:, 0]  # points from geom1 to geom2
+    force = contact_normal_forces(data)
+    pad_pos = data.geom_xpos[jnp.asarray(pad_geoms)]
+    cos_max = float(np.cos(np.radians(max_angle_deg)))
+    held = []
+    for this, other in ((0, 1), (1, 0)):
+        pad = int(pad_geoms[this])
+        # The force on the pad: along the normal where the object is geom1, against it otherwise.
+        sign = jnp.where((g1 == obj_geom) & (g2 == pad), 1.0, jnp.where((g1 == pad) & (g2 == obj_geom), -1.0, 0.0))
+        on_pad = jnp.sum((sign * force)[:, None] * normal, axis=0)
+        outward = pad_pos[this] - pad_pos[other]
+        outward = outward / (jnp.linalg.norm(outward) + 1e-9)
+        magnitude = jnp.linalg.norm(on_pad)
+        held.append((magnitude >= min_force) & (on_pad @ outward >= cos_max * magnitude))
+    return held[0] & held[1]
+
+
 def quat_from_yaw(yaw: jax.Array) -> jax.Array:
     return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])

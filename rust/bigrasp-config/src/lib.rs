@@ -323,6 +323,9 @@ pub struct TaskConfig {
     /// the physics of every run up to the forty-fourth session.
     #[serde(default)]
     pub maniskill_arm_gains: bool,
+    /// Pick Cube and Pick YCB: what the reward counts as the right hand grasping the object.
+    #[serde(default)]
+    pub grasp_check: GraspCheck,
     /// Pick Cube and Pick YCB with PPO, training envs only: the fraction of resets that
     /// start with the object already pushed across the midline (stage 2), so the right arm
     /// practises grasps on an object at rest. Evaluation always spawns as FACTS section 1
@@ -354,6 +357,33 @@ pub struct TaskConfig {
     #[serde(default = "default_pushed_start_y")]
     pub pushed_start_y: [f64; 2],
 }
+
+/// The grasp flag of the handover tasks' reward (`task.grasp_check`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum GraspCheck {
+    /// The object pushes both pads apart: on each pad at least 0.5 N within 45 deg of the
+    /// direction that opens it (ManiSkill's `is_grasping`, whose 85 deg lets a pinch on top
+    /// of a round object pass; `jax_kernels/envs/two_panda.py`).
+    #[default]
+    ForceDirection,
+    /// Both pads within 5 mm of the object, the flag of every run up to the forty-ninth
+    /// session. Closed fingers pressed on top of the object meet it too, and the Pick YCB
+    /// policies dragged their objects along the table so.
+    PadsTouching,
+}
+
+impl fmt::Display for GraspCheck {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            GraspCheck::ForceDirection => "force_direction",
+            GraspCheck::PadsTouching => "pads_touching",
+        })
+    }
+}
+
+/// Tasks whose reward reads the grasp flag that `task.grasp_check` chooses.
+pub const GRASP_CHECK_TASKS: [&str; 2] = ["two_robot_pick_cube", "two_robot_pick_ycb"];
 
 /// Where the left arm's pushes of the thirtieth session's runs left the cube (median y 0.13).
 pub const DEFAULT_PUSHED_START_Y: [f64; 2] = [0.05, 0.15];
@@ -736,6 +766,14 @@ impl PipelineConfig {
             &MANISKILL_ARM_GAINS_TASKS,
             "ManiSkill's arm PD exists in",
         )?;
+        if self.task.grasp_check != GraspCheck::default() && !GRASP_CHECK_TASKS.contains(&self.task.name.as_str()) {
+            let allowed = format!(
+                "\"{}\" (the other grasp flag exists in {} only)",
+                GraspCheck::default(),
+                GRASP_CHECK_TASKS.join(" and ")
+            );
+            return Err(range("task.grasp_check", format!("\"{}\"", self.task.grasp_check), &allowed));
+        }
         // A training-start curriculum: a share in [0, 1], above 0 only for some tasks' PPO.
         let start_curriculum = |key: &str, value: f64, tasks: &[&str]| {
             if !(0.0..=1.0).contains(&value) {
@@ -1063,6 +1101,7 @@ pub fn default_for_task(task: &str) -> PipelineConfig {
             grasp_shaping: false,
             tcp_orientation_obs: false,
             maniskill_arm_gains: false,
+            grasp_check: GraspCheck::default(),
             pushed_start_fraction: 0.0,
             pregrasp_start_fraction: 0.0,
             held_start_fraction: 0.0,
@@ -1283,6 +1322,21 @@ mod tests {
         assert!(lift.unwrap().task.maniskill_arm_gains);
         let err = parse_str(MINIMAL, &["task.maniskill_arm_gains=1"]).unwrap_err().to_string();
         assert!(err.contains("maniskill_arm_gains"), "{err}");
+    }
+
+    #[test]
+    fn grasp_check_defaults_to_the_force_check_and_the_old_flag_only_for_the_handover_tasks() {
+        assert_eq!(parse_str(MINIMAL, &[]).unwrap().task.grasp_check, GraspCheck::ForceDirection);
+        let old = parse_str(MINIMAL, &["task.grasp_check=\"pads_touching\""]).unwrap();
+        assert_eq!(old.task.grasp_check, GraspCheck::PadsTouching);
+        let ycb = parse_str(MINIMAL, &["task.name=\"two_robot_pick_ycb\"", "task.grasp_check=\"pads_touching\""]);
+        assert_eq!(ycb.unwrap().task.grasp_check, GraspCheck::PadsTouching);
+        let err = parse_str(MINIMAL, &["task.name=\"two_robot_lift_ycb\"", "task.grasp_check=\"pads_touching\""])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("key `task.grasp_check`") && err.contains("two_robot_pick_ycb"), "{err}");
+        let err = parse_str(MINIMAL, &["task.grasp_check=\"pads\""]).unwrap_err().to_string();
+        assert!(err.contains("grasp_check") && err.contains("force_direction"), "{err}");
         // The pushed-start curriculum: a share, Pick Cube's PPO training only.
         let err = parse_str(MINIMAL, &["task.pushed_start_fraction=1.5"]).unwrap_err().to_string();
         assert!(err.contains("key `task.pushed_start_fraction` = 1.5") && err.contains("0 to 1"), "{err}");
