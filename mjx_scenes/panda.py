@@ -72,6 +72,13 @@ GRIPPER_KV = 10.0
 GRIPPER_FORCE_LIMIT = 100.0
 # Finger joint damping (N s/m); with the actuator's kv the total is 1e2.
 GRIPPER_DAMPING = 90.0
+# Finger joint armature (kg), mjx_panda's 0.1 (FACTS section 3). MuJoCo's contact softness is
+# mass-normalised, so the pads' grip stiffness scales with the finger's effective mass: at
+# 0.01 (up to the forty-ninth session) a shut gripper sank its pads about 1 cm into every
+# object and squeezed spheres and cans out of the hand within a second; at 0.1 they sink
+# under 1 mm and hold every Pick YCB object at scale 1 (tests/test_objects.py). The close
+# is damping-bound, so its speed is unchanged (0.16 s from fully open to shut).
+FINGER_ARMATURE = 0.1
 # TCP: the point between the finger pads, 0.1034 m along the hand's z axis.
 TCP_OFFSET = 0.1034
 PAD_RADIUS = 0.008
@@ -167,7 +174,7 @@ def panda_hand_xml(prefix: str, rgba: str) -> str:
         parts.append(f'<body name="{body}" pos="{_fmt(FINGER_POS)}" quat="{quat}" gravcomp="1">')
         parts.append(
             f'<joint name="{joint}" type="slide" axis="0 1 0" range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}" '
-            f'damping="{GRIPPER_DAMPING}" armature="0.01"/>'
+            f'damping="{GRIPPER_DAMPING}" armature="{FINGER_ARMATURE}"/>'
         )
         parts.append(
             f'<geom type="box" size="0.01 0.006 0.025" pos="0 0.016 0.028" mass="{FINGER_MASS}" '

@@ -5,9 +5,10 @@ The table top is the plane z = 0. The left arm (agent 0, prefix `l_`) stands at
 facing -y. Physics runs at 200 Hz with 10 substeps per 20 Hz control step: at 100 Hz
 the contact time constant is clamped to 20 ms (2 steps), the finger pads sink about
 1 cm into a squeezed 4 cm cube and a scripted top grasp holds only a cube whose yaw
-matches the gripper's exactly; at 200 Hz (10 ms) they sink about 2 mm and the
-grasp holds yawed cubes too (`tests/test_pick_cube.py`). MuJoCo Playground's
-Panda also runs at 200 Hz.
+matches the gripper's exactly; at 200 Hz (10 ms), with the finger armature of
+`mjx_scenes.panda.FINGER_ARMATURE`, they sink under 1 mm and the grasp holds
+yawed cubes too (`tests/test_pick_cube.py`). MuJoCo Playground's Panda also
+runs at 200 Hz.
 
 Every collision is an explicit `<pair>`: MJX pays for each *possible* contact
 pair on every step, so the scene lists exactly the pairs a task needs

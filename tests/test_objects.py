@@ -160,3 +160,53 @@ def test_pick_ycb_pushed_starts_move_only_the_object_across(ycb_batched):
     rest = np.ones(pushed.shape[1], bool)
     rest[c : c + 2] = False
     np.testing.assert_array_equal(pushed[:, rest], default[:, rest])
+
+
+def test_pick_ycb_held_starts_hold_every_kind_of_object_in_the_shut_hand(ycb_batched):
+    """`task.held_start_fraction` on Pick YCB: the reset hangs the drawn object between the
+    shut right pads over the pushed-start box (centred on the TCP, the pads across its
+    narrowest side). With every joint held and the gripper shut, MJX keeps each kind of
+    object (box, cylinder, sphere, lying capsule; the lightest, a 13 g cup, included) held
+    in the air under the force check: the finger armature's stiff grip, no squeezing out."""
+    from jax_kernels.envs import make_env
+    from jax_kernels.envs.pick_cube import PUSHED_START_Y
+    from jax_kernels.envs.pick_ycb import HELD_FINGER_SLACK, PickYcbEnv
+
+    _, step = ycb_batched
+    env = make_env(
+        "two_robot_pick_ycb", episode_length=PICK_YCB_EPISODE, history_length=HISTORY_LENGTH, held_start_fraction=1.0
+    )
+    starts = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 128))
+    c, right = env.cube_qpos, env.right
+    obj = np.asarray(starts.data.qpos[:, c : c + 3])
+    held = obj[:, 2] > np.asarray(starts.task.obj.half_height) + 0.02
+    # At scale 1 only rows too low for the tallest boxes keep the ordinary start.
+    assert held.mean() >= 0.9, held.mean()
+    tcp = np.asarray(starts.data.site_xpos[:, right.tcp_site])
+    np.testing.assert_allclose(obj[held, :2], tcp[held, :2], atol=1e-5)
+    assert np.all((obj[held, 1] >= PUSHED_START_Y[0]) & (obj[held, 1] <= PUSHED_START_Y[1]))
+    ids = np.asarray(starts.task.obj.object_id)
+    names = ["004_sugar_box", "005_tomato_soup_can", "012_strawberry", "056_tennis_ball",
+             "048_hammer", "065-a_cups", "061_foam_brick", "077_rubiks_cube"]  # fmt: skip
+    chosen = [int(np.flatnonzero(held & (ids == BY_NAME[n].object_id))[0]) for n in names]
+    width = {"004_sugar_box": 0.049, "005_tomato_soup_can": 0.069, "012_strawberry": 0.046, "056_tennis_ball": 0.068}
+    opening = np.asarray(jax.vmap(lambda d: env.finger_opening(d, right))(starts.data))
+    for n, e in zip(names, chosen):
+        if n in width:
+            np.testing.assert_allclose(opening[e], width[n] + 2 * HELD_FINGER_SLACK, atol=1e-6)
+    shut = jnp.zeros((4, 16)).at[:, 15].set(-1.0)  # every joint held, the right gripper shut
+    for batch in (chosen[:4], chosen[4:]):
+        state = jax.tree.map(lambda x: x[np.array(batch)], starts)
+
+        def below_tcp(s):  # the object's height under the TCP (the arm itself sags a little)
+            return np.asarray(s.data.site_xpos[:, right.tcp_site, 2] - s.data.qpos[:, c + 2])
+
+        start = below_tcp(state)
+        for _ in range(20):  # one second
+            state = step(state.replace(step_count=jnp.zeros(4, jnp.int32)), shut)
+        grasped = np.asarray(jax.vmap(lambda d, t: env.grasping(d, t, right))(state.data, state.task))
+        slipped = below_tcp(state) - start
+        assert grasped.all(), (batch, grasped)
+        assert np.all(np.abs(slipped) < 0.01), slipped
+    with pytest.raises(ValueError, match="held_start_fraction"):
+        PickYcbEnv(held_start_fraction=-0.5)

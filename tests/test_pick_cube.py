@@ -557,6 +557,10 @@ def test_held_starts_put_the_lifted_cube_in_the_closed_right_hand_and_it_stays(b
     lifted = np.asarray(state.data.qpos[:, c + 2])
     assert np.asarray(jax.vmap(env.right_grasping)(state.data)).all()
     assert np.all(lifted > CUBE_HALF + 0.8 * HELD_LIFT[0]), lifted
+    # The shut pads sink under 1.5 mm into the cube (FINGER_ARMATURE; with the earlier 0.01
+    # they sank about 1 cm into every object and squeezed round ones out).
+    gripped = np.asarray(jax.vmap(lambda d: env.finger_opening(d, right))(state.data))
+    assert np.all(gripped > 2 * CUBE_HALF - 2 * 1.5e-3), gripped
     stages = np.asarray(jax.vmap(lambda d, t: env.reward(d, t)[1])(state.data, state.task))
     assert np.all((stages == 3) | (stages == 4)), stages
     with pytest.raises(ValueError, match="held_start_fraction"):

@@ -238,8 +238,8 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
             OBS_SIZE + (TCP_ORIENTATION_SIZE if tcp_orientation_obs else 0),
         )
 
-    # Pick YCB (a subclass with its own spawn) has no reach, pre-grasp or held starts, and
-    # observes its hands' orientations always.
+    # Pick YCB (a subclass with its own spawn) has no reach or pre-grasp starts, builds its
+    # own held starts, and observes its hands' orientations always.
     tcp_orientation_obs: bool = False
     pregrasp_start_fraction: float = 0.0
     held_start_fraction: float = 0.0

@@ -29,12 +29,16 @@ from jax_kernels.envs.randomization import Randomization
 from jax_kernels.envs.pick_cube import (
     GOAL_X,
     GOAL_Y,
+    HELD_LIFT,
     PickCubeEnv,
     pick_cube_reward,
+    pregrasp_poses,
+    start_share,
 )
-from jax_kernels.envs.two_panda import TwoPandaModel, arm_gains, contact_impulse, quat_from_yaw
+from jax_kernels.envs.two_panda import GRIPPER_LOW, TwoPandaModel, arm_gains, contact_impulse, quat_from_yaw
+from mjx_scenes.panda import FINGER_RANGE
 from mjx_scenes.two_panda import PHYSICS_DT, build_scene_xml, ycb_object_spec
-from mjx_scenes.ycb import CATALOG
+from mjx_scenes.ycb import CATALOG, PRIMITIVES
 
 OBS_SIZE = 68
 PRIVILEGED_SIZE = 11
@@ -42,6 +46,23 @@ GOAL_LIFT = (0.0, 0.3)
 # Objects whose narrowest grasp width at scale 1 fits the 8 cm gripper opening with room to
 # spare (the largest draws, at scale 1.2, can exceed it: hard samples, as in the report).
 MAX_GRASP_WIDTH = 0.07
+# Held starts (`held_start_fraction`, training only): the object in the closed right hand
+# over the pushed-start box, on Pick Cube's held-start rows (TCP 7-27 cm above the table,
+# hand pointing down). The object's top stays this far (m) above the TCP at most: the hand
+# capsule's underside is 3.3 cm above it. Tall boxes and cylinders hang lower in the hand.
+HELD_TOP_ABOVE_TCP = 0.03
+# A round object (sphere, lying capsule) is held across its widest line, which must lie
+# within this far (m) below the TCP, on the pads' straight part (PAD_HALF_LENGTH either
+# side): a pinch above that line squeezes the object out downwards. Larger ones (a tennis
+# ball scaled past 1.03) keep the ordinary start.
+HELD_ROUND_DROP = 0.005
+# A row whose object would reach within this far (m) of the table is not used (that reset
+# keeps its ordinary start): tall objects are held only on the higher rows.
+HELD_TABLE_CLEARANCE = 0.005
+# Each finger starts this far (m) off its contact with the object; the closing PD takes
+# it up within the first physics step, so no start penetrates.
+HELD_FINGER_SLACK = 5e-4
+_SPHERE, _CAPSULE, _BOX = (PRIMITIVES.index(p) for p in ("sphere", "capsule", "box"))
 
 
 def grasp_width(obj) -> float:
@@ -75,10 +96,12 @@ class PickYcbEnv(PickCubeEnv):
         pushed_start_fraction: float = 0.0,
         maniskill_arm_gains: bool = False,
         grasp_check: str = "force_direction",
+        held_start_fraction: float = 0.0,
     ):
         self.episode_length = episode_length
         self._set_grasp_check(grasp_check)
         self._set_pushed_start_fraction(pushed_start_fraction)
+        self.held_start_fraction = start_share("held_start_fraction", held_start_fraction)
         self.rand = Randomization.from_config(randomization)
         self.model = TwoPandaModel(build_scene_xml(ycb_object_spec(), arm_gains=arm_gains(maniskill_arm_gains)))
         self._setup_sensors(depth_size, history_length)
@@ -86,6 +109,8 @@ class PickYcbEnv(PickCubeEnv):
         self.cube_qpos = self.model.free_joint_qpos("object")
         self.objects = ObjectTable(self.model, list(object_ids), **self._object_ranges())
         self.object_body = self.objects.body_id
+        if self.held_start_fraction > 0.0:
+            self.held_table = pregrasp_poses(self.model, self.right, seed=1, lift=HELD_LIFT)
         self._data_template = self.model.make_data()
         self.spec = self._task_spec(
             "Pick Cube's handover with a YCB object, scale, density and friction drawn per env.",
@@ -122,8 +147,42 @@ class PickYcbEnv(PickCubeEnv):
         goal_xy = jax.random.uniform(k_goal, (2,), minval=jnp.array([GOAL_X[0], GOAL_Y[0]]), maxval=jnp.array([GOAL_X[1], GOAL_Y[1]]))
         lift = jax.random.uniform(k_lift, (), minval=GOAL_LIFT[0], maxval=GOAL_LIFT[1])
         goal = jnp.array([goal_xy[0], goal_xy[1], obj.half_height + lift])
+        if self.held_start_fraction > 0.0:  # static: the default draws exactly as before
+            qpos, ctrl = self._held_object_start(jax.random.fold_in(key, 3), qpos, ctrl, obj)
         data = mjx.kinematics(self.model.mjx_model, self._data_template.replace(qpos=qpos, ctrl=ctrl))
         return data, PickYcbTask(goal=goal, left_arm_init=qpos[self.left.qpos[:7]], obj=obj)
+
+    def _held_object_start(self, key, qpos, ctrl, obj: ObjectDraw):
+        """With probability `held_start_fraction`, one row of the held table: the right arm's
+        joints, the object hanging between the pads (centred on the TCP, its top at most
+        HELD_TOP_ABOVE_TCP above it), yawed so that the pads close across its narrowest side
+        (a box's shorter horizontal axis, a capsule's radius), the fingers at its width and
+        commanded shut. Rows that would put a tall object on the table, round objects too big
+        to be held across their widest line, and objects wider than the gripper opens keep
+        the ordinary start."""
+        use, row = self._table_row(key, self.held_table, self.held_start_fraction)
+        right_q, tcp_xyz, hand_yaw = (jnp.asarray(a) for a in self.held_table)
+        tcp = tcp_xyz[row]
+        prim = self.objects.arrays["primitive"][obj.index]
+        size = obj.geom_size[prim]
+        h = obj.half_height
+        drop = jnp.maximum(h - HELD_TOP_ABOVE_TCP, 0.0)  # how far the object's centre hangs below the TCP
+        centre_z = tcp[2] - drop
+        is_box, is_round = prim == _BOX, (prim == _SPHERE) | (prim == _CAPSULE)
+        half_width = jnp.where(is_box, jnp.minimum(size[0], size[1]), size[0])
+        # The pads close along the hand's y axis; at the row's yaw the object's y axis is there.
+        yaw = hand_yaw[row] + jnp.where(is_box & (size[0] < size[1]), 0.5 * jnp.pi, 0.0)
+        finger = half_width + HELD_FINGER_SLACK
+        fits = (centre_z - h >= HELD_TABLE_CLEARANCE) & (finger <= FINGER_RANGE[1])
+        use = use & fits & (~is_round | (drop <= HELD_ROUND_DROP))
+        arm, c, fingers = self.right.qpos[:7], self.cube_qpos, self.right.qpos[7:]
+        qpos = qpos.at[arm].set(jnp.where(use, right_q[row], qpos[arm]))
+        qpos = qpos.at[c : c + 3].set(jnp.where(use, jnp.array([tcp[0], tcp[1], centre_z]), qpos[c : c + 3]))
+        qpos = qpos.at[c + 3 : c + 7].set(jnp.where(use, quat_from_yaw(yaw), qpos[c + 3 : c + 7]))
+        qpos = qpos.at[fingers].set(jnp.where(use, finger, qpos[fingers]))
+        ctrl = ctrl.at[self.right.ctrl].set(qpos[self.right.qpos])
+        ctrl = ctrl.at[self.right.ctrl[7:]].set(jnp.where(use, GRIPPER_LOW, ctrl[self.right.ctrl[7:]]))
+        return qpos, ctrl
 
     def _tcp(self, data, arm):
         return data.site_xpos[arm.tcp_site], data.site_xmat[arm.tcp_site].reshape(3, 3)

@@ -414,9 +414,13 @@ pub const MANISKILL_ARM_GAINS_TASKS: [&str; 5] = [
 pub const PUSHED_START_TASKS: [&str; 2] = ["two_robot_pick_cube", "two_robot_pick_ycb"];
 
 /// The task whose training envs can start with the right hand around the cube
-/// (`task.pregrasp_start_fraction`), holding it lifted (`task.held_start_fraction`) or partway
-/// along the reach to it (`task.reach_start_fraction`).
+/// (`task.pregrasp_start_fraction`) or partway along the reach to it
+/// (`task.reach_start_fraction`).
 pub const PREGRASP_START_TASKS: [&str; 1] = ["two_robot_pick_cube"];
+
+/// The handover tasks whose training envs can start with the object lifted in the closed
+/// right hand (`task.held_start_fraction`).
+pub const HELD_START_TASKS: [&str; 2] = ["two_robot_pick_cube", "two_robot_pick_ycb"];
 
 /// Tasks whose reward has the approach stage that `task.approach_reward` switches.
 pub const APPROACH_REWARD_TASKS: [&str; 2] = ["two_robot_lift_ycb", "two_robot_lift_ycb_drawer"];
@@ -788,7 +792,7 @@ impl PipelineConfig {
         };
         start_curriculum("task.pushed_start_fraction", self.task.pushed_start_fraction, &PUSHED_START_TASKS)?;
         start_curriculum("task.pregrasp_start_fraction", self.task.pregrasp_start_fraction, &PREGRASP_START_TASKS)?;
-        start_curriculum("task.held_start_fraction", self.task.held_start_fraction, &PREGRASP_START_TASKS)?;
+        start_curriculum("task.held_start_fraction", self.task.held_start_fraction, &HELD_START_TASKS)?;
         start_curriculum("task.reach_start_fraction", self.task.reach_start_fraction, &PREGRASP_START_TASKS)?;
         let [low, high] = self.task.pushed_start_y;
         let shown = format!("[{low}, {high}]");
@@ -1350,7 +1354,8 @@ mod tests {
         assert!(err.contains("train.algorithm = \"ppo\""), "{err}");
         let cfg = parse_str(MINIMAL, &["task.pushed_start_fraction=0.5"]).unwrap();
         assert_eq!(cfg.task.pushed_start_fraction, 0.5);
-        // The pre-grasp, held and reach starts: each a share, Pick Cube's PPO training only.
+        // The pre-grasp, held and reach starts: each a share, PPO training only; the held
+        // starts on Pick Cube and Pick YCB, the other two on Pick Cube only.
         let keys = ["pregrasp_start_fraction", "held_start_fraction", "reach_start_fraction"];
         for key in keys {
             for bad in ["-0.1", "-1", "1.5"] {
@@ -1358,8 +1363,22 @@ mod tests {
                 assert!(err.contains(&format!("key `task.{key}` = {bad}")) && err.contains("0 to 1"), "{err}");
             }
             let set = format!("task.{key}=0.25");
-            let err = parse_str(MINIMAL, &["task.name=\"two_robot_pick_ycb\"", &set]).unwrap_err().to_string();
-            assert!(err.contains(&format!("key `task.{key}` = 0.25")) && err.contains("two_robot_pick_cube"), "{err}");
+            let on_pick_ycb = parse_str(MINIMAL, &["task.name=\"two_robot_pick_ycb\"", &set]);
+            if key == "held_start_fraction" {
+                assert_eq!(on_pick_ycb.unwrap().task.held_start_fraction, 0.25);
+                let err = parse_str(MINIMAL, &["task.name=\"two_robot_lift_ycb\"", &set]).unwrap_err().to_string();
+                assert!(
+                    err.contains("key `task.held_start_fraction` = 0.25")
+                        && err.contains("two_robot_pick_cube and two_robot_pick_ycb"),
+                    "{err}"
+                );
+            } else {
+                let err = on_pick_ycb.unwrap_err().to_string();
+                assert!(
+                    err.contains(&format!("key `task.{key}` = 0.25")) && err.contains("two_robot_pick_cube"),
+                    "{err}"
+                );
+            }
             let err = parse_str(MINIMAL, &["train.algorithm=\"sac\"", &set]).unwrap_err().to_string();
             assert!(
                 err.contains(&format!("key `task.{key}` = 0.25")) && err.contains("train.algorithm = \"ppo\" only"),
