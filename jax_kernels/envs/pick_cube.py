@@ -388,9 +388,14 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         pre-grasp and pushed starts."""
         use, row = self._table_row(key, self.held_table, self.held_start_fraction)
         qpos, ctrl = self._place_right_hand(use, row, self.held_table, qpos, ctrl)
-        fingers = self.right.qpos[7:]
-        qpos = qpos.at[fingers].set(jnp.where(use, CUBE_HALF, qpos[fingers]))
-        ctrl = ctrl.at[self.right.ctrl[7:]].set(jnp.where(use, GRIPPER_LOW, ctrl[self.right.ctrl[7:]]))
+        return self._shut_right_fingers(use, CUBE_HALF, qpos, ctrl)
+
+    def _shut_right_fingers(self, use, finger: jax.Array, qpos: jax.Array, ctrl: jax.Array):
+        """Where `use`: each right finger at `finger` (the held object's half width) and
+        commanded shut, as a -1 gripper action commands."""
+        fingers, finger_ctrl = self.right.qpos[7:], self.right.ctrl[7:]
+        qpos = qpos.at[fingers].set(jnp.where(use, finger, qpos[fingers]))
+        ctrl = ctrl.at[finger_ctrl].set(jnp.where(use, GRIPPER_LOW, ctrl[finger_ctrl]))
         return qpos, ctrl
 
     @staticmethod
@@ -398,14 +403,17 @@ class PickCubeEnv(AutoReset, ProprioHistory, SnapshotRendering):
         k_use, k_row = jax.random.split(key)
         return jax.random.bernoulli(k_use, fraction), jax.random.randint(k_row, (), 0, table[0].shape[0])
 
-    def _place_right_hand(self, use, row, table, qpos: jax.Array, ctrl: jax.Array):
-        """Where `use`: the right arm's joints and the cube's position and yaw from `row` of
-        `table` (`pregrasp_poses`); the right arm's ctrl holds its joints."""
+    def _place_right_hand(self, use, row, table, qpos: jax.Array, ctrl: jax.Array, object_xyz=None, object_yaw=None):
+        """Where `use`: the right arm's joints and the object's position and yaw from `row` of
+        `table` (`pregrasp_poses`), or `object_xyz` and `object_yaw` where given; the right
+        arm's ctrl holds its joints."""
         right_q, cube_xyz, cube_yaw = (jnp.asarray(a) for a in table)
+        xyz = cube_xyz[row] if object_xyz is None else object_xyz
+        yaw = cube_yaw[row] if object_yaw is None else object_yaw
         arm, c = self.right.qpos[:7], self.cube_qpos
         qpos = qpos.at[arm].set(jnp.where(use, right_q[row], qpos[arm]))
-        qpos = qpos.at[c : c + 3].set(jnp.where(use, cube_xyz[row], qpos[c : c + 3]))
-        qpos = qpos.at[c + 3 : c + 7].set(jnp.where(use, quat_from_yaw(cube_yaw[row]), qpos[c + 3 : c + 7]))
+        qpos = qpos.at[c : c + 3].set(jnp.where(use, xyz, qpos[c : c + 3]))
+        qpos = qpos.at[c + 3 : c + 7].set(jnp.where(use, quat_from_yaw(yaw), qpos[c + 3 : c + 7]))
         ctrl = ctrl.at[self.right.ctrl].set(qpos[self.right.qpos])
         return qpos, ctrl
 

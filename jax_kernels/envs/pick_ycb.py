@@ -35,7 +35,7 @@ from jax_kernels.envs.pick_cube import (
     pregrasp_poses,
     start_share,
 )
-from jax_kernels.envs.two_panda import GRIPPER_LOW, TwoPandaModel, arm_gains, contact_impulse, quat_from_yaw
+from jax_kernels.envs.two_panda import TwoPandaModel, arm_gains, contact_impulse, quat_from_yaw
 from mjx_scenes.panda import FINGER_RANGE
 from mjx_scenes.two_panda import PHYSICS_DT, build_scene_xml, ycb_object_spec
 from mjx_scenes.ycb import CATALOG, PRIMITIVES
@@ -175,14 +175,9 @@ class PickYcbEnv(PickCubeEnv):
         finger = half_width + HELD_FINGER_SLACK
         fits = (centre_z - h >= HELD_TABLE_CLEARANCE) & (finger <= FINGER_RANGE[1])
         use = use & fits & (~is_round | (drop <= HELD_ROUND_DROP))
-        arm, c, fingers = self.right.qpos[:7], self.cube_qpos, self.right.qpos[7:]
-        qpos = qpos.at[arm].set(jnp.where(use, right_q[row], qpos[arm]))
-        qpos = qpos.at[c : c + 3].set(jnp.where(use, jnp.array([tcp[0], tcp[1], centre_z]), qpos[c : c + 3]))
-        qpos = qpos.at[c + 3 : c + 7].set(jnp.where(use, quat_from_yaw(yaw), qpos[c + 3 : c + 7]))
-        qpos = qpos.at[fingers].set(jnp.where(use, finger, qpos[fingers]))
-        ctrl = ctrl.at[self.right.ctrl].set(qpos[self.right.qpos])
-        ctrl = ctrl.at[self.right.ctrl[7:]].set(jnp.where(use, GRIPPER_LOW, ctrl[self.right.ctrl[7:]]))
-        return qpos, ctrl
+        centre = jnp.array([tcp[0], tcp[1], centre_z])
+        qpos, ctrl = self._place_right_hand(use, row, self.held_table, qpos, ctrl, object_xyz=centre, object_yaw=yaw)
+        return self._shut_right_fingers(use, finger, qpos, ctrl)
 
     def _tcp(self, data, arm):
         return data.site_xpos[arm.tcp_site], data.site_xmat[arm.tcp_site].reshape(3, 3)

@@ -164,15 +164,21 @@ def contact_normal_forces(data: mjx.Data) -> jax.Array:
     return jnp.sum(data._impl.efc_force[idx] * valid, axis=1)
 
 
-def contact_impulse(data: mjx.Data, geom_a, geom_b, dt: float) -> jax.Array:
-    """Normal impulse (N s) over one physics step between any geom in geom_a and any in geom_b."""
+def contact_pair_sign(data: mjx.Data, geom_a, geom_b) -> jax.Array:
+    """Per contact: +1 where geom1 is in geom_a and geom2 in geom_b (the contact normal points
+    from geom_a to geom_b), -1 where the pair is the other way round, 0 for other contacts."""
     contact = data._impl.contact
     geom_a = jnp.atleast_1d(jnp.asarray(geom_a))
     geom_b = jnp.atleast_1d(jnp.asarray(geom_b))
     g1, g2 = contact.geom[:, 0:1], contact.geom[:, 1:2]
     in_a1, in_a2 = jnp.any(g1 == geom_a, axis=1), jnp.any(g2 == geom_a, axis=1)
     in_b1, in_b2 = jnp.any(g1 == geom_b, axis=1), jnp.any(g2 == geom_b, axis=1)
-    hit = (in_a1 & in_b2) | (in_a2 & in_b1)
+    return jnp.where(in_a1 & in_b2, 1.0, jnp.where(in_a2 & in_b1, -1.0, 0.0))
+
+
+def contact_impulse(data: mjx.Data, geom_a, geom_b, dt: float) -> jax.Array:
+    """Normal impulse (N s) over one physics step between any geom in geom_a and any in geom_b."""
+    hit = contact_pair_sign(data, geom_a, geom_b) != 0.0
     return dt * jnp.sum(jnp.where(hit, contact_normal_forces(data), 0.0))
 
 
@@ -197,17 +203,14 @@ def pads_grasp(
     object touch it with both pads but push it down, at 90 deg to that axis, and cannot lift
     it (the forty-ninth session found the Pick YCB policy dragging objects so).
     """
-    contact = data._impl.contact
-    g1, g2 = contact.geom[:, 0], contact.geom[:, 1]
-    normal = contact.frame[:, 0]  # points from geom1 to geom2
+    normal = data._impl.contact.frame[:, 0]  # points from geom1 to geom2
     force = contact_normal_forces(data)
     pad_pos = data.geom_xpos[jnp.asarray(pad_geoms)]
     cos_max = float(np.cos(np.radians(max_angle_deg)))
     held = []
     for this, other in ((0, 1), (1, 0)):
-        pad = int(pad_geoms[this])
         # The force on the pad: along the normal where the object is geom1, against it otherwise.
-        sign = jnp.where((g1 == obj_geom) & (g2 == pad), 1.0, jnp.where((g1 == pad) & (g2 == obj_geom), -1.0, 0.0))
+        sign = contact_pair_sign(data, obj_geom, int(pad_geoms[this]))
         on_pad = jnp.sum((sign * force)[:, None] * normal, axis=0)
         outward = pad_pos[this] - pad_pos[other]
         outward = outward / (jnp.linalg.norm(outward) + 1e-9)
