@@ -7,7 +7,7 @@ STAMP := $(VENV)/.deps-installed
 # Compiled XLA programs are cached here and shared by all test processes.
 export BIGRASP_JAX_CACHE ?= $(CURDIR)/.cache/jax
 
-.PHONY: run test build build-test test-rust-build test-rust test-python lint install-cuda device-bundle clean
+.PHONY: run test build build-test test-rust-build test-rust test-python lint install-cuda device-bundle device-check clean
 
 $(STAMP): requirements-dev.txt
 	$(PYTHON) -m venv $(VENV)
@@ -57,6 +57,10 @@ install-cuda: build
 # Wheels for the offline GPU machine (see README, "Running on the GPU machine").
 device-bundle: $(STAMP)
 	bash scripts/device_bundle.sh
+
+# Before a device call: does .device's wheel match this tree? (A stale one stops the call there.)
+device-check:
+	@bash scripts/check_device_bundle.sh
 
 clean:
 	rm -rf target .cache .device

@@ -50,10 +50,7 @@ SLIM
 bash scripts/source_hash.sh >"$OUT/source_hash"
 cat > "$OUT/setup.sh" <<'SETUP'
 # Source on the device machine from the repo root: installs the carried wheels.
-if [ "$(bash scripts/source_hash.sh)" != "$(cat .device/source_hash)" ]; then
-  echo "error: .device holds a wheel built from other sources than this tree (Rust or Python changed since): run \`make device-bundle\` and carry .device again" >&2
-  return 1
-fi
+bash scripts/check_device_bundle.sh >/dev/null || return 1
 # Installed once per machine: a second call on a warm machine, or a second script of the
 # same call, finds them there (and does not replace files a running process imports).
 if ! cmp -s .device/source_hash /tmp/site/.source_hash; then

@@ -46,6 +46,32 @@ def test_the_source_hash_follows_what_the_wheel_is_built_from(tmp_path):
     assert len(source_hash(ROOT)) == 64
 
 
+def test_check_device_bundle_says_here_whether_the_wheel_matches_the_tree(tmp_path):
+    """scripts/check_device_bundle.sh (`make device-check`), run before a device call: a
+    stale or missing bundle is caught here, not after a GPU machine has started."""
+    (tmp_path / "scripts").mkdir()
+    for name in ("source_hash.sh", "check_device_bundle.sh"):
+        (tmp_path / "scripts" / name).write_text((ROOT / "scripts" / name).read_text())
+    for folder in ("rust", "jax_kernels", "mjx_scenes"):
+        (tmp_path / folder).mkdir()
+    (tmp_path / "jax_kernels/ppo.py").write_text("x = 1\n")
+    for name in ("Cargo.toml", "Cargo.lock", "pyproject.toml"):
+        (tmp_path / name).write_text("")
+
+    def check():
+        return subprocess.run(["bash", "scripts/check_device_bundle.sh"], cwd=tmp_path, capture_output=True, text=True)
+
+    missing = check()
+    assert missing.returncode == 1 and "no .device bundle" in missing.stderr and "make device-bundle" in missing.stderr
+    (tmp_path / ".device").mkdir()
+    (tmp_path / ".device/source_hash").write_text(source_hash(tmp_path) + "\n")
+    ok = check()
+    assert ok.returncode == 0 and "matches" in ok.stdout, ok.stderr
+    (tmp_path / "jax_kernels/ppo.py").write_text("x = 2\n")
+    stale = check()
+    assert stale.returncode == 1 and "other sources than this tree" in stale.stderr
+
+
 def packed_files(archive: Path, parent: Path, *names: str) -> set[str]:
     """The files `scripts/pack_runs.sh ARCHIVE PARENT NAME...` puts into its archive."""
     out = subprocess.run(
