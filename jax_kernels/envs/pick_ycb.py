@@ -161,7 +161,7 @@ class PickYcbEnv(PickCubeEnv):
         to be held across their widest line, and objects wider than the gripper opens keep
         the ordinary start."""
         use, row = self._table_row(key, self.held_table, self.held_start_fraction)
-        right_q, tcp_xyz, hand_yaw = (jnp.asarray(a) for a in self.held_table)
+        _, tcp_xyz, hand_yaw = (jnp.asarray(a) for a in self.held_table)
         tcp = tcp_xyz[row]
         prim = self.objects.arrays["primitive"][obj.index]
         size = obj.geom_size[prim]
