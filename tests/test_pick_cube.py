@@ -148,14 +148,14 @@ def test_maniskill_arm_gains_slow_the_wrist_to_maniskills_response_and_still_hol
     default = pick_cube_env.model.mj_model
     right_arm = np.asarray(env.right.ctrl[:7])
     np.testing.assert_array_equal(default.actuator_gainprm[right_arm, 0], [1e3, 1e3, 750, 750, 300, 300, 300])
-    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
-    qpos = np.asarray(state.data.qpos)
+    # One batched reset serves both checks (an unbatched one would be another MJX compile).
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), 2))
+    qpos = np.asarray(states.data.qpos[0])
     maniskill = [joint_step_response(env.model, 1, qpos, j) for j in range(7)]
     mjx_panda = [joint_step_response(pick_cube_env.model, 1, qpos, j) for j in range(7)]
     assert all(0.25 <= r <= 0.55 for r in maniskill), maniskill
     assert all(r >= 0.85 for r in mjx_panda[4:]), mjx_panda
     # From held starts, lift with joint 2 for 8 control steps, the right gripper shut (MJX).
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), 2))
     start_z = np.asarray(states.data.qpos[:, env.cube_qpos + 2])
     lift = jnp.zeros((2, 16)).at[:, 9].set(-1.0).at[:, 15].set(-1.0)
     step = jax.jit(jax.vmap(env.step))
